@@ -1,0 +1,314 @@
+"""Ray casting on Open3D's RaycastingScene (Embree): hits, sky and sun visibility.
+
+All rays are cast in chunks; numpy ray generation is vectorised per chunk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .tolerances import tol
+
+CHUNK_RAYS = 1 << 20
+
+
+@dataclass
+class Hits:
+    """First hits of a batch of rays.
+
+    Attributes
+    ----------
+    distance : (N,) float32
+        Hit distance in metres; ``inf`` for a miss.
+    normal : (N, 3) float32
+        Unit geometric normal at the hit, turned to face the ray origin; NaN
+        for a miss.
+    triangle : (N,) int64
+        Index of the hit triangle, -1 for a miss.
+    """
+
+    distance: NDArray[np.float32]
+    normal: NDArray[np.float32]
+    triangle: NDArray[np.int64]
+
+    @property
+    def hit(self) -> NDArray[np.bool_]:
+        return np.isfinite(self.distance)
+
+
+class RayCaster:
+    """A static triangle scene for ray queries.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+        World ENU metres.
+    faces : (F, 3) int
+    """
+
+    def __init__(self, vertices: NDArray, faces: NDArray):
+        import open3d as o3d
+
+        self._o3c = o3d.core
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+                                 o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
+        self.rays_cast = 0
+        extent = np.abs(np.asarray(vertices)).max() if len(vertices) else 0.0
+        self.offset_m = tol.ray_offset_m + tol.ray_offset_rel * float(extent)
+
+    def _rays(self, origins: NDArray, directions: NDArray):
+        rays = np.empty((len(origins), 6), dtype=np.float32)
+        rays[:, :3] = origins
+        rays[:, 3:] = directions
+        return self._o3c.Tensor(rays)
+
+    def cast(self, origins: NDArray, directions: NDArray) -> Hits:
+        """First hit of each ray; directions must be unit length.
+
+        Parameters
+        ----------
+        origins, directions : (N, 3) float
+        """
+        n = len(origins)
+        distance = np.empty(n, dtype=np.float32)
+        normal = np.empty((n, 3), dtype=np.float32)
+        triangle = np.empty(n, dtype=np.int64)
+        for s in range(0, n, CHUNK_RAYS):
+            e = min(n, s + CHUNK_RAYS)
+            d = np.asarray(directions[s:e], dtype=np.float32)
+            ans = self.scene.cast_rays(self._rays(origins[s:e], d))
+            t = ans["t_hit"].numpy()
+            nn = ans["primitive_normals"].numpy()
+            flip = np.einsum("ij,ij->i", nn, d) > 0
+            nn[flip] *= -1.0
+            miss = ~np.isfinite(t)
+            nn[miss] = np.nan
+            tri = ans["primitive_ids"].numpy().astype(np.int64)
+            tri[miss] = -1
+            distance[s:e], normal[s:e], triangle[s:e] = t, nn, tri
+        self.rays_cast += n
+        return Hits(distance, normal, triangle)
+
+    def occluded(self, origins: NDArray, directions: NDArray,
+                 max_distance: float | NDArray = np.inf) -> NDArray[np.bool_]:
+        """Whether anything lies along each ray before ``max_distance``.
+
+        Parameters
+        ----------
+        origins, directions : (N, 3) float
+            Directions unit length.
+        max_distance : float or (N,) float
+            Metres; ``inf`` tests the whole ray.
+        """
+        n = len(origins)
+        out = np.empty(n, dtype=bool)
+        far = np.broadcast_to(np.asarray(max_distance, dtype=np.float64), (n,))
+        for s in range(0, n, CHUNK_RAYS):
+            e = min(n, s + CHUNK_RAYS)
+            rays = self._rays(origins[s:e], directions[s:e])
+            fars = far[s:e]
+            if np.all(np.isinf(fars)):
+                out[s:e] = self.scene.test_occlusions(rays).numpy()
+            else:
+                t = self.scene.cast_rays(rays)["t_hit"].numpy()
+                out[s:e] = t < fars
+        self.rays_cast += n
+        return out
+
+    def offset(self, points: NDArray, normals: NDArray) -> NDArray[np.float64]:
+        """Points pushed off their surface along the normal by the ray offset."""
+        return np.asarray(points, dtype=np.float64) + self.offset_m * np.asarray(normals, dtype=np.float64)
+
+
+def tangent_frames(normals: NDArray) -> tuple[NDArray, NDArray]:
+    """Two unit tangents per normal, completing a right-handed frame.
+
+    Parameters
+    ----------
+    normals : (N, 3) float, unit
+
+    Returns
+    -------
+    tangent, bitangent : (N, 3) float64
+        ``tangent x bitangent = normal`` (Duff et al. 2017, branchless ONB).
+    """
+    n = np.asarray(normals, dtype=np.float64)
+    sign = np.where(n[:, 2] >= 0.0, 1.0, -1.0)
+    a = -1.0 / (sign + n[:, 2])
+    b = n[:, 0] * n[:, 1] * a
+    t = np.stack([1.0 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], axis=1)
+    bt = np.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], axis=1)
+    return t, bt
+
+
+def stratified_cosine_directions(normals: NDArray, n_rays: int,
+                                 rng: np.random.Generator) -> NDArray[np.float32]:
+    """Cosine-distributed directions about each normal, stratified per point.
+
+    The unit square is split into ``rows x cols`` strata (``rows*cols = n_rays``
+    or the nearest factorisation); each point jitters within the strata
+    independently, so the estimate is unbiased and its variance far below
+    independent sampling.
+
+    Parameters
+    ----------
+    normals : (N, 3) float, unit
+    n_rays : int
+
+    Returns
+    -------
+    (N, n_rays, 3) float32
+        Unit world directions, pdf ``cos(theta)/pi``.
+    """
+    n = len(normals)
+    rows = int(np.floor(np.sqrt(n_rays)))
+    while n_rays % rows:
+        rows -= 1
+    cols = n_rays // rows
+    i = np.arange(n_rays)
+    u1 = ((i // cols)[None, :] + rng.random((n, n_rays), dtype=np.float32)) / rows
+    u2 = ((i % cols)[None, :] + rng.random((n, n_rays), dtype=np.float32)) / cols
+    r = np.sqrt(u1)
+    phi = np.float32(2.0 * np.pi) * u2
+    x, y, z = r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(0.0, 1.0 - u1))
+    t, b = tangent_frames(normals)
+    t, b = t.astype(np.float32), b.astype(np.float32)
+    nn = np.asarray(normals, dtype=np.float32)
+    return (x[..., None] * t[:, None, :] + y[..., None] * b[:, None, :]
+            + z[..., None] * nn[:, None, :])
+
+
+def hemisphere_gather(caster: RayCaster, points: NDArray, normals: NDArray, n_rays: int,
+                      rng: np.random.Generator,
+                      consume: Callable[[NDArray, NDArray, NDArray, Hits, NDArray], None],
+                      *, progress: Callable[[int], None] | None = None) -> None:
+    """Cast ``n_rays`` cosine-distributed rays from every point, in chunks.
+
+    For each chunk calls ``consume(point_index, ray_dirs, hit_points, hits,
+    origins)`` with flat arrays over the chunk's rays: ``point_index`` (R,)
+    the index of the ray's point; ``ray_dirs`` (R, 3); ``hit_points`` (R, 3)
+    (NaN on a miss); ``hits`` the :class:`Hits`.
+
+    Parameters
+    ----------
+    points, normals : (N, 3) float
+        Surface points and unit normals facing the side to integrate over.
+    """
+    n = len(points)
+    per_chunk = max(1, CHUNK_RAYS // n_rays)
+    for s in range(0, n, per_chunk):
+        e = min(n, s + per_chunk)
+        dirs = stratified_cosine_directions(normals[s:e], n_rays, rng).reshape(-1, 3)
+        origins = np.repeat(caster.offset(points[s:e], normals[s:e]).astype(np.float32), n_rays, axis=0)
+        hits = caster.cast(origins, dirs)
+        hit_points = origins + dirs * hits.distance[:, None]
+        index = np.repeat(np.arange(s, e), n_rays)
+        consume(index, dirs, hit_points, hits, origins)
+        if progress is not None:
+            progress(e - s)
+
+
+def sky_visibility(caster: RayCaster, points: NDArray, normals: NDArray, *, n_rays: int = 128,
+                   rng: np.random.Generator | None = None) -> NDArray[np.float32]:
+    """Cosine-weighted fraction of the hemisphere above each point that sees the sky.
+
+    A ray counts as sky when it escapes the scene upwards (positive z): a
+    ray escaping below the horizon sees the distant ground, not the sky.
+
+    Parameters
+    ----------
+    points, normals : (N, 3) float
+        Surface points and unit normals.
+
+    Returns
+    -------
+    (N,) float32
+        1 for open horizontal ground; ``(1 + d/sqrt(d^2+h^2))/2`` on the ground
+        at distance ``d`` from a long wall of height ``h``.
+    """
+    rng = rng if rng is not None else np.random.default_rng(0)
+    counts = np.zeros(len(points), dtype=np.int64)
+
+    def consume(index, dirs, _hp, hits, _o):
+        sky = ~hits.hit & (dirs[:, 2] > 0)
+        counts[:] += np.bincount(index[sky], minlength=len(points))
+
+    hemisphere_gather(caster, points, normals, n_rays, rng, consume)
+    return (counts / n_rays).astype(np.float32)
+
+
+def sun_visibility(caster: RayCaster, points: NDArray, normals: NDArray,
+                   sun_dir: NDArray) -> NDArray[np.float32]:
+    """1 where the sun reaches a point, 0 where scene geometry shadows it.
+
+    Points facing away from the sun (``n . l <= 0``) get 0: they are in their
+    own shadow. NaN points (sky) get NaN.
+
+    Parameters
+    ----------
+    points, normals : (N, 3) float
+    sun_dir : (3,) float, unit, towards the sun
+    """
+    p = np.asarray(points, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64)
+    out = np.full(len(p), np.nan, dtype=np.float32)
+    valid = np.all(np.isfinite(p), axis=1)
+    l = np.asarray(sun_dir, dtype=np.float64)
+    facing = valid & (n @ l > 0)
+    out[valid] = 0.0
+    if facing.any() and l[2] > -1.0:
+        idx = np.nonzero(facing)[0]
+        origins = caster.offset(p[idx], n[idx])
+        dirs = np.broadcast_to(l.astype(np.float32), (len(idx), 3))
+        out[idx] = (~caster.occluded(origins, dirs)).astype(np.float32)
+    return out
+
+
+def visible_from(caster: RayCaster, viewpoint: NDArray, points: NDArray) -> NDArray[np.bool_]:
+    """Whether each point is seen from ``viewpoint`` (first hit is the point itself).
+
+    Parameters
+    ----------
+    viewpoint : (3,) float
+    points : (N, 3) float, NaN allowed (-> False)
+    """
+    p = np.asarray(points, dtype=np.float64)
+    out = np.zeros(len(p), dtype=bool)
+    valid = np.all(np.isfinite(p), axis=1)
+    if not valid.any():
+        return out
+    v = p[valid] - viewpoint
+    dist = np.linalg.norm(v, axis=1)
+    d = v / np.maximum(dist, 1e-12)[:, None]
+    origins = np.broadcast_to(np.asarray(viewpoint, dtype=np.float32), d.shape)
+    t = caster.cast(origins, d).distance
+    out[valid] = t >= dist * (1.0 - tol.visible_rel) - tol.visible_abs_m
+    return out
+
+
+def cast_view(caster: RayCaster, origin: NDArray, directions: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """Hit position, normal and depth of the rays of a view (panorama or camera).
+
+    Parameters
+    ----------
+    origin : (3,) float
+    directions : (..., 3) float, unit
+
+    Returns
+    -------
+    position : (..., 3) float32, NaN where the ray sees sky.
+    normal : (..., 3) float32, facing the viewer, NaN where sky.
+    depth : (...) float32, distance to the hit, ``inf`` where sky.
+    """
+    shape = directions.shape[:-1]
+    d = directions.reshape(-1, 3).astype(np.float32)
+    o = np.broadcast_to(np.asarray(origin, dtype=np.float32), d.shape)
+    hits = caster.cast(o, d)
+    pos = (o + d * hits.distance[:, None]).astype(np.float32)
+    pos[~hits.hit] = np.nan
+    return pos.reshape(shape + (3,)), hits.normal.reshape(shape + (3,)), hits.distance.reshape(shape)

@@ -1,0 +1,240 @@
+"""Image files: linear HDR (EXR, Radiance .hdr) and LDR with transfer functions.
+
+HDR images are float32 linear RGB, shape (H, W, 3). LDR images are decoded to
+linear float32 by their transfer function and encoded back the same way.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
+
+from .atomic import atomic_path  # noqa: E402
+
+HDR_SUFFIXES = (".exr", ".hdr", ".pic")
+LDR_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+
+
+def read_hdr(path: str | Path) -> NDArray[np.float32]:
+    """Read a linear HDR image (OpenEXR or Radiance RGBE).
+
+    Returns
+    -------
+    (H, W, 3) float32
+        Linear RGB. A one-channel EXR (``Y``) is repeated into three channels.
+
+    Raises
+    ------
+    ValueError
+        When the file cannot be decoded or its suffix is not an HDR format.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".exr":
+        return _read_exr(path)
+    if suffix in (".hdr", ".pic"):
+        import cv2
+
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise ValueError(f"cannot decode Radiance HDR image {path}")
+        return np.ascontiguousarray(img[..., ::-1], dtype=np.float32)
+    raise ValueError(f"{path}: not an HDR image (expected {', '.join(HDR_SUFFIXES)})")
+
+
+def _read_exr(path: Path) -> NDArray[np.float32]:
+    import OpenEXR
+
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as exr:
+            channels = exr.parts[0].channels
+            names = {name.split(".")[-1]: ch.pixels for name, ch in channels.items()}
+    except Exception as exc:  # OpenEXR raises bare RuntimeError/OSError
+        raise ValueError(f"cannot decode OpenEXR image {path}: {exc}") from exc
+    if all(k in names for k in "RGB"):
+        rgb = [names[k] for k in "RGB"]
+    elif "Y" in names:
+        rgb = [names["Y"]] * 3
+    else:
+        raise ValueError(f"{path}: EXR has channels {sorted(names)}, expected R,G,B or Y")
+    return np.stack(rgb, axis=-1).astype(np.float32)
+
+
+def read_exr_channels(path: str | Path) -> dict[str, NDArray[np.float32]]:
+    """Every channel of an EXR's first part by name, float32 (H, W)."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path), separate_channels=True) as exr:
+        return {n: np.asarray(c.pixels, dtype=np.float32) for n, c in exr.parts[0].channels.items()}
+
+
+def write_exr(path: str | Path, image: NDArray, *, channels: str | None = None,
+              half: bool = False) -> None:
+    """Write a float image as EXR, atomically.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, C) float
+        Written as float32 (or half with ``half=True``), ZIP compressed.
+    channels : str, optional
+        Channel names; default ``"Y"`` for one channel and ``"RGB"`` for three.
+    """
+    import OpenEXR
+
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[..., None]
+    names = channels or ("Y" if img.shape[-1] == 1 else "RGB"[: img.shape[-1]])
+    dtype = np.float16 if half else np.float32
+    data = {n: np.ascontiguousarray(img[..., i], dtype=dtype) for i, n in enumerate(names)}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with atomic_path(path) as tmp:
+        with OpenEXR.File(header, data) as exr:
+            exr.write(str(tmp))
+
+
+# ---------------------------------------------------------------- transfer functions
+
+
+@dataclass(frozen=True)
+class Transfer:
+    """An LDR transfer function: code value in [0, 1] <-> linear.
+
+    ``kind`` is ``"srgb"``, ``"linear"``, ``"gamma"`` (with ``gamma``) or
+    ``"curve"`` (a camera response curve: ``curve[i]`` is the linear value of
+    code value ``i / (len(curve) - 1)``, monotonically increasing).
+    """
+
+    kind: str
+    gamma: float = 1.0
+    curve: tuple[float, ...] = ()
+
+    def decode(self, code: NDArray) -> NDArray[np.float32]:
+        """Linear values from code values in [0, 1]."""
+        c = np.asarray(code, dtype=np.float32)
+        if self.kind == "srgb":
+            return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+        if self.kind == "linear":
+            return c
+        if self.kind == "gamma":
+            return np.power(np.clip(c, 0.0, None), self.gamma).astype(np.float32)
+        grid = np.linspace(0.0, 1.0, len(self.curve))
+        return np.interp(c, grid, np.asarray(self.curve)).astype(np.float32)
+
+    def encode(self, linear: NDArray) -> NDArray[np.float32]:
+        """Code values in [0, 1] from linear values (clipped)."""
+        x = np.clip(np.asarray(linear, dtype=np.float32), 0.0, None)
+        if self.kind == "srgb":
+            x = np.minimum(x, 1.0)
+            out = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+        elif self.kind == "linear":
+            out = x
+        elif self.kind == "gamma":
+            out = np.power(x, 1.0 / self.gamma)
+        else:
+            grid = np.linspace(0.0, 1.0, len(self.curve))
+            out = np.interp(x, np.asarray(self.curve), grid)
+        return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def parse_transfer(spec: str, base: Path | None = None) -> Transfer:
+    """Parse ``srgb``, ``linear``, ``gamma:<g>`` or a response-curve file name.
+
+    A curve file is text with one linear value per line (or CSV whose last
+    column is the linear value), one line per code value, increasing.
+
+    Raises
+    ------
+    ValueError
+        On an unknown spec, a bad gamma, or a curve that is not increasing.
+    """
+    s = spec.strip()
+    if s == "srgb":
+        return Transfer("srgb")
+    if s == "linear":
+        return Transfer("linear")
+    if s.startswith("gamma:"):
+        try:
+            g = float(s.split(":", 1)[1])
+        except ValueError as exc:
+            raise ValueError(f"bad gamma in {spec!r}") from exc
+        if not np.isfinite(g) or g <= 0:
+            raise ValueError(f"gamma must be positive, got {spec!r}")
+        return Transfer("gamma", gamma=g)
+    path = (base / s) if base is not None else Path(s)
+    if not path.is_file():
+        raise ValueError(f"expected 'srgb', 'linear', 'gamma:<g>' or a response curve file, got {spec!r}")
+    values = []
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        try:
+            values.append(float(line.replace(";", ",").split(",")[-1]))
+        except ValueError:
+            continue  # header line
+    curve = np.asarray(values)
+    if len(curve) < 2 or np.any(np.diff(curve) <= 0):
+        raise ValueError(f"response curve {path} must hold at least 2 strictly increasing values")
+    return Transfer("curve", curve=tuple(curve.tolist()))
+
+
+def read_ldr_codes(path: str | Path) -> NDArray[np.float32]:
+    """Code values of an 8- or 16-bit image as float32 in [0, 1], (H, W, 3) RGB."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"cannot decode image {path}")
+    scale = 65535.0 if img.dtype == np.uint16 else 255.0
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=-1)
+    elif img.shape[-1] == 4:
+        img = img[..., :3]
+    return np.ascontiguousarray(img[..., ::-1], dtype=np.float32) / np.float32(scale)
+
+
+def read_mask(path: str | Path) -> NDArray[np.bool_]:
+    """A binary mask image: True where the pixel is white (> half scale)."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"cannot decode mask image {path}")
+    if img.ndim == 3:
+        img = img[..., :3].max(axis=-1)
+    half = 32767 if img.dtype == np.uint16 else 127
+    return img > half
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of an image file, read from its header."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return im.size
+
+
+def write_png(path: str | Path, image: NDArray) -> None:
+    """Write an 8-bit RGB (or grey) PNG atomically.
+
+    Parameters
+    ----------
+    image : (H, W, 3) or (H, W) uint8, or float in [0, 1] (rounded).
+    """
+    import cv2
+
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        img = np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+    if img.ndim == 3:
+        img = img[..., ::-1]
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(img)):
+            raise OSError(f"cannot write {path}")

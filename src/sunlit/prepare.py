@@ -1,0 +1,532 @@
+"""Offline stage (SPEC §5): geometry maps, sun irradiance at capture, albedo by
+inverse global illumination, and the light-transport cache.
+
+Everything here depends only on geometry and the capture; it is computed
+once and cached in ``SCENE/.sunlit/`` (invalidated by a hash of its inputs).
+
+References
+----------
+Andersen, M., Jensen, T. (2005). Estimating and Applying Dynamic Light Changes
+to Environment Maps in Real-time for use in Image Based Lighting. Master
+thesis, Aalborg University (ch. 5-6: albedo, sky visibility, shadow maps).
+Yu, Y., Debevec, P., Malik, J., Hawkins, T. (1999). Inverse global
+illumination. SIGGRAPH 99.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from . import __version__
+from .conventions import camera_rays, direction_to_equirect, equirect_directions, equirect_solid_angle
+from .geometry import RayCaster, cast_view, sun_visibility, visible_from
+from .progress import Steps
+from .scene import Scene
+from .solar import sun_direction
+from .tolerances import tol
+from .transfer import (SKY_BINS_COLS, SKY_BINS_ROWS, NodeLayout, Nodes, Transfer, build_nodes, gather,
+                       sky_bin_index, upper_bins)
+
+CACHE_FORMAT = 1
+MAP_NAMES = ("albedo", "normal", "position", "sky_visibility", "sun_visibility")
+
+
+@dataclass
+class ViewMaps:
+    """Per-pixel maps of one view (the panorama or the camera).
+
+    Attributes
+    ----------
+    position : (H, W, 3) float32
+        Hit position, world ENU metres; NaN where the pixel sees sky.
+    normal : (H, W, 3) float32
+        Unit normal facing the viewer, world ENU; NaN where sky.
+    depth : (H, W) float32
+        Distance from the viewpoint, metres; inf where sky.
+    sky_visibility : (H, W) float32
+        ``c`` (SPEC §2); NaN where sky.
+    sun_visibility : (H, W) float32
+        ``s`` at capture time (1 lit, 0 shadowed or facing away); NaN where sky.
+    albedo : (H, W, 3) float32
+        Diffuse albedo; NaN where sky or unknown.
+    node : (H, W) int64
+        Surface node of the pixel, -1 where sky.
+    """
+
+    position: NDArray[np.float32]
+    normal: NDArray[np.float32]
+    depth: NDArray[np.float32]
+    sky_visibility: NDArray[np.float32]
+    sun_visibility: NDArray[np.float32]
+    albedo: NDArray[np.float32]
+    node: NDArray[np.int64]
+
+    @property
+    def surface(self) -> NDArray[np.bool_]:
+        return np.isfinite(self.depth)
+
+
+@dataclass
+class Prepared:
+    """Everything ``prepare`` computes (the online stages read this)."""
+
+    envmap: ViewMaps
+    camera: ViewMaps
+    nodes: Nodes
+    node_albedo: NDArray[np.float32]          # (K, 3)
+    node_measured: NDArray[np.bool_]          # (K,) albedo measured by the panorama
+    node_sun_visibility: NDArray[np.float32]  # (K,) at capture time
+    transfer: dict[str, Transfer]             # "envmap", "camera", "nodes"
+    sky_bins: NDArray[np.float32]             # (bins, 3) capture radiance per direction bin
+    sun_dir_capture: NDArray[np.float64]      # (3,)
+    sun_irradiance: NDArray[np.float64]       # (3,) panorama units
+    sun_irradiance_source: str                # "given" or "estimated"
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------- panorama clean-up
+
+
+def _neighbourhood(mask: NDArray[np.bool_], radius: int) -> NDArray[np.bool_]:
+    """Binary dilation with wrap-around in azimuth (columns)."""
+    import cv2
+
+    pad = radius + 1
+    padded = np.concatenate([mask[:, -pad:], mask, mask[:, :pad]], axis=1).astype(np.uint8)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    return cv2.dilate(padded, kernel)[:, pad:-pad].astype(bool)
+
+
+def replace_sun(radiance: NDArray[np.float32], sky: NDArray[np.bool_], sun_dir: NDArray, *,
+                heading_deg: float = 0.0, disc_deg: float = 1.0,
+                clip_fraction: float = 0.99) -> tuple[NDArray[np.float32], NDArray[np.bool_], NDArray[np.bool_]]:
+    """Replace the sun's disc and clipped sky by sky radiance interpolated from the rim (SPEC §5.5).
+
+    Parameters
+    ----------
+    radiance : (H, W, 3) float32
+        The captured panorama.
+    sky : (H, W) bool
+        Pixels that see no geometry.
+    sun_dir : (3,) float
+        Unit vector to the sun at capture.
+
+    Returns
+    -------
+    fixed : (H, W, 3) float32
+        Radiance with the replaced pixels filled (the glow stays, the sun goes).
+    replaced : (H, W) bool
+        Sky pixels replaced.
+    clipped : (H, W) bool
+        Every clipped pixel, sky or surface (unusable as a measurement).
+    """
+    h, w = radiance.shape[:2]
+    peak = float(radiance.max())
+    clipped = radiance.max(axis=-1) >= clip_fraction * peak if peak > 0 else np.zeros((h, w), bool)
+    dirs = equirect_directions(h, heading_deg)
+    pixel_deg = 180.0 / h
+    disc = dirs @ np.asarray(sun_dir) >= np.cos(np.radians(max(disc_deg, 1.5 * pixel_deg)))
+    # the clipped blob around the sun, and whatever clipped sky there is
+    region = sky & (disc | clipped)
+    fixed = radiance.copy()
+    if not region.any():
+        return fixed, region, clipped
+    rim = _neighbourhood(region, 2) & ~region & sky & ~clipped
+    if not rim.any():
+        rim = sky & ~region & ~clipped
+    if not rim.any():
+        return fixed, region, clipped
+    rd = dirs[rim]
+    rv = radiance[rim].astype(np.float64)
+    targets = np.nonzero(region)
+    td = dirs[targets]
+    for s in range(0, len(td), 2048):
+        cosang = np.clip(td[s:s + 2048] @ rd.T, -1.0, 1.0)
+        wgt = 1.0 / np.maximum(np.arccos(cosang), 1e-6) ** 2
+        fixed[targets[0][s:s + 2048], targets[1][s:s + 2048]] = (wgt @ rv) / wgt.sum(axis=1, keepdims=True)
+    return fixed, region, clipped
+
+
+def sky_bin_radiance(radiance: NDArray[np.float32], sky: NDArray[np.bool_], *,
+                     heading_deg: float = 0.0) -> NDArray[np.float32]:
+    """Mean panorama radiance per direction bin of the transfer cache.
+
+    Upper bins average sky pixels only; bins the capture point cannot see
+    (hidden behind buildings) are filled from the nearest seen bins of the
+    same elevation in log space, then from the row above. Lower bins
+    average whatever the panorama sees there (distant surroundings).
+
+    Returns
+    -------
+    (bins, 3) float32
+    """
+    h = radiance.shape[0]
+    dirs = equirect_directions(h, heading_deg).reshape(-1, 3)
+    omega = np.repeat(equirect_solid_angle(h), 2 * h)
+    bins = sky_bin_index(dirs)
+    upper = upper_bins()
+    use = np.where(upper[bins], sky.ravel(), True)
+    n_bins = SKY_BINS_ROWS * SKY_BINS_COLS
+    wsum = np.bincount(bins[use], weights=omega[use], minlength=n_bins)
+    flat = radiance.reshape(-1, 3).astype(np.float64)
+    out = np.stack([np.bincount(bins[use], weights=flat[use, k] * omega[use], minlength=n_bins)
+                    for k in range(3)], axis=1)
+    seen = wsum > 0
+    out[seen] /= wsum[seen, None]
+    grid = out.reshape(SKY_BINS_ROWS, SKY_BINS_COLS, 3)
+    seen = seen.reshape(SKY_BINS_ROWS, SKY_BINS_COLS)
+    fallback = np.median(flat[sky.ravel()], axis=0) if sky.any() else np.full(3, 1e-3)
+    for r in range(SKY_BINS_ROWS):
+        row_seen = seen[r]
+        if row_seen.all():
+            continue
+        if row_seen.any():
+            cols = np.nonzero(row_seen)[0]
+            miss = np.nonzero(~row_seen)[0]
+            ext = np.concatenate([cols - SKY_BINS_COLS, cols, cols + SKY_BINS_COLS])
+            logv = np.log(np.maximum(grid[r, cols], 1e-12))
+            for k in range(3):
+                grid[r, miss, k] = np.exp(np.interp(miss, ext, np.tile(logv[:, k], 3)))
+        else:
+            grid[r] = grid[r - 1] if r > 0 else fallback
+        seen[r] = True
+    return grid.reshape(-1, 3).astype(np.float32)
+
+
+# ---------------------------------------------------------------- sun irradiance
+
+
+def estimate_sun_irradiance(radiance: NDArray, usable: NDArray[np.bool_], sun_vis: NDArray,
+                            n_dot_l: NDArray, sky_irr: NDArray, normal: NDArray, position: NDArray,
+                            depth: NDArray, view_cos: NDArray, *, margin_px: int = 3,
+                            min_n_dot_l: float = 0.3, min_view_cos: float = 0.25,
+                            max_gap_m: float = 0.5) -> tuple[NDArray[np.float64], dict[str, Any]]:
+    """Sun irradiance from pixel pairs straddling the computed shadow edges (SPEC §5.4).
+
+    ``E_sun = median[ E_sky(x_s) * (L_lit/L_shadow - 1) / (n . l) ]`` over pairs
+    of a shadowed and a lit pixel on the same plane, each ``margin_px`` off the
+    edge (out of the penumbra), ``n . l > min_n_dot_l``, unclipped, seen at
+    no more grazing an angle than ``min_view_cos`` (a grazing pixel's
+    footprint straddles the edge) and at most ``max_gap_m`` apart (so both
+    see the same sky). Radiance is averaged over a 3x3 patch of the same
+    class on each side.
+
+    Parameters
+    ----------
+    radiance : (H, W, 3) float
+    usable : (H, W) bool
+        Diffuse, unclipped surface pixels.
+    sun_vis, n_dot_l, depth : (H, W) float
+    sky_irr : (H, W, 3) float
+        Irradiance from everything but the sun (sky and surroundings).
+    normal, position : (H, W, 3) float
+
+    Returns
+    -------
+    e_sun : (3,) float64, NaN when no pair was found
+    info : dict with the pair count and the spread (MAD / median)
+    """
+    import cv2
+    from scipy.ndimage import distance_transform_edt
+
+    facing = usable & (n_dot_l > min_n_dot_l) & (view_cos > min_view_cos)
+    lit = facing & (sun_vis >= 0.5)
+    shadow = facing & (sun_vis < 0.5)
+    lit_any = np.nan_to_num(sun_vis, nan=0.0) >= 0.5
+    shadow_any = (np.nan_to_num(sun_vis, nan=1.0) < 0.5)
+    d_lit, idx = distance_transform_edt(~lit_any, return_indices=True)
+    d_shadow = distance_transform_edt(~shadow_any)
+    h, w = sun_vis.shape
+    cand = shadow & (d_lit >= margin_px) & (d_lit <= margin_px + 3)
+    rs, cs = np.nonzero(cand)
+    qr, qc = idx[0][rs, cs], idx[1][rs, cs]
+    vr, vc = (qr - rs).astype(np.float64), (qc - cs).astype(np.float64)
+    norm = np.maximum(np.hypot(vr, vc), 1e-9)
+    lr = np.rint(qr + vr / norm * margin_px).astype(np.int64)
+    lc = np.rint(qc + vc / norm * margin_px).astype(np.int64)
+    inside = (lr >= 0) & (lr < h) & (lc >= 0) & (lc < w)
+    rs, cs, lr, lc = rs[inside], cs[inside], lr[inside], lc[inside]
+    ok = lit[lr, lc] & (d_shadow[lr, lc] >= margin_px)
+    ns, nl = normal[rs, cs], normal[lr, lc]
+    ok &= np.einsum("ij,ij->i", ns, nl) > 0.995
+    step = position[lr, lc] - position[rs, cs]
+    ok &= np.abs(np.einsum("ij,ij->i", ns, step)) < 0.01 * depth[rs, cs] + tol.visible_abs_m
+    ok &= np.linalg.norm(step, axis=1) < max_gap_m
+    rs, cs, lr, lc = rs[ok], cs[ok], lr[ok], lc[ok]
+    info: dict[str, Any] = {"pairs": int(len(rs)), "margin_px": margin_px}
+    if len(rs) == 0:
+        return np.full(3, np.nan), info
+
+    def patch_mean(mask):
+        m = mask.astype(np.float32)
+        num = cv2.boxFilter(np.nan_to_num(radiance).astype(np.float32) * m[..., None], -1, (3, 3),
+                            normalize=False, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(m, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        return num / np.maximum(den, 1.0)[..., None]
+
+    l_lit = patch_mean(lit)[lr, lc].astype(np.float64)
+    l_sh = patch_mean(shadow)[rs, cs].astype(np.float64)
+    e_sky = sky_irr[rs, cs].astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        per_pair = e_sky * (l_lit / l_sh - 1.0) / n_dot_l[lr, lc][:, None]
+    good = np.all(np.isfinite(per_pair) & (l_sh > 0), axis=1)
+    per_pair = per_pair[good]
+    info["pairs"] = int(len(per_pair))
+    if len(per_pair) == 0:
+        return np.full(3, np.nan), info
+    e_sun = np.median(per_pair, axis=0)
+    info["spread"] = (np.median(np.abs(per_pair - e_sun), axis=0) / np.maximum(np.abs(e_sun), 1e-12)).tolist()
+    return e_sun, info
+
+
+# ---------------------------------------------------------------- albedo
+
+
+def _fill_node_albedo(nodes: Nodes, albedo: NDArray, measured: NDArray[np.bool_]) -> NDArray[np.float32]:
+    """Albedo for nodes the panorama does not see: the nearest measured node facing the same way."""
+    from scipy.spatial import cKDTree
+
+    out = albedo.copy()
+    if not measured.any():
+        out[:] = 0.3
+        return out.astype(np.float32)
+    missing = np.nonzero(~measured)[0]
+    if len(missing) == 0:
+        return out.astype(np.float32)
+    src = np.nonzero(measured)[0]
+    tree = cKDTree(nodes.position[src])
+    k = min(16, len(src))
+    _, nn = tree.query(nodes.position[missing], k=k, workers=-1)
+    nn = nn.reshape(len(missing), k)
+    agree = np.einsum("ikj,ij->ik", nodes.normal[src][nn], nodes.normal[missing]) > 0.7
+    first = np.where(agree.any(axis=1), np.argmax(agree, axis=1), 0)
+    out[missing] = albedo[src[nn[np.arange(len(missing)), first]]]
+    return out.astype(np.float32)
+
+
+def _node_means(node_of_pixel: NDArray, values: NDArray, use: NDArray[np.bool_], n_nodes: int):
+    """Mean of per-pixel values over the pixels of each node, (K, C), and the count per node."""
+    idx = node_of_pixel[use]
+    v = values[use].astype(np.float64)
+    count = np.bincount(idx, minlength=n_nodes)
+    sums = np.stack([np.bincount(idx, weights=v[:, k], minlength=n_nodes) for k in range(v.shape[1])], 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return sums / count[:, None], count
+
+
+def resample_to_camera(cam_pos: NDArray, cam_surface: NDArray[np.bool_], visible: NDArray[np.bool_],
+                       env_pos_map: NDArray, env_values: NDArray, env_valid: NDArray[np.bool_],
+                       capture_point: NDArray, heading_deg: float) -> tuple[NDArray, NDArray[np.bool_]]:
+    """Bilinear lookup of panorama values at the camera pixels' hit points.
+
+    Only panorama pixels that are valid and whose own hit lies on the same
+    surface point (within the panorama's footprint) contribute.
+
+    Parameters
+    ----------
+    cam_pos : (N, 3) float
+        Camera pixels' hit points.
+    visible : (N,) bool
+        Whether each point is seen from the capture point.
+    env_values : (H, W, C) float
+
+    Returns
+    -------
+    values : (N, C) float32, NaN where no panorama pixel applies
+    found : (N,) bool
+    """
+    h, w = env_values.shape[:2]
+    out = np.full((len(cam_pos), env_values.shape[-1]), np.nan, dtype=np.float32)
+    todo = np.nonzero(cam_surface & visible)[0]
+    if len(todo) == 0:
+        return out, np.zeros(len(cam_pos), bool)
+    p = cam_pos[todo].astype(np.float64)
+    v = p - capture_point
+    dist = np.linalg.norm(v, axis=1)
+    r, c = direction_to_equirect(v, h, heading_deg)
+    r0 = np.floor(r - 0.5).astype(np.int64)
+    c0 = np.floor(c - 0.5).astype(np.int64)
+    fr, fc = r - 0.5 - r0, c - 0.5 - c0
+    radius = 3.0 * np.pi / h * dist + 0.05
+    acc = np.zeros((len(todo), env_values.shape[-1]))
+    wsum = np.zeros(len(todo))
+    for dr, dc, wgt in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc), (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
+        rr = np.clip(r0 + dr, 0, h - 1)
+        cc = (c0 + dc) % w
+        ok = env_valid[rr, cc] & (np.linalg.norm(env_pos_map[rr, cc] - p, axis=1) < radius)
+        wgt = np.where(ok, wgt + 1e-6, 0.0)
+        acc += wgt[:, None] * np.nan_to_num(env_values[rr, cc])
+        wsum += wgt
+    found = wsum > 0
+    out[todo[found]] = acc[found] / wsum[found, None]
+    found_all = np.zeros(len(cam_pos), bool)
+    found_all[todo[found]] = True
+    return out, found_all
+
+
+# ---------------------------------------------------------------- the stage
+
+
+def cache_key(scene: Scene) -> str:
+    """Hash of everything the offline stage depends on."""
+    h = hashlib.sha256()
+    h.update(f"sunlit {__version__} cache {CACHE_FORMAT}".encode())
+    relevant = {k: scene.raw.get(k) for k in ("site", "geometry", "envmap", "camera", "prepare")}
+    h.update(json.dumps(relevant, sort_keys=True, default=str).encode())
+    files = [scene.mesh_path, scene.envmap.path]
+    for sec in ("envmap", "camera"):
+        mask = scene.raw.get(sec, {}).get("diffuse_mask")
+        if mask:
+            files.append(scene.root / mask)
+    for f in files:
+        h.update(Path(f).read_bytes())
+    return h.hexdigest()
+
+
+def default_cache_dir(scene: Scene) -> Path:
+    return scene.root / ".sunlit"
+
+
+def _view_points(maps_pos, maps_norm):
+    surface = np.all(np.isfinite(maps_pos), axis=-1)
+    return surface, maps_pos[surface].astype(np.float64), maps_norm[surface].astype(np.float64)
+
+
+def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
+    """Compute the offline stage for ``scene`` (no caching; see :func:`prepare`)."""
+    steps = steps or Steps(enabled=False)
+    opts = scene.prepare
+    rng = np.random.default_rng(opts.seed)
+    env = scene.envmap
+    cam = scene.camera.camera
+    lat, lon, elev = scene.site.latitude, scene.site.longitude, scene.site.elevation_m
+
+    with steps.step("ray-casting scene"):
+        caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
+    with steps.step("view hits"):
+        env_dirs = equirect_directions(env.height, env.heading_deg)
+        env_pos, env_nrm, env_depth = cast_view(caster, env.position, env_dirs)
+        cam_pos, cam_nrm, cam_depth = cast_view(caster, cam.position, camera_rays(cam))
+    env_surface, env_p, env_n = _view_points(env_pos, env_nrm)
+    cam_surface, cam_p, cam_n = _view_points(cam_pos, cam_nrm)
+
+    with steps.step("surface nodes"):
+        viewpoints = np.stack([env.position, cam.position])
+        depths = np.concatenate([cam_depth[cam_surface], env_depth[env_surface]])
+        scale = float(np.median(depths)) if len(depths) else 10.0
+        spacing = opts.node_spacing_m or scale / 60.0
+        layout = NodeLayout(spacing, max(scale, 1.0), viewpoints)
+        nodes = build_nodes(scene.mesh, layout, rng=rng)
+        while len(nodes) > opts.max_nodes:
+            spacing *= np.sqrt(len(nodes) / opts.max_nodes) * 1.05
+            layout = NodeLayout(spacing, max(scale, 1.0), viewpoints)
+            nodes = build_nodes(scene.mesh, layout, rng=rng)
+
+    transfers: dict[str, Transfer] = {}
+    for name, pts, nrm in (("envmap", env_p, env_n), ("camera", cam_p, cam_n),
+                           ("nodes", nodes.position, nodes.normal)):
+        with steps.step(f"hemisphere rays: {name}", total=len(pts)) as advance:
+            transfers[name] = gather(caster, pts, nrm, nodes, opts.sky_rays, rng, progress=advance)
+
+    env_node = np.full(env_surface.shape, -1, dtype=np.int64)
+    env_node[env_surface] = nodes.lookup(layout.keys(env_p, env_n))
+    cam_node = np.full(cam_surface.shape, -1, dtype=np.int64)
+    cam_node[cam_surface] = nodes.lookup(layout.keys(cam_p, cam_n))
+
+    with steps.step("sun visibility at capture"):
+        sun_dir = sun_direction([env.captured_at], lat, lon, elev)[0]
+        env_s = np.full(env_surface.shape, np.nan, np.float32)
+        env_s[env_surface] = sun_visibility(caster, env_p, env_n, sun_dir)
+        cam_s = np.full(cam_surface.shape, np.nan, np.float32)
+        cam_s[cam_surface] = sun_visibility(caster, cam_p, cam_n, sun_dir)
+        node_s = sun_visibility(caster, nodes.position, nodes.normal, sun_dir)
+
+    with steps.step("sun and sky of the capture"):
+        sky = ~env_surface
+        radiance, replaced, clipped = replace_sun(env.radiance, sky, sun_dir, heading_deg=env.heading_deg)
+        bins = sky_bin_radiance(radiance, sky, heading_deg=env.heading_deg)
+        diffuse = env.diffuse_mask if env.diffuse_mask is not None else np.ones(env_surface.shape, bool)
+        usable = env_surface & diffuse & ~clipped
+        # the panorama's measured radiance of each node (Lambertian: the same towards every viewer)
+        node_meas, node_count = _node_means(env_node, radiance, usable & (env_node >= 0), len(nodes))
+        measured = node_count > 0
+
+    with steps.step("albedo by inverse GI"):
+        t_env, t_nodes = transfers["envmap"], transfers["nodes"]
+        e_env_pix = np.pi * np.asarray(t_env.sky @ bins)                       # (P, 3) distant light
+        e_env_nodes = np.pi * np.asarray(t_nodes.sky @ bins)
+        env_ndl = np.full(env_surface.shape, np.nan, np.float32)
+        env_ndl[env_surface] = np.maximum(env_n @ sun_dir, 0.0)
+        env_view_cos = np.full(env_surface.shape, np.nan, np.float32)
+        env_view_cos[env_surface] = -np.einsum("ij,ij->i", env_n, env_dirs[env_surface])
+        node_ndl = np.maximum(nodes.normal @ sun_dir, 0.0)
+        given = env.sun_irradiance
+        e_sun = np.asarray(given, dtype=np.float64) if given is not None else np.zeros(3)
+        node_albedo = np.full((len(nodes), 3), 0.3, dtype=np.float32)
+        node_h = e_env_nodes + e_sun * (node_s * node_ndl)[:, None]
+        sun_info: dict[str, Any] = {}
+        albedo_pix = np.full(env_p.shape, np.nan)
+        for _ in range(max(2, opts.bounces)):
+            l_nodes = np.where(measured[:, None], np.nan_to_num(node_meas), node_albedo * node_h / np.pi)
+            e_sky_pix = e_env_pix + np.pi * np.asarray(t_env.hits @ l_nodes)
+            if given is None:
+                e_sky_map = np.full(env_pos.shape, np.nan, np.float64)
+                e_sky_map[env_surface] = e_sky_pix
+                est, sun_info = estimate_sun_irradiance(
+                    radiance, usable, env_s, env_ndl, e_sky_map, env_nrm, env_pos, env_depth, env_view_cos)
+                if np.all(np.isfinite(est)):
+                    e_sun = np.maximum(est, 0.0)
+            h_pix = e_sky_pix + e_sun * (env_s[env_surface] * env_ndl[env_surface])[:, None]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                albedo_pix = np.pi * radiance[env_surface] / h_pix
+            albedo_pix[h_pix <= tol.min_irradiance] = np.nan
+            use_pix = usable[env_surface] & np.all(np.isfinite(albedo_pix), axis=1)
+            alb_map = np.full(env_pos.shape, np.nan)
+            alb_map[env_surface] = albedo_pix
+            node_alb_meas, _ = _node_means(env_node, alb_map, usable & np.all(np.isfinite(alb_map), -1)
+                                           & (env_node >= 0), len(nodes))
+            node_albedo = _fill_node_albedo(nodes, np.nan_to_num(node_alb_meas, nan=0.3), measured)
+            node_h = (e_env_nodes + np.pi * np.asarray(t_nodes.hits @ l_nodes)
+                      + e_sun * (node_s * node_ndl)[:, None])
+        if given is None and not np.all(np.isfinite(e_sun)):
+            e_sun = np.zeros(3)
+
+    env_albedo = np.full(env_pos.shape, np.nan, np.float32)
+    env_albedo[env_surface] = albedo_pix
+    env_c = np.full(env_surface.shape, np.nan, np.float32)
+    env_c[env_surface] = t_env.sky_visibility()
+
+    with steps.step("camera maps"):
+        visible = np.zeros(cam_surface.shape, bool)
+        visible[cam_surface] = visible_from(caster, env.position, cam_p)
+        env_valid = usable & np.all(np.isfinite(env_albedo), axis=-1)
+        vals, found = resample_to_camera(cam_pos.reshape(-1, 3), cam_surface.ravel(), visible.ravel(),
+                                         env_pos, env_albedo, env_valid, env.position, env.heading_deg)
+        cam_albedo = vals.reshape(cam_pos.shape)
+        flat_node = cam_node.ravel()
+        fill = cam_surface.ravel() & ~found & (flat_node >= 0)
+        cam_albedo.reshape(-1, 3)[fill] = node_albedo[flat_node[fill]]
+        cam_c = np.full(cam_surface.shape, np.nan, np.float32)
+        cam_c[cam_surface] = transfers["camera"].sky_visibility()
+
+    env_maps = ViewMaps(env_pos, env_nrm, env_depth, env_c, env_s, env_albedo, env_node)
+    cam_maps = ViewMaps(cam_pos, cam_nrm, cam_depth, cam_c, cam_s, cam_albedo.astype(np.float32), cam_node)
+    info = {
+        "nodes": len(nodes), "node_spacing_m": layout.spacing_m, "node_near_m": layout.near_m,
+        "nodes_measured": int(measured.sum()),
+        "sun_pixels_replaced": int(replaced.sum()), "clipped_pixels": int(clipped.sum()),
+        "sun_pairs": sun_info,
+        "camera_albedo_from_panorama": float(found.sum() / max(1, cam_surface.sum())),
+        "rays_cast": int(caster.rays_cast),
+        "lost_ray_fraction": {k: float(t.lost.mean()) if len(t.lost) else 0.0 for k, t in transfers.items()},
+    }
+    return Prepared(env_maps, cam_maps, nodes, node_albedo, measured, node_s.astype(np.float32), transfers,
+                    bins, sun_dir, e_sun, "given" if given is not None else "estimated", info)

@@ -1,0 +1,506 @@
+"""The scene bundle (SPEC §4): ``load_scene(path) -> Scene``, validated once.
+
+Every problem is raised as :class:`~sunlit.validate.InputError` naming the
+file and key, before any work starts. Heavy inputs (mesh, environment map)
+are read here too, since checking them needs their contents.
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import tomllib
+from dataclasses import dataclass, field
+from datetime import datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .conventions import Camera, make_camera
+from .io.images import (HDR_SUFFIXES, LDR_SUFFIXES, Transfer, image_size, parse_transfer,
+                        read_hdr, read_mask)
+from .io.meshes import MESH_SUFFIXES, Mesh, load_mesh
+from .solar import parse_time
+from .validate import (InputError, expect_file, expect_finite_image, expect_number,
+                       expect_string, expect_vector, reject_unknown)
+
+SCENE_FILE = "scene.toml"
+
+SECTIONS = {
+    "site": {"latitude", "longitude", "elevation_m", "timezone"},
+    "geometry": {"mesh"},
+    "envmap": {"image", "position", "captured_at", "heading_deg", "diffuse_mask",
+               "sun_irradiance"},
+    "camera": {"width", "height", "fov_deg", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2",
+               "position", "look_at", "up", "transfer", "diffuse_mask"},
+    "frames": {"video", "start", "interval_s", "count", "images", "timestamps"},
+    "objects": {"mesh", "position", "rotation_deg", "scale", "albedo"},
+    "prepare": {"sky_rays", "node_spacing_m", "bounces", "seed", "max_nodes"},
+    "probes": {"bounds", "spacing_m"},
+    "estimation": {"model", "test_samples", "derivation_samples", "deviation",
+                   "difference_deviation", "penumbra_px", "accept_min", "saturation",
+                   "filter", "filter_strength", "sun_tolerance_deg"},
+    "truth": {"file"},
+}
+REQUIRED_SECTIONS = ("site", "geometry", "envmap", "camera", "frames")
+
+
+@dataclass(frozen=True)
+class Site:
+    latitude: float
+    longitude: float
+    elevation_m: float
+    timezone: str | None
+
+
+@dataclass
+class Envmap:
+    """The captured HDR panorama and where/when it was taken.
+
+    Attributes
+    ----------
+    radiance : (H, 2H, 3) float32
+        Linear HDR radiance, equirectangular (SPEC §3).
+    position : (3,) float64
+        Capture point, world ENU metres.
+    diffuse_mask : (H, 2H) bool or None
+        True where the surface is Lambertian and usable.
+    sun_irradiance : (3,) float64 or None
+        Sun irradiance at capture time in the panorama's units, if given.
+    """
+
+    path: Path
+    radiance: NDArray[np.float32]
+    position: NDArray[np.float64]
+    captured_at: datetime
+    heading_deg: float
+    diffuse_mask: NDArray[np.bool_] | None
+    sun_irradiance: NDArray[np.float64] | None
+
+    @property
+    def height(self) -> int:
+        return self.radiance.shape[0]
+
+
+@dataclass
+class CameraSetup:
+    camera: Camera
+    transfer: Transfer
+    diffuse_mask: NDArray[np.bool_] | None
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One input frame: a still file or an index into the video."""
+
+    index: int
+    time: datetime
+    file: Path | None = None
+    video_index: int | None = None
+    exposure_stops: float | None = None
+
+
+@dataclass
+class Frames:
+    frames: list[Frame]
+    video: Path | None = None
+    fps: float | None = None
+
+
+@dataclass
+class SceneObject:
+    mesh_path: Path
+    mesh: Mesh
+    position: NDArray[np.float64]
+    rotation_deg: NDArray[np.float64]
+    scale: float
+    albedo: NDArray[np.float64] | None
+
+
+@dataclass(frozen=True)
+class PrepareOptions:
+    sky_rays: int = 128
+    node_spacing_m: float | None = None
+    bounces: int = 3
+    seed: int = 0
+    max_nodes: int = 150_000
+
+
+@dataclass(frozen=True)
+class EstimationOptions:
+    model: str = "gi"
+    test_samples: int = 200
+    derivation_samples: int = 2000
+    deviation: float = 0.05
+    difference_deviation: float = 0.10
+    penumbra_px: int = 3
+    accept_min: int = 20
+    saturation: tuple[float, float] = (0.02, 0.98)
+    filter: str = "off"
+    filter_strength: float = 0.5
+    sun_tolerance_deg: float = 0.1
+
+
+@dataclass
+class Scene:
+    """A validated scene bundle."""
+
+    root: Path
+    file: Path
+    raw: dict[str, Any]
+    site: Site
+    mesh_path: Path
+    mesh: Mesh
+    envmap: Envmap
+    camera: CameraSetup
+    frames: Frames
+    objects: list[SceneObject] = field(default_factory=list)
+    prepare: PrepareOptions = field(default_factory=PrepareOptions)
+    probes: dict[str, Any] = field(default_factory=dict)
+    estimation: EstimationOptions = field(default_factory=EstimationOptions)
+    truth_path: Path | None = None
+
+    def input_files(self) -> list[Path]:
+        """Every file the offline stage depends on (for the cache hash)."""
+        files = [self.file, self.mesh_path, self.envmap.path]
+        return files
+
+
+# ---------------------------------------------------------------- sections
+
+
+def _site(t: dict, f: Path) -> Site:
+    for key in ("latitude", "longitude"):
+        if key not in t:
+            raise InputError(f, f"site.{key}", "missing required key")
+    lat = expect_number(t["latitude"], f, "site.latitude", lo=-90.0, hi=90.0)
+    lon = expect_number(t["longitude"], f, "site.longitude", lo=-180.0, hi=180.0)
+    elev = expect_number(t.get("elevation_m", 0.0), f, "site.elevation_m", lo=-500.0, hi=9000.0)
+    tz = t.get("timezone")
+    if tz is not None:
+        expect_string(tz, f, "site.timezone")
+        from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+        try:
+            ZoneInfo(tz)
+        except (ZoneInfoNotFoundError, ValueError):
+            raise InputError(f, "site.timezone", f"unknown IANA timezone {tz!r}") from None
+    return Site(float(lat), float(lon), float(elev), tz)
+
+
+def _time(value: Any, f: Path, key: str, site: Site) -> datetime:
+    try:
+        return parse_time(value, timezone=site.timezone, what=key)
+    except ValueError as exc:
+        msg = str(exc).split(": ", 1)[-1]
+        raise InputError(f, key, msg) from None
+
+
+def _need(t: dict, key: str, f: Path, section: str) -> Any:
+    if key not in t:
+        raise InputError(f, f"{section}.{key}", "missing required key")
+    return t[key]
+
+
+def _mesh(root: Path, value: Any, f: Path, key: str) -> tuple[Path, Mesh]:
+    path = expect_file(root, value, f, key)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f, key, f"unsupported mesh format {path.suffix!r} "
+                         f"(expected {', '.join(MESH_SUFFIXES)})")
+    try:
+        mesh = load_mesh(path)
+    except ValueError as exc:
+        raise InputError(path, key, str(exc).replace(f"mesh {path} ", "mesh ")) from None
+    return path, mesh
+
+
+def _mask(root: Path, value: Any, f: Path, key: str, shape: tuple[int, int]) -> NDArray[np.bool_]:
+    path = expect_file(root, value, f, key)
+    try:
+        mask = read_mask(path)
+    except ValueError as exc:
+        raise InputError(path, key, str(exc)) from None
+    if mask.shape != shape:
+        raise InputError(path, key, f"mask is {mask.shape[1]}x{mask.shape[0]}, "
+                         f"expected {shape[1]}x{shape[0]}")
+    return mask
+
+
+def _envmap(t: dict, f: Path, root: Path, site: Site) -> Envmap:
+    path = expect_file(root, _need(t, "image", f, "envmap"), f, "envmap.image")
+    if path.suffix.lower() not in HDR_SUFFIXES:
+        raise InputError(f, "envmap.image", f"expected an HDR image ({', '.join(HDR_SUFFIXES)}), "
+                         f"got {path.name!r}")
+    try:
+        radiance = read_hdr(path)
+    except ValueError as exc:
+        raise InputError(path, "envmap.image", str(exc)) from None
+    expect_finite_image(radiance, path, "envmap.image")
+    h, w = radiance.shape[:2]
+    if w != 2 * h:
+        raise InputError(path, "envmap.image", f"equirectangular panorama must be 2:1, got {w}x{h}")
+    if np.any(radiance < 0):
+        raise InputError(path, "envmap.image", "radiance must be non-negative")
+    position = expect_vector(_need(t, "position", f, "envmap"), f, "envmap.position")
+    captured = _time(_need(t, "captured_at", f, "envmap"), f, "envmap.captured_at", site)
+    heading = float(expect_number(t.get("heading_deg", 0.0), f, "envmap.heading_deg"))
+    mask = None
+    if "diffuse_mask" in t:
+        mask = _mask(root, t["diffuse_mask"], f, "envmap.diffuse_mask", (h, w))
+    sun = None
+    if "sun_irradiance" in t:
+        sun = expect_vector(t["sun_irradiance"], f, "envmap.sun_irradiance", lo=0.0)
+    return Envmap(path, radiance, position, captured, heading, mask, sun)
+
+
+def _camera(t: dict, f: Path, root: Path) -> CameraSetup:
+    w = expect_number(_need(t, "width", f, "camera"), f, "camera.width", integer=True, positive=True)
+    h = expect_number(_need(t, "height", f, "camera"), f, "camera.height", integer=True, positive=True)
+    position = expect_vector(_need(t, "position", f, "camera"), f, "camera.position")
+    look_at = expect_vector(_need(t, "look_at", f, "camera"), f, "camera.look_at")
+    up = expect_vector(t.get("up", [0.0, 0.0, 1.0]), f, "camera.up")
+    has_fov = "fov_deg" in t
+    intr = [k for k in ("fx", "fy", "cx", "cy") if k in t]
+    if has_fov and intr:
+        raise InputError(f, "camera.fov_deg", f"give fov_deg or fx, fy, cx, cy, not both (also got {', '.join(intr)})")
+    kwargs: dict[str, Any] = {}
+    if has_fov:
+        kwargs["fov_deg"] = expect_number(t["fov_deg"], f, "camera.fov_deg", lo=1e-3, hi=179.0)
+    elif len(intr) == 4:
+        for k in intr:
+            kwargs[k] = expect_number(t[k], f, f"camera.{k}", positive=k in ("fx", "fy"))
+    else:
+        missing = [k for k in ("fx", "fy", "cx", "cy") if k not in t]
+        raise InputError(f, "camera.fov_deg" if not intr else f"camera.{missing[0]}",
+                         "missing: give fov_deg or all of fx, fy, cx, cy")
+    dist = [float(expect_number(t.get(k, 0.0), f, f"camera.{k}")) for k in ("k1", "k2", "p1", "p2")]
+    try:
+        camera = make_camera(w, h, position, look_at, up, distortion=dist, **kwargs)
+    except ValueError as exc:
+        raise InputError(f, "camera.look_at", str(exc)) from None
+    transfer_spec = expect_string(t.get("transfer", "srgb"), f, "camera.transfer")
+    try:
+        transfer = parse_transfer(transfer_spec, root)
+    except ValueError as exc:
+        raise InputError(f, "camera.transfer", str(exc)) from None
+    mask = None
+    if "diffuse_mask" in t:
+        mask = _mask(root, t["diffuse_mask"], f, "camera.diffuse_mask", (h, w))
+    return CameraSetup(camera, transfer, mask)
+
+
+def _read_timestamps(path: Path, f: Path, site: Site) -> list[tuple[str, datetime, float | None]]:
+    rows = []
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        cols = [c.strip() for c in (reader.fieldnames or [])]
+        if "file" not in cols or "time" not in cols:
+            raise InputError(path, "frames.timestamps", f"CSV needs columns file,time[,exposure], got {cols}")
+        extra = set(cols) - {"file", "time", "exposure"}
+        if extra:
+            raise InputError(path, "frames.timestamps", f"unknown CSV column(s) {sorted(extra)}")
+        for line_no, row in enumerate(reader, start=2):
+            row = {k.strip(): (v or "").strip() for k, v in row.items() if k}
+            where = f"frames.timestamps (line {line_no})"
+            t = _time(row["time"], path, where, site)
+            exposure = None
+            if row.get("exposure"):
+                try:
+                    exposure = float(row["exposure"])
+                except ValueError:
+                    raise InputError(path, where, f"exposure: expected a number of stops, got {row['exposure']!r}") from None
+                if not np.isfinite(exposure):
+                    raise InputError(path, where, f"exposure must be finite, got {row['exposure']!r}")
+            rows.append((row["file"], t, exposure))
+    if not rows:
+        raise InputError(path, "frames.timestamps", "CSV has no rows")
+    return rows
+
+
+def _frames(t: dict, f: Path, root: Path, site: Site, camera: Camera) -> Frames:
+    has_video, has_images = "video" in t, "images" in t
+    if has_video == has_images:
+        raise InputError(f, "frames", "give either video (with start, interval_s) or images (with timestamps)")
+    count = None
+    if "count" in t:
+        count = int(expect_number(t["count"], f, "frames.count", integer=True, positive=True))
+    if has_video:
+        from .io.video import probe_video
+
+        for k in ("timestamps",):
+            if k in t:
+                raise InputError(f, f"frames.{k}", "only used with frames.images")
+        path = expect_file(root, t["video"], f, "frames.video")
+        try:
+            info = probe_video(path)
+        except ValueError as exc:
+            raise InputError(path, "frames.video", str(exc)) from None
+        if (info.width, info.height) != (camera.width, camera.height):
+            raise InputError(path, "frames.video", f"video is {info.width}x{info.height}, "
+                             f"camera is {camera.width}x{camera.height}")
+        start = _time(_need(t, "start", f, "frames"), f, "frames.start", site)
+        interval = float(expect_number(_need(t, "interval_s", f, "frames"), f, "frames.interval_s", positive=True))
+        n = info.frame_count
+        if count is not None:
+            if count > n:
+                raise InputError(f, "frames.count", f"count = {count} but {path.name} has {n} frames")
+            n = count
+        frames = [Frame(i, start + timedelta(seconds=interval * i), video_index=i) for i in range(n)]
+        return Frames(frames, video=path, fps=info.fps or 1.0 / interval)
+    for k in ("start", "interval_s"):
+        if k in t:
+            raise InputError(f, f"frames.{k}", "only used with frames.video")
+    pattern = expect_string(t["images"], f, "frames.images")
+    matched = sorted(Path(p).resolve() for p in glob.glob(str(root / pattern)))
+    matched = [p for p in matched if p.suffix.lower() in LDR_SUFFIXES + HDR_SUFFIXES]
+    if not matched:
+        raise InputError(f, "frames.images", f"no image matches {pattern!r}")
+    ts_path = expect_file(root, _need(t, "timestamps", f, "frames"), f, "frames.timestamps")
+    rows = _read_timestamps(ts_path, f, site)
+    by_path = {p: p for p in matched}
+    frames = []
+    for i, (name, time, exposure) in enumerate(rows):
+        candidates = [(root / name).resolve(), (ts_path.parent / name).resolve()]
+        path = next((c for c in candidates if c.is_file()), None)
+        if path is None:
+            raise InputError(ts_path, "frames.timestamps", f"names a missing image {name!r}")
+        if path not in by_path:
+            raise InputError(ts_path, "frames.timestamps", f"{name!r} does not match frames.images = {pattern!r}")
+        frames.append(Frame(i, time, file=path, exposure_stops=exposure))
+    named = {fr.file for fr in frames}
+    unnamed = [p for p in matched if p not in named]
+    if unnamed:
+        raise InputError(ts_path, "frames.timestamps", f"no timestamp for image {unnamed[0].name!r}")
+    if count is not None:
+        if count > len(frames):
+            raise InputError(f, "frames.count", f"count = {count} but only {len(frames)} images are given")
+        frames = frames[:count]
+    for fr in frames:
+        try:
+            size = image_size(fr.file)
+        except Exception as exc:  # PIL raises several types for a broken header
+            raise InputError(fr.file, "frames.images", f"unreadable image: {exc}") from None
+        if size != (camera.width, camera.height):
+            raise InputError(fr.file, "frames.images", f"image is {size[0]}x{size[1]}, "
+                             f"camera is {camera.width}x{camera.height}")
+    return Frames(frames)
+
+
+def _objects(items: Any, f: Path, root: Path) -> list[SceneObject]:
+    if not isinstance(items, list):
+        raise InputError(f, "objects", "expected [[objects]] tables")
+    out = []
+    for i, t in enumerate(items):
+        sec = f"objects[{i}]"
+        if not isinstance(t, dict):
+            raise InputError(f, sec, "expected a table")
+        reject_unknown(t, SECTIONS["objects"], f, sec)
+        path, mesh = _mesh(root, _need(t, "mesh", f, sec), f, f"{sec}.mesh")
+        position = expect_vector(t.get("position", [0.0, 0.0, 0.0]), f, f"{sec}.position")
+        rotation = expect_vector(t.get("rotation_deg", [0.0, 0.0, 0.0]), f, f"{sec}.rotation_deg")
+        scale = float(expect_number(t.get("scale", 1.0), f, f"{sec}.scale", positive=True))
+        albedo = None
+        if "albedo" in t:
+            albedo = expect_vector(t["albedo"], f, f"{sec}.albedo", lo=0.0, hi=1.0)
+        out.append(SceneObject(path, mesh, position, rotation, scale, albedo))
+    return out
+
+
+def _prepare(t: dict, f: Path) -> PrepareOptions:
+    d = PrepareOptions()
+    spacing = t.get("node_spacing_m")
+    if spacing is not None:
+        spacing = float(expect_number(spacing, f, "prepare.node_spacing_m", positive=True))
+    return PrepareOptions(
+        sky_rays=int(expect_number(t.get("sky_rays", d.sky_rays), f, "prepare.sky_rays", integer=True, lo=4, hi=65536)),
+        node_spacing_m=spacing,
+        bounces=int(expect_number(t.get("bounces", d.bounces), f, "prepare.bounces", integer=True, lo=0, hi=20)),
+        seed=int(expect_number(t.get("seed", d.seed), f, "prepare.seed", integer=True, lo=0)),
+        max_nodes=int(expect_number(t.get("max_nodes", d.max_nodes), f, "prepare.max_nodes", integer=True, lo=100)),
+    )
+
+
+def _estimation(t: dict, f: Path) -> EstimationOptions:
+    d = EstimationOptions()
+    s = "estimation"
+    sat = t.get("saturation", list(d.saturation))
+    sat_v = expect_vector(sat, f, f"{s}.saturation", length=2, lo=0.0, hi=1.0)
+    if sat_v[0] >= sat_v[1]:
+        raise InputError(f, f"{s}.saturation", f"expected [low, high] with low < high, got {sat!r}")
+    return EstimationOptions(
+        model=expect_string(t.get("model", d.model), f, f"{s}.model", choices=("gi", "thesis")),
+        test_samples=int(expect_number(t.get("test_samples", d.test_samples), f, f"{s}.test_samples", integer=True, lo=1)),
+        derivation_samples=int(expect_number(t.get("derivation_samples", d.derivation_samples), f, f"{s}.derivation_samples", integer=True, lo=2)),
+        deviation=float(expect_number(t.get("deviation", d.deviation), f, f"{s}.deviation", lo=0.0)),
+        difference_deviation=float(expect_number(t.get("difference_deviation", d.difference_deviation), f, f"{s}.difference_deviation", lo=0.0)),
+        penumbra_px=int(expect_number(t.get("penumbra_px", d.penumbra_px), f, f"{s}.penumbra_px", integer=True, lo=0)),
+        accept_min=int(expect_number(t.get("accept_min", d.accept_min), f, f"{s}.accept_min", integer=True, lo=1)),
+        saturation=(float(sat_v[0]), float(sat_v[1])),
+        filter=expect_string(t.get("filter", d.filter), f, f"{s}.filter", choices=("off", "ema", "kalman")),
+        filter_strength=float(expect_number(t.get("filter_strength", d.filter_strength), f, f"{s}.filter_strength", lo=0.0, hi=1.0)),
+        sun_tolerance_deg=float(expect_number(t.get("sun_tolerance_deg", d.sun_tolerance_deg), f, f"{s}.sun_tolerance_deg", lo=0.0)),
+    )
+
+
+def _probes(t: dict, f: Path) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if "bounds" in t:
+        b = t["bounds"]
+        if not isinstance(b, list) or len(b) != 2:
+            raise InputError(f, "probes.bounds", f"expected [[xmin, ymin, zmin], [xmax, ymax, zmax]], got {b!r}")
+        lo = expect_vector(b[0], f, "probes.bounds[0]")
+        hi = expect_vector(b[1], f, "probes.bounds[1]")
+        if np.any(hi <= lo):
+            raise InputError(f, "probes.bounds", f"max must exceed min on every axis, got {b!r}")
+        out["bounds"] = np.stack([lo, hi])
+    if "spacing_m" in t:
+        out["spacing_m"] = float(expect_number(t["spacing_m"], f, "probes.spacing_m", positive=True))
+    return out
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Parse and validate a scene bundle.
+
+    Parameters
+    ----------
+    path : folder holding ``scene.toml``, or the ``.toml`` file itself.
+
+    Raises
+    ------
+    InputError
+        For any problem, naming the file and key (SPEC §4).
+    """
+    path = Path(path)
+    f = (path / SCENE_FILE) if path.is_dir() else path
+    if not f.is_file():
+        raise InputError(f, None, "scene file not found")
+    root = f.parent.resolve()
+    try:
+        raw = tomllib.loads(f.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f, None, f"invalid TOML: {exc}") from None
+    reject_unknown(raw, set(SECTIONS), f, "")
+    for sec in REQUIRED_SECTIONS:
+        if sec not in raw:
+            raise InputError(f, sec, "missing required section")
+    for sec, table in raw.items():
+        if sec == "objects":
+            continue
+        if not isinstance(table, dict):
+            raise InputError(f, sec, f"expected a [{sec}] table, got {table!r}")
+        reject_unknown(table, SECTIONS[sec], f, sec)
+    site = _site(raw["site"], f)
+    mesh_path, mesh = _mesh(root, _need(raw["geometry"], "mesh", f, "geometry"), f, "geometry.mesh")
+    envmap = _envmap(raw["envmap"], f, root, site)
+    camera = _camera(raw["camera"], f, root)
+    frames = _frames(raw["frames"], f, root, site, camera.camera)
+    objects = _objects(raw.get("objects", []), f, root)
+    truth = None
+    if "truth" in raw:
+        truth = expect_file(root, _need(raw["truth"], "file", f, "truth"), f, "truth.file")
+    return Scene(root=root, file=f.resolve(), raw=raw, site=site, mesh_path=mesh_path, mesh=mesh,
+                 envmap=envmap, camera=camera, frames=frames, objects=objects,
+                 prepare=_prepare(raw.get("prepare", {}), f), probes=_probes(raw.get("probes", {}), f),
+                 estimation=_estimation(raw.get("estimation", {}), f), truth_path=truth)

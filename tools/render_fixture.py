@@ -1,0 +1,244 @@
+"""Render the courtyard ground-truth fixture with Mitsuba 3 as a sunlit scene bundle.
+
+The bundle (SPEC §4) holds the geometry, an HDR panorama whose sun is clipped
+the way a real capture clips it, PNG stills with timestamps, diffuse masks,
+and ``truth.json`` with the true sun direction (NREL SPA, set here, not
+Mitsuba's own solar model), ``direct`` and ``ambient`` per frame in camera
+units, the true panorama albedo and the sun's irradiance at capture time.
+
+Lighting: a ``directional`` emitter for the sun (its irradiance is the truth
+``direct`` before exposure) and an ``envmap`` emitter holding an analytic CIE
+clear sky (its cosine-weighted integral over the upper hemisphere is the
+truth ``ambient``). Run ``python tools/render_fixture.py --help``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time as _time
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import fixture_scene  # noqa: E402
+import mitsuba_setup  # noqa: E402
+
+from sunlit.conventions import equirect_directions, equirect_solid_angle  # noqa: E402
+from sunlit.io.images import Transfer, write_exr, write_png  # noqa: E402
+from sunlit.io.meshes import Mesh, save_mesh  # noqa: E402
+from sunlit.solar import sun_direction  # noqa: E402
+
+SITE = {"latitude": 57.0488, "longitude": 9.9217, "elevation_m": 10.0, "timezone": "Europe/Copenhagen"}
+ENVMAP_POSITION = np.array([0.0, 0.0, 1.6])
+CAPTURED_AT = "2005-05-27T16:30:00+02:00"
+SUN_IRRADIANCE = np.array([3.0, 2.85, 2.6])   # sun irradiance at capture, panorama units
+CLIP_LEVEL = 6.0                               # the capture's saturation radiance
+CLIP_RADIUS_DEG = 3.0                          # sun disc plus glow that saturates
+CAMERA = {"width": 320, "height": 240, "fov_deg": 62.0, "position": [-4.0, -15.0, 4.5],
+          "look_at": [1.0, 2.0, 1.2], "up": [0.0, 0.0, 1.0]}
+SKY_HEIGHT = 256
+
+
+@dataclass
+class FrameSpec:
+    time: datetime
+    sun_scale: float = 1.0     # cloud: fraction of the sun's irradiance that gets through
+    sky_scale: float = 1.0
+    exposure: float = 1.0      # linear camera gain
+
+
+def sky_bitmap(sky: fixture_scene.Sky, sun_dir: np.ndarray, height: int = SKY_HEIGHT) -> np.ndarray:
+    return sky.radiance(equirect_directions(height), sun_dir)
+
+
+def sky_irradiance(bitmap: np.ndarray) -> np.ndarray:
+    """Cosine-weighted integral of a sky bitmap over the upper hemisphere (open horizontal ground)."""
+    h = bitmap.shape[0]
+    theta = np.pi * (np.arange(h) + 0.5) / h
+    w = equirect_solid_angle(h) * np.clip(np.cos(theta), 0.0, None)
+    return np.einsum("r,rck->k", w, bitmap.astype(np.float64))
+
+
+def build_scene(mi, parts, tex, sky_bmp, sun_dir, sun_irr, sensor, *, integrator=None, override=None, workdir: Path):
+    """A Mitsuba scene dict: every part as a PLY with UVs, textured diffuse or window BSDF."""
+    scene = {"type": "scene", "integrator": integrator or {"type": "path", "max_depth": 8},
+             "sensor": sensor,
+             "sky": {"type": "envmap", "bitmap": mi.Bitmap(sky_bmp),
+                     "to_world": mitsuba_setup.envmap_to_world(mi)}}
+    if sun_irr is not None and np.any(np.asarray(sun_irr) > 0):
+        scene["sun"] = {"type": "directional", "direction": (-np.asarray(sun_dir)).tolist(),
+                        "irradiance": {"type": "rgb", "value": [float(x) for x in sun_irr]}}
+    for part in parts:
+        ply = workdir / f"{part.name}.ply"
+        if not ply.exists():
+            mitsuba_setup.write_ply_uv(ply, part.vertices, part.faces, part.uv)
+        if override is not None:
+            bsdf = override(part)
+        elif part.material == "window":
+            # a smooth mirror: the sun's caustic through it is a delta-delta path the path
+            # tracer cannot sample (and sunlit does not model), so it stays out of the truth
+            bsdf = {"type": "conductor", "material": "none",
+                    "specular_reflectance": {"type": "rgb", "value": [0.35, 0.37, 0.4]}}
+        else:
+            bsdf = {"type": "diffuse", "reflectance": {"type": "bitmap", "bitmap": mi.Bitmap(tex[part.material]),
+                                                      "raw": True, "filter_type": "bilinear", "wrap_mode": "repeat"}}
+        scene[part.name] = {"type": "ply", "filename": str(ply), "face_normals": True, "bsdf": bsdf}
+    return scene
+
+
+def window_override(part):
+    value = [1.0, 1.0, 1.0] if part.material == "window" else [0.0, 0.0, 0.0]
+    return {"type": "diffuse", "reflectance": {"type": "rgb", "value": value}}
+
+
+def clip_sun(pano: np.ndarray, sun_dir: np.ndarray) -> np.ndarray:
+    """Saturate the sun's disc and glow and everything above the clip level, as a capture does."""
+    dirs = equirect_directions(pano.shape[0])
+    near_sun = dirs @ sun_dir > np.cos(np.radians(CLIP_RADIUS_DEG))
+    out = np.minimum(pano, CLIP_LEVEL)
+    out[near_sun] = CLIP_LEVEL
+    return out
+
+
+def default_frames(n: int) -> list[FrameSpec]:
+    start = datetime.fromisoformat("2005-05-27T13:00:00+02:00")
+    span = timedelta(hours=2)
+    return [FrameSpec(start + span * (i / max(1, n - 1)), exposure=1.0 * 2 ** (0.25 * ((i % 3) - 1)))
+            for i in range(n)]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("out", type=Path, help="bundle folder to (re)create")
+    ap.add_argument("--pano-height", type=int, default=256)
+    ap.add_argument("--pano-spp", type=int, default=1024)
+    ap.add_argument("--frame-spp", type=int, default=256)
+    ap.add_argument("--frames", type=int, default=3)
+    ap.add_argument("--variant", default=None)
+    args = ap.parse_args(argv)
+    t0 = _time.time()
+    mi = mitsuba_setup.init(args.variant)
+    out: Path = args.out
+    if out.exists():
+        shutil.rmtree(out)
+    (out / "frames").mkdir(parents=True)
+    (out / "truth").mkdir()
+    work = out / ".mitsuba"
+    work.mkdir()
+    parts = fixture_scene.courtyard()
+    tex = fixture_scene.textures()
+    sky = fixture_scene.Sky()
+    lat, lon, elev = SITE["latitude"], SITE["longitude"], SITE["elevation_m"]
+
+    # geometry for sunlit: every part in one PLY, as stored (Z up)
+    verts, faces, off = [], [], 0
+    for p in parts:
+        verts.append(p.vertices)
+        faces.append(p.faces + off)
+        off += len(p.vertices)
+    save_mesh(out / "geometry.ply", Mesh(np.concatenate(verts), np.concatenate(faces)))
+
+    # ---- panorama at capture time
+    cap_sun = sun_direction([CAPTURED_AT], lat, lon, elev)[0]
+    cap_sky = sky_bitmap(sky, cap_sun)
+    ph = args.pano_height
+    sensor = mitsuba_setup.panorama_sensor(ENVMAP_POSITION, ph, 32)
+    pano = mitsuba_setup.render(mi, build_scene(mi, parts, tex, cap_sky, cap_sun, SUN_IRRADIANCE, sensor, workdir=work),
+                                args.pano_spp)[..., :3]
+    write_exr(out / "envmap.exr", clip_sun(pano, cap_sun))
+    aov = {"type": "aov", "aovs": "alb:albedo"}
+    albedo = mitsuba_setup.render(mi, build_scene(mi, parts, tex, cap_sky, cap_sun, None, sensor, integrator=aov,
+                                                  workdir=work), 64)[..., :3]
+    window = mitsuba_setup.render(mi, build_scene(mi, parts, tex, cap_sky, cap_sun, None, sensor, integrator=aov,
+                                                  override=window_override, workdir=work), 64)[..., 0]
+    pano_diffuse = window < 1e-6
+    albedo[~pano_diffuse] = 0.0
+    write_exr(out / "truth" / "envmap_albedo.exr", albedo)
+    write_png(out / "envmap_diffuse.png", pano_diffuse.astype(np.float32))
+    print(f"panorama {2 * ph}x{ph} done in {_time.time() - t0:.0f} s", flush=True)
+
+    # ---- camera frames
+    cam = CAMERA
+    frames = default_frames(args.frames)
+    sensor_c = mitsuba_setup.perspective_sensor(mi, cam["position"], cam["look_at"], cam["up"], cam["width"],
+                                                cam["height"], cam["fov_deg"], 32)
+    window_c = mitsuba_setup.render(mi, build_scene(mi, parts, tex, cap_sky, cap_sun, None, sensor_c, integrator=aov,
+                                                    override=window_override, workdir=work), 64)[..., 0]
+    write_png(out / "camera_diffuse.png", (window_c < 1e-6).astype(np.float32))
+    alb_c = mitsuba_setup.render(mi, build_scene(mi, parts, tex, cap_sky, cap_sun, None, sensor_c, integrator=aov,
+                                                 workdir=work), 64)[..., :3]
+    alb_c[window_c >= 1e-6] = 0.0
+    write_exr(out / "truth" / "camera_albedo.exr", alb_c)
+    srgb = Transfer("srgb")
+    truth_frames, rows = [], ["file,time"]
+    for i, fs in enumerate(frames):
+        tf = _time.time()
+        sdir = sun_direction([fs.time], lat, lon, elev)[0]
+        sky_bmp = sky_bitmap(sky, sdir) * fs.sky_scale
+        e_sun = SUN_IRRADIANCE * fs.sun_scale
+        radiance = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sdir, e_sun, sensor_c, workdir=work),
+                                        args.frame_spp)[..., :3]
+        codes = np.rint(srgb.encode(radiance * fs.exposure) * 255.0).astype(np.uint8)
+        name = f"frames/{i:04d}.png"
+        write_png(out / name, codes)
+        rows.append(f"{name},{fs.time.isoformat()}")
+        truth_frames.append({"file": name, "time": fs.time.isoformat(), "sun_direction": sdir.tolist(),
+                             "direct": (fs.exposure * e_sun).tolist(),
+                             "ambient": (fs.exposure * sky_irradiance(sky_bmp)).tolist(),
+                             "exposure": fs.exposure, "sun_scale": fs.sun_scale})
+        print(f"frame {i} ({fs.time.isoformat()}) in {_time.time() - tf:.0f} s", flush=True)
+    (out / "frames.csv").write_text("\n".join(rows) + "\n")
+    truth = {"frames": truth_frames, "envmap_albedo": "truth/envmap_albedo.exr",
+             "camera_albedo": "truth/camera_albedo.exr",
+             "envmap_sun_irradiance": SUN_IRRADIANCE.tolist(),
+             "envmap_sky_irradiance": sky_irradiance(cap_sky).tolist(),
+             "renderer": f"mitsuba {mi.__version__} {mi.variant()}",
+             "pano_spp": args.pano_spp, "frame_spp": args.frame_spp}
+    (out / "truth.json").write_text(json.dumps(truth, indent=1) + "\n")
+    toml = f"""# Rendered by tools/render_fixture.py with Mitsuba 3 (see README.md beside this file).
+[site]
+latitude = {lat}
+longitude = {lon}
+elevation_m = {elev}
+timezone = "{SITE['timezone']}"
+
+[geometry]
+mesh = "geometry.ply"
+
+[envmap]
+image = "envmap.exr"
+position = {ENVMAP_POSITION.tolist()}
+captured_at = "{CAPTURED_AT}"
+diffuse_mask = "envmap_diffuse.png"
+
+[camera]
+width = {cam['width']}
+height = {cam['height']}
+fov_deg = {cam['fov_deg']}
+position = {cam['position']}
+look_at = {cam['look_at']}
+up = {cam['up']}
+transfer = "srgb"
+diffuse_mask = "camera_diffuse.png"
+
+[frames]
+images = "frames/*.png"
+timestamps = "frames.csv"
+
+[truth]
+file = "truth.json"
+"""
+    (out / "scene.toml").write_text(toml)
+    shutil.rmtree(work)
+    print(f"fixture written to {out} in {_time.time() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
