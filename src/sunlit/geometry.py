@@ -312,3 +312,61 @@ def cast_view(caster: RayCaster, origin: NDArray, directions: NDArray) -> tuple[
     pos = (o + d * hits.distance[:, None]).astype(np.float32)
     pos[~hits.hit] = np.nan
     return pos.reshape(shape + (3,)), hits.normal.reshape(shape + (3,)), hits.distance.reshape(shape)
+
+
+def denoise_map(values: NDArray, position: NDArray, normal: NDArray, footprint_m: NDArray | float, *,
+                radius_px: int = 3, wrap_columns: bool = False, normal_cos: float = 0.9) -> NDArray[np.float32]:
+    """Edge-aware smoothing of a per-pixel Monte Carlo estimate over the same surface.
+
+    Each pixel averages the pixels of a ``(2r+1)^2`` window that lie on the
+    same surface: Gaussian weight in 3D distance (sigma = 2 pixel
+    footprints), and zero weight across a normal change or onto sky. Sky
+    visibility and irradiance vary slowly along a surface, so this trades
+    a little blur for an effective sample count ~ the window's pixel count.
+
+    Parameters
+    ----------
+    values : (H, W) or (H, W, C) float
+        The noisy map; NaN where there is no surface.
+    position, normal : (H, W, 3) float
+        World ENU; NaN where sky.
+    footprint_m : (H, W) float or float
+        Size of a pixel on the surface (distance times pixel angle), metres.
+    wrap_columns : bool
+        True for an equirect panorama (columns wrap around in azimuth).
+
+    Returns
+    -------
+    Same shape as ``values``, float32; NaN stays NaN.
+    """
+    v = np.asarray(values, dtype=np.float32)
+    squeeze = v.ndim == 2
+    if squeeze:
+        v = v[..., None]
+    h, w = v.shape[:2]
+    valid = np.all(np.isfinite(position), axis=-1) & np.all(np.isfinite(v), axis=-1)
+    pos = np.where(valid[..., None], position, 0.0).astype(np.float32)
+    nrm = np.where(valid[..., None], normal, 0.0).astype(np.float32)
+    val = np.where(valid[..., None], v, 0.0)
+    fp = np.broadcast_to(np.asarray(footprint_m, dtype=np.float32), (h, w))
+    inv2s2 = 1.0 / (2.0 * (2.0 * np.maximum(fp, 1e-6)) ** 2)
+    r = radius_px
+    mode = "wrap" if wrap_columns else "edge"
+
+    def pad(a):
+        a = np.pad(a, ((r, r), (0, 0)) + ((0, 0),) * (a.ndim - 2), mode="edge")
+        return np.pad(a, ((0, 0), (r, r)) + ((0, 0),) * (a.ndim - 2), mode=mode)
+
+    ppos, pnrm, pval, pvalid = pad(pos), pad(nrm), pad(val), pad(valid)
+    acc = np.zeros_like(val)
+    wsum = np.zeros((h, w), dtype=np.float32)
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            sl = (slice(r + dy, r + dy + h), slice(r + dx, r + dx + w))
+            d2 = np.sum((ppos[sl] - pos) ** 2, axis=-1)
+            same = pvalid[sl] & (np.sum(pnrm[sl] * nrm, axis=-1) > normal_cos)
+            wgt = np.where(same, np.exp(-d2 * inv2s2), 0.0).astype(np.float32)
+            acc += wgt[..., None] * pval[sl]
+            wsum += wgt
+    out = np.where(valid[..., None], acc / np.maximum(wsum, 1e-12)[..., None], np.nan).astype(np.float32)
+    return out[..., 0] if squeeze else out

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from . import __version__
 from .conventions import camera_rays, direction_to_equirect, equirect_directions, equirect_solid_angle
-from .geometry import RayCaster, cast_view, sun_visibility, visible_from
+from .geometry import RayCaster, cast_view, denoise_map, sun_visibility, visible_from
 from .progress import Steps
 from .scene import Scene
 from .solar import sun_direction
@@ -400,6 +400,15 @@ def _view_points(maps_pos, maps_norm):
     return surface, maps_pos[surface].astype(np.float64), maps_norm[surface].astype(np.float64)
 
 
+def _denoise_points(values: NDArray, surface: NDArray[np.bool_], position: NDArray, normal: NDArray,
+                    footprint: NDArray, *, wrap: bool = False) -> NDArray[np.float32]:
+    """:func:`~sunlit.geometry.denoise_map` for values given at the surface pixels only."""
+    v = np.asarray(values)
+    full = np.full(surface.shape + v.shape[1:], np.nan, np.float32)
+    full[surface] = v
+    return denoise_map(full, position, normal, footprint, wrap_columns=wrap)[surface]
+
+
 def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
     """Compute the offline stage for ``scene`` (no caching; see :func:`prepare`)."""
     steps = steps or Steps(enabled=False)
@@ -474,9 +483,11 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         node_h = e_env_nodes + e_sun * (node_s * node_ndl)[:, None]
         sun_info: dict[str, Any] = {}
         albedo_pix = np.full(env_p.shape, np.nan)
+        env_footprint = np.where(env_surface, env_depth, 0.0) * (np.pi / env.height)
         for _ in range(max(2, opts.bounces)):
             l_nodes = np.where(measured[:, None], np.nan_to_num(node_meas), node_albedo * node_h / np.pi)
-            e_sky_pix = e_env_pix + np.pi * np.asarray(t_env.hits @ l_nodes)
+            e_sky_pix = _denoise_points(e_env_pix + np.pi * np.asarray(t_env.hits @ l_nodes), env_surface,
+                                        env_pos, env_nrm, env_footprint, wrap=True)
             if given is None:
                 e_sky_map = np.full(env_pos.shape, np.nan, np.float64)
                 e_sky_map[env_surface] = e_sky_pix
@@ -502,7 +513,8 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
     env_albedo = np.full(env_pos.shape, np.nan, np.float32)
     env_albedo[env_surface] = albedo_pix
     env_c = np.full(env_surface.shape, np.nan, np.float32)
-    env_c[env_surface] = t_env.sky_visibility()
+    env_c[env_surface] = _denoise_points(t_env.sky_visibility(), env_surface, env_pos, env_nrm, env_footprint,
+                                         wrap=True)
 
     with steps.step("camera maps"):
         visible = np.zeros(cam_surface.shape, bool)
@@ -515,7 +527,9 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         fill = cam_surface.ravel() & ~found & (flat_node >= 0)
         cam_albedo.reshape(-1, 3)[fill] = node_albedo[flat_node[fill]]
         cam_c = np.full(cam_surface.shape, np.nan, np.float32)
-        cam_c[cam_surface] = transfers["camera"].sky_visibility()
+        cam_footprint = np.where(cam_surface, cam_depth, 0.0) / cam.fx
+        cam_c[cam_surface] = _denoise_points(transfers["camera"].sky_visibility(), cam_surface, cam_pos, cam_nrm,
+                                             cam_footprint)
 
     env_maps = ViewMaps(env_pos, env_nrm, env_depth, env_c, env_s, env_albedo, env_node)
     cam_maps = ViewMaps(cam_pos, cam_nrm, cam_depth, cam_c, cam_s, cam_albedo.astype(np.float32), cam_node)
@@ -530,3 +544,139 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
     }
     return Prepared(env_maps, cam_maps, nodes, node_albedo, measured, node_s.astype(np.float32), transfers,
                     bins, sun_dir, e_sun, "given" if given is not None else "estimated", info)
+
+
+# ---------------------------------------------------------------- cache and outputs
+
+
+def _pack_csr(prefix: str, m: sp.csr_matrix) -> dict[str, NDArray]:
+    return {f"{prefix}.data": m.data, f"{prefix}.indices": m.indices, f"{prefix}.indptr": m.indptr,
+            f"{prefix}.shape": np.asarray(m.shape)}
+
+
+def _unpack_csr(z, prefix: str) -> sp.csr_matrix:
+    return sp.csr_matrix((z[f"{prefix}.data"], z[f"{prefix}.indices"], z[f"{prefix}.indptr"]),
+                         shape=tuple(z[f"{prefix}.shape"]))
+
+
+def write_maps(prep: Prepared, maps_dir: Path) -> list[Path]:
+    """The float32 EXR maps of SPEC §5 (``envmap_*.exr``, ``camera_*.exr``)."""
+    from .io.images import write_exr
+
+    written = []
+    for view_name, view in (("envmap", prep.envmap), ("camera", prep.camera)):
+        for name in MAP_NAMES:
+            value = getattr(view, name)
+            path = maps_dir / f"{view_name}_{name}.exr"
+            write_exr(path, value, channels="Y" if value.ndim == 2 else "RGB")
+            written.append(path)
+        path = maps_dir / f"{view_name}_depth.exr"
+        depth = np.where(np.isfinite(view.depth), view.depth, np.nan)
+        write_exr(path, depth, channels="Y")
+        written.append(path)
+    return written
+
+
+def save_prepared(prep: Prepared, cache_dir: Path, key: str, seconds: dict[str, float]) -> None:
+    """Write the cache (``cache/prepared.npz``), the maps and ``prepare.json`` atomically."""
+    from .io.atomic import atomic_path, write_text
+
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    write_maps(prep, cache_dir / "maps")
+    arrays: dict[str, NDArray] = {}
+    for view_name, view in (("envmap", prep.envmap), ("camera", prep.camera)):
+        for name in ("position", "normal", "depth", "sky_visibility", "sun_visibility", "albedo", "node"):
+            arrays[f"{view_name}.{name}"] = getattr(view, name)
+    for name, t in prep.transfer.items():
+        arrays.update(_pack_csr(f"transfer.{name}.sky", t.sky))
+        arrays.update(_pack_csr(f"transfer.{name}.hits", t.hits))
+        arrays[f"transfer.{name}.lost"] = t.lost
+    n = prep.nodes
+    arrays.update({"nodes.keys": n.keys, "nodes.position": n.position, "nodes.normal": n.normal,
+                   "nodes.area": n.area, "nodes.layout": np.array([n.layout.spacing_m, n.layout.near_m,
+                                                                   n.layout.max_level]),
+                   "nodes.viewpoints": n.layout.viewpoints, "nodes.albedo": prep.node_albedo,
+                   "nodes.measured": prep.node_measured, "nodes.sun_visibility": prep.node_sun_visibility,
+                   "sky_bins": prep.sky_bins, "sun_dir_capture": prep.sun_dir_capture,
+                   "sun_irradiance": prep.sun_irradiance})
+    with atomic_path(cache_dir / "cache" / "prepared.npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+    record = {
+        "sunlit_version": __version__,
+        "cache_key": key,
+        "sun_irradiance": [float(x) for x in prep.sun_irradiance],
+        "sun_irradiance_source": prep.sun_irradiance_source,
+        "sun_direction_capture": [float(x) for x in prep.sun_dir_capture],
+        "seconds": seconds,
+        "info": prep.info,
+        "maps": sorted(p.name for p in (cache_dir / "maps").glob("*.exr")),
+    }
+    write_text(cache_dir / "prepare.json", json.dumps(record, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def load_prepared(cache_dir: Path) -> Prepared:
+    """Read what :func:`save_prepared` wrote."""
+    record = json.loads((cache_dir / "prepare.json").read_text())
+    with np.load(cache_dir / "cache" / "prepared.npz") as z:
+        views = {}
+        for view_name in ("envmap", "camera"):
+            views[view_name] = ViewMaps(*(z[f"{view_name}.{n}"] for n in (
+                "position", "normal", "depth", "sky_visibility", "sun_visibility", "albedo", "node")))
+        transfers = {name: Transfer(_unpack_csr(z, f"transfer.{name}.sky"), _unpack_csr(z, f"transfer.{name}.hits"),
+                                    z[f"transfer.{name}.lost"]) for name in ("envmap", "camera", "nodes")}
+        spacing, near, max_level = z["nodes.layout"]
+        layout = NodeLayout(float(spacing), float(near), z["nodes.viewpoints"], int(max_level))
+        nodes = Nodes(layout, z["nodes.keys"], z["nodes.position"], z["nodes.normal"], z["nodes.area"])
+        return Prepared(views["envmap"], views["camera"], nodes, z["nodes.albedo"], z["nodes.measured"],
+                        z["nodes.sun_visibility"], transfers, z["sky_bins"], z["sun_dir_capture"],
+                        z["sun_irradiance"], record["sun_irradiance_source"], record.get("info", {}))
+
+
+def cache_is_current(cache_dir: Path, key: str) -> bool:
+    """True when ``cache_dir`` holds a complete cache made from the same inputs."""
+    try:
+        record = json.loads((cache_dir / "prepare.json").read_text())
+    except (OSError, ValueError):
+        return False
+    if record.get("cache_key") != key:
+        return False
+    needed = [cache_dir / "cache" / "prepared.npz"]
+    needed += [cache_dir / "maps" / f"{v}_{n}.exr" for v in ("envmap", "camera") for n in MAP_NAMES]
+    return all(p.is_file() for p in needed)
+
+
+def prepare(scene: Scene, *, cache_dir: Path | None = None, force: bool = False,
+            progress: bool = True, report: bool = True) -> tuple[Prepared, bool]:
+    """The offline stage with its cache: reuse ``cache_dir`` when current, else compute and write it.
+
+    Returns
+    -------
+    prepared : Prepared
+    reused : bool
+        True when the cache was current and nothing was computed.
+    """
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(scene)
+    key = cache_key(scene)
+    if not force and cache_is_current(cache_dir, key):
+        return load_prepared(cache_dir), True
+    steps = Steps(enabled=progress)
+    prep = run_prepare(scene, steps=steps)
+    seconds = dict(steps.seconds)
+    seconds["total"] = round(sum(steps.seconds.values()), 4)
+    if report:
+        from .report import prepare_report
+
+        with steps.step("report"):
+            prepare_report(scene, prep, cache_dir / "report")
+        seconds["report"] = steps.seconds["report"]
+    save_prepared(prep, cache_dir, key, seconds)
+    return prep, False

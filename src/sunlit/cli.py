@@ -1,0 +1,144 @@
+"""Command line: ``sunlit prepare|estimate|run|view|eval|demo|bench``.
+
+Exit codes: 0 success, 2 bad input (one line naming the file and key, no
+traceback), 1 internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from . import __version__
+from .validate import InputError
+
+NOT_YET = {
+    "estimate": "issue #3 (online light estimation)",
+    "eval": "issue #3 (evaluation against truth.json)",
+    "run": "issue #4 (re-lighting, probes and compositing)",
+    "view": "issue #5 (web viewer)",
+}
+
+
+def bundled_scene() -> Path:
+    """The sample scene shipped in the repository (``examples/courtyard``)."""
+    here = Path(__file__).resolve()
+    for parent in here.parents:
+        cand = parent / "examples" / "courtyard"
+        if (cand / "scene.toml").is_file():
+            return cand
+    raise InputError(None, None, "the bundled sample scene examples/courtyard was not found "
+                     "(run from a checkout of the sunlit repository)")
+
+
+def _print_prepare_summary(scene, prep, cache_dir: Path, reused: bool) -> None:
+    import json
+
+    record = json.loads((cache_dir / "prepare.json").read_text())
+    src = prep.sun_irradiance_source
+    print(f"{'cache is current: reused' if reused else 'prepared'} {scene.root}")
+    print(f"  sun irradiance at capture ({src}): " + ", ".join(f"{x:.4g}" for x in prep.sun_irradiance)
+          + (f"  [{prep.info.get('sun_pairs', {}).get('pairs', 0)} shadow-edge pairs]" if src == "estimated" else ""))
+    total = record.get("seconds", {}).get("total")
+    if total is not None:
+        print(f"  offline stage took {total:.1f} s ({prep.info.get('rays_cast', 0) / 1e6:.1f} M rays)")
+    print(f"  maps:    {cache_dir / 'maps'}")
+    print(f"  report:  {cache_dir / 'report'}")
+    print(f"  summary: {cache_dir / 'prepare.json'}")
+
+
+def cmd_prepare(args) -> int:
+    from .prepare import default_cache_dir, prepare
+    from .scene import load_scene
+
+    scene = load_scene(args.scene)
+    cache_dir = Path(args.cache) if args.cache else default_cache_dir(scene)
+    prep, reused = prepare(scene, cache_dir=cache_dir, force=args.force, progress=not args.quiet,
+                           report=not args.no_report)
+    _print_prepare_summary(scene, prep, cache_dir, reused)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .prepare import prepare
+    from .scene import load_scene
+
+    scene = load_scene(bundled_scene())
+    out = Path(args.out)
+    cache_dir = out / "prepared"
+    prep, reused = prepare(scene, cache_dir=cache_dir, force=args.force, progress=not args.quiet)
+    _print_prepare_summary(scene, prep, cache_dir, reused)
+    print(f"demo outputs are under {out.resolve()}")
+    print("  (the online stages - estimate, run, view - are not built yet: issues #3, #4, #5)")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    if args.stage != "prepare":
+        print(f"sunlit bench {args.stage}: not implemented yet ({NOT_YET['estimate' if args.stage == 'estimate' else 'run']})",
+              file=sys.stderr)
+        return 1
+    from .bench import bench_prepare
+
+    return bench_prepare(repeats=args.repeats, out=Path(args.out) if args.out else None,
+                         small=args.small)
+
+
+def cmd_not_yet(args) -> int:
+    print(f"sunlit {args.command}: not implemented yet ({NOT_YET[args.command]})", file=sys.stderr)
+    return 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sunlit", description="Keep an outdoor scene's lighting up to date "
+                                "from a camera and light virtual objects with it.")
+    p.add_argument("--version", action="version", version=f"sunlit {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sp = sub.add_parser("prepare", help="offline stage: maps, sun irradiance, albedo, transfer cache")
+    sp.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
+    sp.add_argument("--cache", metavar="DIR", help="cache folder (default SCENE/.sunlit)")
+    sp.add_argument("--force", action="store_true", help="recompute even when the cache is current")
+    sp.add_argument("--no-report", action="store_true", help="skip the PNG report")
+    sp.add_argument("--quiet", action="store_true", help="no progress bars")
+    sp.set_defaults(func=cmd_prepare)
+
+    for name, text in (("estimate", "online stage: Pa and Pd per frame"),
+                       ("run", "estimate, re-light, shade and composite a sequence"),
+                       ("view", "web viewer"), ("eval", "metrics against truth.json")):
+        s = sub.add_parser(name, help=f"{text} (not built yet: {NOT_YET[name]})")
+        s.add_argument("scene")
+        s.add_argument("--out", metavar="DIR")
+        s.set_defaults(func=cmd_not_yet)
+
+    sd = sub.add_parser("demo", help="prepare the bundled sample scene end to end and say where the outputs are")
+    sd.add_argument("--out", default="sunlit-demo", metavar="DIR")
+    sd.add_argument("--force", action="store_true")
+    sd.add_argument("--quiet", action="store_true")
+    sd.set_defaults(func=cmd_demo)
+
+    sb = sub.add_parser("bench", help="speed benchmarks (median of repeats)")
+    sb.add_argument("stage", choices=("prepare", "estimate", "run"))
+    sb.add_argument("--repeats", type=int, default=3, help="repeats of the timed runs (median reported)")
+    sb.add_argument("--out", metavar="FILE", help="write the results as JSON")
+    sb.add_argument("--small", action="store_true", help="a quick, small configuration (for smoke tests)")
+    sb.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except InputError as exc:
+        print(f"sunlit: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("sunlit: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,132 @@
+"""Plots and map figures (PNG) for the offline report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .io.atomic import write_text
+from .io.images import Transfer, write_png
+
+SRGB = Transfer("srgb")
+SKY_COLOUR = np.array([0.35, 0.55, 0.85], dtype=np.float32)
+
+
+def _colormap(values: NDArray, lo: float = 0.0, hi: float = 1.0, name: str = "viridis") -> NDArray:
+    from matplotlib import colormaps
+
+    v = np.clip((np.nan_to_num(values, nan=lo) - lo) / max(hi - lo, 1e-12), 0, 1)
+    out = colormaps[name](v)[..., :3].astype(np.float32)
+    out[~np.isfinite(values)] = SKY_COLOUR
+    return out
+
+
+def map_images(view) -> dict[str, NDArray[np.float32]]:
+    """Display images (H, W, 3) in [0, 1] for every map of a view (sky drawn blue)."""
+    sky = ~np.isfinite(view.depth)
+    albedo = SRGB.encode(np.nan_to_num(view.albedo))
+    albedo[sky] = SKY_COLOUR
+    normal = np.clip(0.5 + 0.5 * np.nan_to_num(view.normal), 0, 1)
+    normal[sky] = 0.0
+    pos = view.position
+    lo = np.nanpercentile(pos.reshape(-1, 3), 2, axis=0) if np.isfinite(pos).any() else np.zeros(3)
+    hi = np.nanpercentile(pos.reshape(-1, 3), 98, axis=0) if np.isfinite(pos).any() else np.ones(3)
+    position = np.clip((np.nan_to_num(pos) - lo) / np.maximum(hi - lo, 1e-9), 0, 1)
+    position[sky] = 0.0
+    depth = view.depth.astype(np.float64)
+    finite = np.isfinite(depth)
+    dmax = float(np.percentile(depth[finite], 98)) if finite.any() else 1.0
+    return {
+        "albedo": albedo,
+        "normal": normal,
+        "position": position,
+        "depth": _colormap(np.where(finite, depth, np.nan), 0.0, dmax, "magma"),
+        "sky_visibility": _colormap(view.sky_visibility),
+        "sun_visibility": _colormap(view.sun_visibility, name="gray"),
+    }
+
+
+def shadow_overlay(frame_linear: NDArray, sun_visibility: NDArray) -> NDArray[np.float32]:
+    """The frame with the computed shadow map drawn over it: shadow tinted, edges red."""
+    img = SRGB.encode(frame_linear)
+    s = np.nan_to_num(sun_visibility, nan=1.0)
+    shadow = s < 0.5
+    out = img.copy()
+    out[shadow] = 0.6 * out[shadow] + 0.4 * np.array([0.1, 0.2, 0.9])
+    edge = np.zeros_like(shadow)
+    edge[:, 1:] |= shadow[:, 1:] != shadow[:, :-1]
+    edge[1:] |= shadow[1:] != shadow[:-1]
+    out[edge] = [1.0, 0.1, 0.1]
+    return out
+
+
+def overview_figure(images: dict[str, NDArray], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(images)
+    cols = 3
+    rows = int(np.ceil(len(names) / cols))
+    h, w = next(iter(images.values())).shape[:2]
+    fig, axes = plt.subplots(rows, cols, figsize=(cols * 4.2, rows * 4.2 * h / w + 0.6), squeeze=False)
+    for ax, name in zip(axes.ravel(), names):
+        ax.imshow(images[name], interpolation="nearest")
+        ax.set_title(name, fontsize=9)
+        ax.axis("off")
+    for ax in axes.ravel()[len(names):]:
+        ax.axis("off")
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def prepare_report(scene, prep, out_dir: Path) -> list[Path]:
+    """Write a PNG of every map of both views, an overview sheet per view, the shadow
+    map at the first frame's time over that frame, and ``prepare.txt``."""
+    from .geometry import RayCaster, sun_visibility
+    from .io.frames import read_frame_codes
+    from .solar import sun_direction
+
+    out_dir = Path(out_dir)
+    written = []
+    for view_name, view in (("envmap", prep.envmap), ("camera", prep.camera)):
+        images = map_images(view)
+        for name, img in images.items():
+            p = out_dir / f"{view_name}_{name}.png"
+            write_png(p, img)
+            written.append(p)
+        p = out_dir / f"{view_name}_maps.png"
+        overview_figure(images, p, f"{view_name} maps")
+        written.append(p)
+    pano = scene.envmap.radiance
+    write_png(out_dir / "envmap_radiance.png", SRGB.encode(pano / max(float(np.percentile(pano, 99)), 1e-9) * 0.8))
+    # alignment check: the computed shadow over the first frame
+    first = scene.frames.frames[0]
+    codes, linear = read_frame_codes(first, scene.frames.video)
+    frame_linear = codes if linear else scene.camera.transfer.decode(codes)
+    sun = sun_direction([first.time], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
+    cam = prep.camera
+    surface = np.isfinite(cam.depth)
+    s = np.full(surface.shape, np.nan, np.float32)
+    if surface.any():
+        caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
+        s[surface] = sun_visibility(caster, cam.position[surface], cam.normal[surface], sun)
+    p = out_dir / "shadow_over_frame0.png"
+    write_png(p, shadow_overlay(frame_linear, s))
+    written.append(p)
+    lines = [f"sunlit prepare report for {scene.root}",
+             f"sun irradiance at capture ({prep.sun_irradiance_source}): "
+             + ", ".join(f"{x:.4g}" for x in prep.sun_irradiance),
+             f"sun direction at capture (ENU): " + ", ".join(f"{x:.4f}" for x in prep.sun_dir_capture)]
+    for k, v in prep.info.items():
+        lines.append(f"{k}: {v}")
+    write_text(out_dir / "prepare.txt", "\n".join(lines) + "\n")
+    return written

@@ -1,0 +1,40 @@
+"""Shared fixtures: a seeded RNG, the committed courtyard bundle, a scratch copy of it."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+COURTYARD = REPO / "examples" / "courtyard"
+
+
+def pytest_addoption(parser):
+    parser.addoption("--regenerate-fixtures", action="store_true",
+                     help="re-render the Mitsuba fixtures before the tests (slow)")
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def courtyard(request) -> Path:
+    if request.config.getoption("--regenerate-fixtures"):
+        import subprocess
+        import sys
+
+        subprocess.run([sys.executable, str(REPO / "tools" / "render_fixture.py"), str(COURTYARD)], check=True)
+    return COURTYARD
+
+
+@pytest.fixture
+def bundle_copy(tmp_path, courtyard) -> Path:
+    """A writable copy of the courtyard bundle (without its cache)."""
+    dst = tmp_path / "bundle"
+    shutil.copytree(courtyard, dst, ignore=shutil.ignore_patterns(".sunlit"))
+    return dst
