@@ -400,6 +400,15 @@ def _view_points(maps_pos, maps_norm):
     return surface, maps_pos[surface].astype(np.float64), maps_norm[surface].astype(np.float64)
 
 
+def _node_of(nodes: Nodes, points: NDArray, normals: NDArray) -> NDArray[np.int64]:
+    """Node of each surface point: its voxel's node, else the nearest node facing the same way."""
+    idx = nodes.lookup(nodes.layout.keys(points, normals))
+    lost = idx < 0
+    if lost.any():
+        idx[lost] = nodes.nearest(points[lost], normals[lost])
+    return idx
+
+
 def _denoise_points(values: NDArray, surface: NDArray[np.bool_], position: NDArray, normal: NDArray,
                     footprint: NDArray, *, wrap: bool = False) -> NDArray[np.float32]:
     """:func:`~sunlit.geometry.denoise_map` for values given at the surface pixels only."""
@@ -446,9 +455,9 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
             transfers[name] = gather(caster, pts, nrm, nodes, opts.sky_rays, rng, progress=advance)
 
     env_node = np.full(env_surface.shape, -1, dtype=np.int64)
-    env_node[env_surface] = nodes.lookup(layout.keys(env_p, env_n))
+    env_node[env_surface] = _node_of(nodes, env_p, env_n)
     cam_node = np.full(cam_surface.shape, -1, dtype=np.int64)
-    cam_node[cam_surface] = nodes.lookup(layout.keys(cam_p, cam_n))
+    cam_node[cam_surface] = _node_of(nodes, cam_p, cam_n)
 
     with steps.step("sun visibility at capture"):
         sun_dir = sun_direction([env.captured_at], lat, lon, elev)[0]

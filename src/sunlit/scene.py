@@ -473,7 +473,7 @@ def load_scene(path: str | Path) -> Scene:
         For any problem, naming the file and key (SPEC §4).
     """
     path = Path(path)
-    f = (path / SCENE_FILE) if path.is_dir() else path
+    f = path if (path.suffix == ".toml" and not path.is_dir()) else path / SCENE_FILE
     if not f.is_file():
         raise InputError(f, None, "scene file not found")
     root = f.parent.resolve()

@@ -31,8 +31,8 @@ from numpy.typing import NDArray
 from .geometry import RayCaster, hemisphere_gather
 from .io.meshes import Mesh
 
-SKY_BINS_ROWS = 45          # 4 degree bins over the whole sphere
-SKY_BINS_COLS = 90
+SKY_BINS_ROWS = 44          # ~4 degree bins over the whole sphere; even, so a row edge is the horizon
+SKY_BINS_COLS = 88
 
 
 # ---------------------------------------------------------------- sky bins
@@ -275,7 +275,7 @@ def gather(caster: RayCaster, points: NDArray, normals: NDArray, nodes: Nodes, n
         hp, hn = hit_points[~miss], hits.normal[~miss]
         node = nodes.lookup(nodes.layout.keys(hp, hn))
         miss_key = node < 0
-        if miss_key.any():
+        if miss_key.any():   # the voxel holds no node (a sliver of surface): the nearest one facing the same way
             node[miss_key] = nodes.nearest(hp[miss_key], hn[miss_key])
         ok = node >= 0
         rows_hit = local[~miss]

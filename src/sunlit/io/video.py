@@ -43,19 +43,90 @@ def probe_video(path: str | Path) -> VideoInfo:
     return VideoInfo(width, height, count, fps)
 
 
+def _tag(value, default):
+    """A frame's colour tag, or ``default`` where the stream leaves it unspecified."""
+    number = int(value) if value is not None else 0
+    return default if number in (0, 2) else number   # 0 reserved/unknown, 2 unspecified
+
+
 def iter_video_codes(path: str | Path) -> Iterator[NDArray[np.float32]]:
     """Decoded frames as RGB code values in [0, 1], (H, W, 3) float32.
 
-    Conversion uses the stream's tagged matrix and range (FFmpeg's swscale
-    defaults to BT.601 for untagged SD and BT.709 is forced for untagged
-    streams here).
+    Converted with the stream's tagged matrix and range; an untagged stream
+    is taken as BT.709, limited range (SPEC §3).
     """
     import av
 
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         for frame in container.decode(stream):
-            colorspace = frame.colorspace if frame.colorspace not in (0, 2) else 1  # unspecified -> BT.709
-            rgb = frame.to_ndarray(format="rgb24", src_colorspace=colorspace,
-                                   src_color_range=frame.color_range or 1)
+            matrix = _tag(frame.colorspace, 1)            # 1 = BT.709
+            rng = int(frame.color_range) if int(frame.color_range or 0) in (1, 2) else 1  # 1 = limited
+            rgb = frame.reformat(format="rgb24", src_colorspace=matrix, src_color_range=rng,
+                                 dst_color_range=2).to_ndarray()
             yield rgb.astype(np.float32) / np.float32(255.0)
+
+
+class VideoWriter:
+    """H.264 MP4, yuv420p, BT.709 limited range, tagged (SPEC §3).
+
+    ``with VideoWriter(path, fps) as w: w.write(codes)`` with code values in
+    [0, 1] or uint8, (H, W, 3) RGB. Written to a temporary file and renamed
+    on close, so an interrupted run never leaves a broken file behind.
+    """
+
+    def __init__(self, path: str | Path, fps: float, *, crf: int = 18):
+        self.path = Path(path)
+        self.fps = fps
+        self.crf = crf
+        self._ctx = None
+        self._container = None
+        self._stream = None
+
+    def __enter__(self):
+        from .atomic import atomic_path
+
+        self._ctx = atomic_path(self.path)
+        tmp = self._ctx.__enter__()
+        import av
+
+        self._container = av.open(str(tmp), mode="w", format="mp4")
+        return self
+
+    def write(self, codes: NDArray) -> None:
+        import av
+        from fractions import Fraction
+
+        img = np.asarray(codes)
+        if img.dtype != np.uint8:
+            img = np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+        h, w = img.shape[:2]
+        if self._stream is None:
+            rate = Fraction(self.fps).limit_denominator(1001)
+            s = self._container.add_stream("libx264", rate=rate)
+            s.width, s.height = w - w % 2, h - h % 2
+            s.pix_fmt = "yuv420p"
+            s.options = {"crf": str(self.crf)}
+            cc = s.codec_context
+            cc.colorspace, cc.color_range = 1, 1
+            cc.color_primaries, cc.color_trc = 1, 1
+            self._stream = s
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img[: self._stream.height, : self._stream.width]),
+                                           format="rgb24")
+        frame = frame.reformat(format="yuv420p", dst_colorspace=1, dst_color_range=1)
+        for packet in self._stream.encode(frame):
+            self._container.mux(packet)
+
+    def __exit__(self, exc_type, exc, tb):
+        try:
+            if self._stream is not None:
+                for packet in self._stream.encode():
+                    self._container.mux(packet)
+            self._container.close()
+        finally:
+            ctx, self._ctx = self._ctx, None
+            if exc_type is None:
+                ctx.__exit__(None, None, None)
+            else:
+                ctx.__exit__(exc_type, exc, tb)
+        return False

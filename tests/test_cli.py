@@ -1,0 +1,54 @@
+import subprocess
+import sys
+
+import pytest
+
+from sunlit.cli import build_parser, main
+
+COMMANDS = ["prepare", "estimate", "run", "view", "eval", "demo", "bench"]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_subcommand_has_help(command):
+    result = subprocess.run([sys.executable, "-m", "sunlit", command, "--help"], capture_output=True, text=True)
+    assert result.returncode == 0
+    assert "usage: sunlit" in result.stdout
+
+
+def test_stages_not_built_yet_say_so_with_exit_code_1(capsys, courtyard):
+    assert main(["estimate", str(courtyard)]) == 1
+    assert "not implemented yet" in capsys.readouterr().err
+
+
+def test_missing_scene_is_exit_code_2(tmp_path, capsys):
+    assert main(["prepare", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "scene.toml" in err[0] and "not found" in err[0]
+
+
+def test_argument_errors_are_exit_code_2():
+    with pytest.raises(SystemExit) as info:
+        build_parser().parse_args(["bench", "everything"])
+    assert info.value.code == 2
+
+
+@pytest.mark.slow
+def test_prepare_cli_writes_the_outputs_and_reuses_its_cache(bundle_copy, tmp_path):
+    cache = tmp_path / "cache"
+    args = [sys.executable, "-m", "sunlit", "prepare", str(bundle_copy), "--cache", str(cache), "--quiet"]
+    first = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr
+    assert "sun irradiance at capture (estimated)" in first.stdout
+    assert (cache / "prepare.json").is_file() and (cache / "maps" / "camera_albedo.exr").is_file()
+    second = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0 and "cache is current" in second.stdout
+
+
+def test_bench_prepare_smoke(tmp_path):
+    # a benchmark run on a tiny site: checks the harness works, asserts nothing about speed
+    out = tmp_path / "bench.json"
+    assert main(["bench", "prepare", "--small", "--repeats", "1", "--out", str(out)]) == 0
+    import json
+
+    record = json.loads(out.read_text())
+    assert record["prepare_median_s"] > 0 and record["ray_casting"]["all_cores"]["rays_per_s"] > 0
