@@ -46,13 +46,16 @@ def synthetic_site(folder: Path, *, pano_height: int = 512, width: int = 640, he
         b = trimesh.creation.box(extents=ext).subdivide_to_size(1.5)
         b.apply_translation(centre)
         parts.append(b)
+    # statue-like dense spheres bring the count up to the target
     count = sum(len(p.faces) for p in parts)
-    sub = 1
-    while 20 * 4 ** sub * 1.0 < max(1000, target_triangles - count):
-        sub += 1
-    sphere = trimesh.creation.icosphere(subdivisions=sub - 1, radius=1.2)
-    sphere.apply_translation([2.0, 4.0, 1.2])
-    parts.append(sphere)
+    k = 0
+    while count < target_triangles:
+        sub = 5 if target_triangles - count >= 20480 else max(1, int(np.log(max(target_triangles - count, 80) / 20) / np.log(4)))
+        sphere = trimesh.creation.icosphere(subdivisions=sub, radius=1.0)
+        sphere.apply_translation([2.0 + 3.0 * (k % 4), 4.0 + 3.0 * (k // 4), 1.0])
+        parts.append(sphere)
+        count += len(sphere.faces)
+        k += 1
     mesh = trimesh.util.concatenate(parts)
     save_mesh(folder / "geometry.ply", Mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces, dtype=np.int64)))
     # a panorama: sky gradient, surfaces lit by sun + constant sky, sun clipped

@@ -6,7 +6,7 @@ All rays are cast in chunks; numpy ray generation is vectorised per chunk.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -185,32 +185,48 @@ def stratified_cosine_directions(normals: NDArray, n_rays: int,
 
 def hemisphere_gather(caster: RayCaster, points: NDArray, normals: NDArray, n_rays: int,
                       rng: np.random.Generator,
-                      consume: Callable[[NDArray, NDArray, NDArray, Hits, NDArray], None],
-                      *, progress: Callable[[int], None] | None = None) -> None:
+                      consume: Callable[[NDArray, NDArray, NDArray, Hits], Any],
+                      *, progress: Callable[[int], None] | None = None, threads: int = 2) -> list[Any]:
     """Cast ``n_rays`` cosine-distributed rays from every point, in chunks.
 
-    For each chunk calls ``consume(point_index, ray_dirs, hit_points, hits,
-    origins)`` with flat arrays over the chunk's rays: ``point_index`` (R,)
-    the index of the ray's point; ``ray_dirs`` (R, 3); ``hit_points`` (R, 3)
-    (NaN on a miss); ``hits`` the :class:`Hits`.
+    Each chunk is handed to ``consume(point_index, ray_dirs, hit_points,
+    hits)`` with flat arrays over the chunk's rays: ``point_index`` (R,) the
+    index of the ray's point; ``ray_dirs`` (R, 3); ``hit_points`` (R, 3)
+    (NaN on a miss); ``hits`` the :class:`Hits`. Chunks run on ``threads``
+    threads (numpy and Embree release the GIL, so ray generation overlaps
+    tracing); the results of ``consume`` come back in chunk order. Each
+    chunk has its own random stream spawned from ``rng``: the result does
+    not depend on the thread count.
 
     Parameters
     ----------
     points, normals : (N, 3) float
         Surface points and unit normals facing the side to integrate over.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     n = len(points)
     per_chunk = max(1, CHUNK_RAYS // n_rays)
-    for s in range(0, n, per_chunk):
+    starts = list(range(0, n, per_chunk))
+    streams = rng.spawn(len(starts)) if starts else []
+
+    def work(k: int):
+        s = starts[k]
         e = min(n, s + per_chunk)
-        dirs = stratified_cosine_directions(normals[s:e], n_rays, rng).reshape(-1, 3)
+        dirs = stratified_cosine_directions(normals[s:e], n_rays, streams[k]).reshape(-1, 3)
         origins = np.repeat(caster.offset(points[s:e], normals[s:e]).astype(np.float32), n_rays, axis=0)
         hits = caster.cast(origins, dirs)
-        hit_points = origins + dirs * hits.distance[:, None]
+        hit_points = origins + dirs * np.where(hits.hit, hits.distance, np.nan)[:, None]
         index = np.repeat(np.arange(s, e), n_rays)
-        consume(index, dirs, hit_points, hits, origins)
+        out = consume(index, dirs, hit_points, hits)
         if progress is not None:
             progress(e - s)
+        return out
+
+    if threads <= 1 or len(starts) <= 1:
+        return [work(k) for k in range(len(starts))]
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        return list(pool.map(work, range(len(starts))))
 
 
 def sky_visibility(caster: RayCaster, points: NDArray, normals: NDArray, *, n_rays: int = 128,
@@ -232,13 +248,13 @@ def sky_visibility(caster: RayCaster, points: NDArray, normals: NDArray, *, n_ra
         at distance ``d`` from a long wall of height ``h``.
     """
     rng = rng if rng is not None else np.random.default_rng(0)
-    counts = np.zeros(len(points), dtype=np.int64)
 
-    def consume(index, dirs, _hp, hits, _o):
+    def consume(index, dirs, _hp, hits):
         sky = ~hits.hit & (dirs[:, 2] > 0)
-        counts[:] += np.bincount(index[sky], minlength=len(points))
+        return np.bincount(index[sky], minlength=len(points))
 
-    hemisphere_gather(caster, points, normals, n_rays, rng, consume)
+    counts = sum(hemisphere_gather(caster, np.asarray(points, np.float64), np.asarray(normals, np.float64),
+                                   n_rays, rng, consume), np.zeros(len(points), np.int64))
     return (counts / n_rays).astype(np.float32)
 
 
@@ -309,8 +325,7 @@ def cast_view(caster: RayCaster, origin: NDArray, directions: NDArray) -> tuple[
     d = directions.reshape(-1, 3).astype(np.float32)
     o = np.broadcast_to(np.asarray(origin, dtype=np.float32), d.shape)
     hits = caster.cast(o, d)
-    pos = (o + d * hits.distance[:, None]).astype(np.float32)
-    pos[~hits.hit] = np.nan
+    pos = (o + d * np.where(hits.hit, hits.distance, np.nan)[:, None]).astype(np.float32)
     return pos.reshape(shape + (3,)), hits.normal.reshape(shape + (3,)), hits.distance.reshape(shape)
 
 

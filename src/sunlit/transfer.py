@@ -149,15 +149,19 @@ class Nodes:
     def __len__(self) -> int:
         return len(self.keys)
 
+    def tree(self):
+        """A k-d tree over the node positions (built once)."""
+        if getattr(self, "_tree", None) is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.position)
+        return self._tree
+
     def nearest(self, points: NDArray, normals: NDArray, *, k: int = 8) -> NDArray[np.int64]:
         """Nearest node facing the same way (normal within ~45 degrees) within
         two voxels, else -1: the fallback when a point's own voxel holds no node."""
-        from scipy.spatial import cKDTree
-
-        if getattr(self, "_tree", None) is None:
-            self._tree = cKDTree(self.position)
         k = min(k, len(self))
-        dist, idx = self._tree.query(points, k=k, workers=-1)
+        dist, idx = self.tree().query(points, k=k, workers=1)
         dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
         limit = 2.0 * np.sqrt(3.0) * self.layout.voxel_size(self.layout.distance(points))
         agree = (np.einsum("ikj,ij->ik", self.normal[idx], normals) > 0.7) & (dist < limit[:, None])
@@ -261,17 +265,14 @@ def gather(caster: RayCaster, points: NDArray, normals: NDArray, nodes: Nodes, n
     n_points = len(points)
     n_bins = SKY_BINS_ROWS * SKY_BINS_COLS
     weight = np.float32(1.0 / n_rays)
-    sky_parts, hit_parts = [], []
-    lost = np.zeros(n_points, dtype=np.float32)
-    done = [0]
+    nodes.tree()   # build the fallback search tree once, before the threads share it
 
-    def consume(index, dirs, hit_points, hits, _origins):
+    def consume(index, dirs, hit_points, hits):
         s, e = int(index[0]), int(index[-1]) + 1
         local = index - s
         miss = ~hits.hit
-        sky_parts.append(sp.csr_matrix(
-            (np.full(int(miss.sum()), weight), (local[miss], sky_bin_index(dirs[miss]))),
-            shape=(e - s, n_bins), dtype=np.float32))
+        sky = sp.csr_matrix((np.full(int(miss.sum()), weight), (local[miss], sky_bin_index(dirs[miss]))),
+                            shape=(e - s, n_bins), dtype=np.float32)
         hp, hn = hit_points[~miss], hits.normal[~miss]
         node = nodes.lookup(nodes.layout.keys(hp, hn))
         miss_key = node < 0
@@ -279,18 +280,18 @@ def gather(caster: RayCaster, points: NDArray, normals: NDArray, nodes: Nodes, n
             node[miss_key] = nodes.nearest(hp[miss_key], hn[miss_key])
         ok = node >= 0
         rows_hit = local[~miss]
-        hit_parts.append(sp.csr_matrix((np.full(int(ok.sum()), weight), (rows_hit[ok], node[ok])),
-                                       shape=(e - s, len(nodes)), dtype=np.float32))
-        if (~ok).any():
-            lost[s:e] += np.bincount(rows_hit[~ok], minlength=e - s).astype(np.float32) * weight
-        done[0] = e
+        hit = sp.csr_matrix((np.full(int(ok.sum()), weight), (rows_hit[ok], node[ok])),
+                            shape=(e - s, len(nodes)), dtype=np.float32)
+        lost = np.bincount(rows_hit[~ok], minlength=e - s).astype(np.float32) * weight
+        return sky, hit, lost
 
-    hemisphere_gather(caster, np.asarray(points, dtype=np.float64), np.asarray(normals, dtype=np.float64),
-                      n_rays, rng, consume, progress=progress)
-    if not sky_parts:
-        empty = sp.csr_matrix((0, n_bins), dtype=np.float32)
-        return Transfer(empty, sp.csr_matrix((0, len(nodes)), dtype=np.float32), lost)
-    return Transfer(sp.vstack(sky_parts, format="csr"), sp.vstack(hit_parts, format="csr"), lost)
+    parts = hemisphere_gather(caster, np.asarray(points, dtype=np.float64), np.asarray(normals, dtype=np.float64),
+                              n_rays, rng, consume, progress=progress)
+    if not parts:
+        return Transfer(sp.csr_matrix((0, n_bins), dtype=np.float32),
+                        sp.csr_matrix((0, len(nodes)), dtype=np.float32), np.zeros(0, np.float32))
+    return Transfer(sp.vstack([p[0] for p in parts], format="csr"), sp.vstack([p[1] for p in parts], format="csr"),
+                    np.concatenate([p[2] for p in parts]))
 
 
 # ---------------------------------------------------------------- light transport
