@@ -38,7 +38,7 @@ bench: install
 	$(VENV)/bin/sunlit bench prepare --out benchmarks/results/prepare.json
 
 fixtures: install
-	$(PY) tools/render_fixture.py examples/courtyard --pano-height 256 --pano-spp 1024 --frame-spp 256 --frames 3
+	$(PY) tools/render_fixture.py examples/courtyard --pano-height 256 --pano-spp 1024 --frame-spp 256 --frames 36
 
 clean:
 	rm -rf sunlit-demo .pytest_cache examples/*/.sunlit

@@ -153,5 +153,6 @@ def test_replace_sun_fills_the_clipped_disc_from_its_rim():
     fixed, replaced, clipped = replace_sun(radiance, sky, sun)
     assert replaced[disc].all() and clipped[disc].all()
     np.testing.assert_allclose(fixed[disc], truth[disc], rtol=0.05)
-    bins = sky_bin_radiance(fixed, sky)
+    bins, seen = sky_bin_radiance(fixed, sky)
     assert np.all(np.isfinite(bins)) and bins.max() < 0.2
+    assert seen.all()   # a panorama of sky only: every bin is measured

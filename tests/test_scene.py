@@ -30,9 +30,9 @@ def test_loads_the_courtyard(courtyard):
     scene = load_scene(courtyard)
     assert scene.site.timezone == "Europe/Copenhagen"
     assert scene.envmap.radiance.shape == (256, 512, 3) and scene.envmap.radiance.dtype == np.float32
-    assert scene.camera.camera.width == 320 and len(scene.frames.frames) == 3
+    assert scene.camera.camera.width == 320 and len(scene.frames.frames) == 36
     assert scene.frames.frames[0].time.utcoffset().total_seconds() == 7200
-    assert [f.index for f in scene.frames.frames] == [0, 1, 2]
+    assert [f.index for f in scene.frames.frames] == list(range(36))
     assert scene.envmap.diffuse_mask.dtype == bool and not scene.envmap.diffuse_mask.all()
     assert len(scene.mesh.faces) > 0
     # load_scene accepts the .toml path too

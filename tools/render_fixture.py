@@ -35,14 +35,19 @@ from sunlit.io.meshes import Mesh, save_mesh  # noqa: E402
 from sunlit.solar import sun_direction  # noqa: E402
 
 SITE = {"latitude": 57.0488, "longitude": 9.9217, "elevation_m": 10.0, "timezone": "Europe/Copenhagen"}
-ENVMAP_POSITION = np.array([0.0, 0.0, 1.6])
+ENVMAP_POSITION = np.array([1.5, 6.0, 1.6])
 CAPTURED_AT = "2005-05-27T16:30:00+02:00"
 SUN_IRRADIANCE = np.array([3.0, 2.85, 2.6])   # sun irradiance at capture, panorama units
 CLIP_LEVEL = 6.0                               # the capture's saturation radiance
 CLIP_RADIUS_DEG = 3.0                          # sun disc plus glow that saturates
-CAMERA = {"width": 320, "height": 240, "fov_deg": 62.0, "position": [-4.0, -15.0, 4.5],
-          "look_at": [1.0, 2.0, 1.2], "up": [0.0, 0.0, 1.0]}
+CAMERA = {"width": 320, "height": 240, "fov_deg": 62.0, "position": [10.0, 17.0, 4.5],
+          "look_at": [-0.5, 3.0, 0.8], "up": [0.0, 0.0, 1.0]}
 SKY_HEIGHT = 256
+
+
+CAR_SIZE = np.array([4.4, 1.8, 1.45])          # a car-sized box, in neither the geometry nor the panorama
+CAR_ALBEDO = [0.55, 0.07, 0.05]
+BASE_GAIN = 0.7
 
 
 @dataclass
@@ -50,7 +55,13 @@ class FrameSpec:
     time: datetime
     sun_scale: float = 1.0     # cloud: fraction of the sun's irradiance that gets through
     sky_scale: float = 1.0
-    exposure: float = 1.0      # linear camera gain
+    exposure_stops: float = 0.0
+    car: tuple[float, float] | None = None   # (x, y) of the car's centre on the ground
+
+    @property
+    def exposure(self) -> float:
+        """Linear camera gain: a base of 0.7 (lit plaster well below clipping) times 2^stops."""
+        return float(BASE_GAIN * 2.0 ** self.exposure_stops)
 
 
 def sky_bitmap(sky: fixture_scene.Sky, sun_dir: np.ndarray, height: int = SKY_HEIGHT) -> np.ndarray:
@@ -65,7 +76,8 @@ def sky_irradiance(bitmap: np.ndarray) -> np.ndarray:
     return np.einsum("r,rck->k", w, bitmap.astype(np.float64))
 
 
-def build_scene(mi, parts, tex, sky_bmp, sun_dir, sun_irr, sensor, *, integrator=None, override=None, workdir: Path):
+def build_scene(mi, parts, tex, sky_bmp, sun_dir, sun_irr, sensor, *, integrator=None, override=None, workdir: Path,
+                car=None):
     """A Mitsuba scene dict: every part as a PLY with UVs, textured diffuse or window BSDF."""
     scene = {"type": "scene", "integrator": integrator or {"type": "path", "max_depth": 8},
              "sensor": sensor,
@@ -89,6 +101,10 @@ def build_scene(mi, parts, tex, sky_bmp, sun_dir, sun_irr, sensor, *, integrator
             bsdf = {"type": "diffuse", "reflectance": {"type": "bitmap", "bitmap": mi.Bitmap(tex[part.material]),
                                                       "raw": True, "filter_type": "bilinear", "wrap_mode": "repeat"}}
         scene[part.name] = {"type": "ply", "filename": str(ply), "face_normals": True, "bsdf": bsdf}
+    if car is not None:
+        scene["car"] = {"type": "cube", "to_world": mi.ScalarTransform4f().translate(
+            [float(car[0]), float(car[1]), CAR_SIZE[2] / 2]).scale((CAR_SIZE / 2).tolist()),
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": CAR_ALBEDO}}}
     return scene
 
 
@@ -106,11 +122,37 @@ def clip_sun(pano: np.ndarray, sun_dir: np.ndarray) -> np.ndarray:
     return out
 
 
+# exposure in stops per frame: changes of up to one stop from frame to frame, within +-1 stop
+EXPOSURE_STEPS = [0.0, 0.5, 0.5, -1.0, 0.0, -0.5, 1.0, 0.25, -0.75, 0.5]
+
+
 def default_frames(n: int) -> list[FrameSpec]:
+    """A sunny time-lapse from 13:00 to 15:00 with a cloud over the sun and a car passing by.
+
+    With ``n >= 30``: frames 12-18 under a cloud (the sun at 25 % for five
+    frames, 60 % on the edges, the sky at 90 %), frames 22-29 a car crossing
+    the courtyard, exposure stepping by up to one stop between frames.
+    """
     start = datetime.fromisoformat("2005-05-27T13:00:00+02:00")
     span = timedelta(hours=2)
-    return [FrameSpec(start + span * (i / max(1, n - 1)), exposure=1.0 * 2 ** (0.25 * ((i % 3) - 1)))
-            for i in range(n)]
+    frames = []
+    stops = 0.0
+    for i in range(n):
+        t = start + timedelta(seconds=round(span.total_seconds() * i / max(1, n - 1)))
+        if n > 3:
+            stops = float(np.clip(stops + EXPOSURE_STEPS[i % len(EXPOSURE_STEPS)], -1.0, 1.0)) if i else 0.0
+        else:
+            stops = 0.25 * ((i % 3) - 1)
+        fs = FrameSpec(t, exposure_stops=stops)
+        if n >= 30:
+            if i in (12, 18):
+                fs.sun_scale, fs.sky_scale = 0.6, 0.95
+            elif 13 <= i <= 17:
+                fs.sun_scale, fs.sky_scale = 0.25, 0.9
+            if 22 <= i <= 29:
+                fs.car = (-1.0 + 2.0 * (i - 22), 7.5)
+        frames.append(fs)
+    return frames
 
 
 def main(argv=None) -> int:
@@ -119,7 +161,7 @@ def main(argv=None) -> int:
     ap.add_argument("--pano-height", type=int, default=256)
     ap.add_argument("--pano-spp", type=int, default=1024)
     ap.add_argument("--frame-spp", type=int, default=256)
-    ap.add_argument("--frames", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=36)
     ap.add_argument("--variant", default=None)
     args = ap.parse_args(argv)
     t0 = _time.time()
@@ -182,8 +224,8 @@ def main(argv=None) -> int:
         sdir = sun_direction([fs.time], lat, lon, elev)[0]
         sky_bmp = sky_bitmap(sky, sdir) * fs.sky_scale
         e_sun = SUN_IRRADIANCE * fs.sun_scale
-        radiance = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sdir, e_sun, sensor_c, workdir=work),
-                                        args.frame_spp)[..., :3]
+        radiance = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sdir, e_sun, sensor_c, workdir=work,
+                                                        car=fs.car), args.frame_spp)[..., :3]
         codes = np.rint(srgb.encode(radiance * fs.exposure) * 255.0).astype(np.uint8)
         name = f"frames/{i:04d}.png"
         write_png(out / name, codes)
@@ -191,7 +233,8 @@ def main(argv=None) -> int:
         truth_frames.append({"file": name, "time": fs.time.isoformat(), "sun_direction": sdir.tolist(),
                              "direct": (fs.exposure * e_sun).tolist(),
                              "ambient": (fs.exposure * sky_irradiance(sky_bmp)).tolist(),
-                             "exposure": fs.exposure, "sun_scale": fs.sun_scale})
+                             "exposure_stops": fs.exposure_stops, "sun_scale": fs.sun_scale,
+                             "sky_scale": fs.sky_scale, "car": list(fs.car) if fs.car else None})
         print(f"frame {i} ({fs.time.isoformat()}) in {_time.time() - tf:.0f} s", flush=True)
     (out / "frames.csv").write_text("\n".join(rows) + "\n")
     truth = {"frames": truth_frames, "envmap_albedo": "truth/envmap_albedo.exr",

@@ -168,3 +168,92 @@ def bench_prepare(*, repeats: int = 3, out: Path | None = None, small: bool = Fa
         write_text(out, json.dumps(result, indent=2) + "\n")
         print(f"results written to {out}")
     return 0
+
+
+def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = False) -> int:
+    """Per-frame estimation at 640x480 (masks at the samples, test, derivation), and the sun-move update.
+
+    Frames are made in memory by sunlit's own forward model (speed only; the
+    accuracy is measured against Mitsuba by ``sunlit eval``), so decoding is
+    excluded. Baseline in the same run: a plain least-squares solve over every
+    accepted pixel of the frame (no sampling), as a full-image estimator would do.
+    """
+    from dataclasses import replace
+
+    from .estimate import solve_light
+    from .io.images import Transfer
+    from .pipeline import make_estimator
+    from .prepare import prepare
+    from .scene import load_scene
+    from .solar import sun_direction
+
+    config = (dict(pano_height=64, width=160, height=120, target_triangles=20_000, sky_rays=32) if small
+              else dict(pano_height=256, width=640, height=480, target_triangles=200_000, sky_rays=128))
+    n_frames = 10 if small else 40
+    with tempfile.TemporaryDirectory(prefix="sunlit-bench-") as tmp:
+        folder = synthetic_site(Path(tmp) / "site", **config)
+        scene = load_scene(folder)
+        print(f"benchmark site: {len(scene.mesh.faces)} triangles, camera {config['width']}x{config['height']}, "
+              f"{config['sky_rays']} sky rays; preparing (not timed) ...", flush=True)
+        prep, _ = prepare(scene, cache_dir=Path(tmp) / "cache", progress=False, report=False)
+        t0 = scene.frames.frames[0].time
+        sun = sun_direction([t0], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
+        est = make_estimator(scene, prep)
+        est.update_sun(sun, force=True)
+        # a frame from the model itself: known light, known exposure
+        srgb = Transfer("srgb")
+        pa, pd = np.array([0.1, 0.12, 0.16]), np.array([1.0, 0.96, 0.88])
+        surface = np.isfinite(prep.camera.depth)
+        h, w = surface.shape
+        irr = est.model.terms(sun)["camera"].irradiance(pa, pd)
+        lin = np.zeros((h, w, 3), np.float32)
+        lin[surface] = np.nan_to_num(prep.camera.albedo[surface]) / np.pi * irr
+        codes = np.rint(srgb.encode(lin) * 255.0) / 255.0
+        codes = codes.astype(np.float32)
+        # warm up, then frames where the sun has not moved past the tolerance
+        est.process(codes, sun)
+        test_only, derive = [], []
+        for k in range(n_frames):
+            t = time.perf_counter()
+            rec = est.process(codes, sun)
+            (derive if rec["updated"] != "none" else test_only).append(time.perf_counter() - t)
+        # frames that must re-derive: the exposure jumps every frame (unknown to sunlit)
+        for k in range(n_frames):
+            c = np.clip(codes * (1.3 if k % 2 else 0.8), 0, 1).astype(np.float32)
+            t = time.perf_counter()
+            rec = est.process(c, sun)
+            (derive if rec["updated"] != "none" else test_only).append(time.perf_counter() - t)
+        # baseline: plain least squares over every accepted pixel of the frame
+        base = []
+        all_idx = np.arange(len(est.pool))
+        for _ in range(max(3, repeats)):
+            t = time.perf_counter()
+            ok, _, linear = est.accepted(codes.reshape(-1, 3), all_idx, 1.0)
+            sel = all_idx[ok]
+            solve_light(linear[ok], est.albedo[sel], est.ambient_coef[sel], est.direct_coef[sel], robust=False)
+            base.append(time.perf_counter() - t)
+        # sun-move updates: camera sun visibility, kappa and the transfer terms b_a, b_d
+        moves = []
+        times = [t0.replace(minute=(t0.minute + 2 * (k + 1)) % 60) for k in range(max(3, repeats))]
+        suns = sun_direction(times, scene.site.latitude, scene.site.longitude, scene.site.elevation_m)
+        for s in suns:
+            t = time.perf_counter()
+            est.update_sun(s, force=True)
+            moves.append(time.perf_counter() - t)
+    med = {k: (statistics.median(v) * 1e3 if v else float("nan"))
+           for k, v in (("test_only_ms", test_only), ("derivation_ms", derive), ("baseline_full_lsq_ms", base),
+                        ("sun_move_ms", moves))}
+    print(f"estimate per frame at {config['width']}x{config['height']} (decoding excluded), median over frames:")
+    print(f"  test passes, no derivation : {med['test_only_ms']:7.2f} ms  ({len(test_only)} frames)")
+    print(f"  test fails, derivation     : {med['derivation_ms']:7.2f} ms  ({len(derive)} frames; target <= 5 ms)")
+    print(f"  baseline: plain LSQ over all accepted pixels: {med['baseline_full_lsq_ms']:7.2f} ms")
+    print(f"sun-move update (sun visibility, kappa, b_a, b_d): {med['sun_move_ms']:7.1f} ms "
+          f"({len(moves)} updates; target <= 500 ms)")
+    result = {"benchmark": "estimate", "config": config, "medians": med, "frames": {"test_only": len(test_only),
+              "derivation": len(derive)}, "machine": platform.platform(), "cpus": __import__("os").cpu_count()}
+    if out is not None:
+        from .io.atomic import write_text
+
+        write_text(out, json.dumps(result, indent=2) + "\n")
+        print(f"results written to {out}")
+    return 0

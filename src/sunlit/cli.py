@@ -14,10 +14,9 @@ from . import __version__
 from .validate import InputError
 
 NOT_YET = {
-    "estimate": "issue #3 (online light estimation)",
-    "eval": "issue #3 (evaluation against truth.json)",
     "run": "issue #4 (re-lighting, probes and compositing)",
     "view": "issue #5 (web viewer)",
+    "bench run": "issue #4 (re-lighting, probes and compositing)",
 }
 
 
@@ -60,7 +59,65 @@ def cmd_prepare(args) -> int:
     return 0
 
 
+def _estimation_options(scene, args):
+    from dataclasses import replace
+
+    opts = scene.estimation
+    changes = {}
+    if getattr(args, "model", None):
+        changes["model"] = args.model
+    if getattr(args, "filter", None):
+        changes["filter"] = args.filter
+    if getattr(args, "filter_strength", None) is not None:
+        if not 0.0 <= args.filter_strength <= 1.0:
+            raise InputError(None, "--filter-strength", f"expected a value in [0, 1], got {args.filter_strength}")
+        changes["filter_strength"] = args.filter_strength
+    return replace(opts, **changes)
+
+
+def _print_estimate_summary(rows, out: Path) -> None:
+    from collections import Counter
+
+    statuses = Counter(r["status"] for r in rows)
+    print(f"estimated {len(rows)} frames: " + ", ".join(f"{n} {s}" for s, n in sorted(statuses.items())))
+    for r in rows:
+        if r["status"] != "ok" and r.get("advice"):
+            print(f"  frame {r['frame']}: {r['status']}: {r['advice']}")
+    print(f"  {out / 'estimates.csv'}")
+    print(f"  {out / 'estimates.jsonl'}")
+    print(f"  {out / 'estimates.png'}")
+
+
+def cmd_estimate(args) -> int:
+    from .pipeline import run_estimate
+    from .scene import load_scene
+
+    scene = load_scene(args.scene)
+    out = Path(args.out)
+    rows = run_estimate(scene, out, cache_dir=Path(args.cache) if args.cache else None,
+                        albedo_path=args.albedo, options=_estimation_options(scene, args),
+                        progress=not args.quiet, resume=args.resume)
+    _print_estimate_summary(rows, out)
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from .evaluate import run_eval, summary_lines
+    from .scene import load_scene
+
+    scene = load_scene(args.scene)
+    out = Path(args.out)
+    result = run_eval(scene, out, cache_dir=Path(args.cache) if args.cache else None, albedo_path=args.albedo,
+                      options=_estimation_options(scene, args), progress=not args.quiet)
+    print("\n".join(summary_lines(result)))
+    print(f"  {out / 'eval.json'}")
+    print(f"  {out / 'estimates_vs_truth.png'}")
+    return 0
+
+
 def cmd_demo(args) -> int:
+    from .evaluate import run_eval, summary_lines
+    from .pipeline import run_estimate
     from .prepare import prepare
     from .scene import load_scene
 
@@ -69,20 +126,24 @@ def cmd_demo(args) -> int:
     cache_dir = out / "prepared"
     prep, reused = prepare(scene, cache_dir=cache_dir, force=args.force, progress=not args.quiet)
     _print_prepare_summary(scene, prep, cache_dir, reused)
+    rows = run_estimate(scene, out, cache_dir=cache_dir, progress=not args.quiet)
+    _print_estimate_summary(rows, out)
+    result = run_eval(scene, out, cache_dir=cache_dir, progress=not args.quiet)
+    print("against the path-traced truth:")
+    print("  " + "\n  ".join(summary_lines(result)))
     print(f"demo outputs are under {out.resolve()}")
-    print("  (the online stages - estimate, run, view - are not built yet: issues #3, #4, #5)")
+    print("  (re-lighting, compositing and the viewer - sunlit run, sunlit view - are not built yet: issues #4, #5)")
     return 0
 
 
 def cmd_bench(args) -> int:
-    if args.stage != "prepare":
-        print(f"sunlit bench {args.stage}: not implemented yet ({NOT_YET['estimate' if args.stage == 'estimate' else 'run']})",
-              file=sys.stderr)
+    if args.stage == "run":
+        print(f"sunlit bench run: not implemented yet ({NOT_YET['bench run']})", file=sys.stderr)
         return 1
-    from .bench import bench_prepare
+    from .bench import bench_estimate, bench_prepare
 
-    return bench_prepare(repeats=args.repeats, out=Path(args.out) if args.out else None,
-                         small=args.small)
+    bench = bench_prepare if args.stage == "prepare" else bench_estimate
+    return bench(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small)
 
 
 def cmd_not_yet(args) -> int:
@@ -104,9 +165,24 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--quiet", action="store_true", help="no progress bars")
     sp.set_defaults(func=cmd_prepare)
 
-    for name, text in (("estimate", "online stage: Pa and Pd per frame"),
-                       ("run", "estimate, re-light, shade and composite a sequence"),
-                       ("view", "web viewer"), ("eval", "metrics against truth.json")):
+    for name, text, func in (("estimate", "online stage: Pa and Pd per frame (estimates.csv, .jsonl, .png)",
+                              cmd_estimate),
+                             ("eval", "metrics against the bundle's truth.json (eval.json); estimates first "
+                              "when DIR has none", cmd_eval)):
+        s = sub.add_parser(name, help=text)
+        s.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
+        s.add_argument("--out", required=True, metavar="DIR", help="output folder")
+        s.add_argument("--cache", metavar="DIR", help="prepare cache folder (default SCENE/.sunlit)")
+        s.add_argument("--model", choices=("gi", "thesis"), help="light model (default [estimation] model, gi)")
+        s.add_argument("--albedo", metavar="EXR", help="camera albedo map to use instead of the recovered one "
+                       "(e.g. a fixture's truth/camera_albedo.exr)")
+        s.add_argument("--filter", choices=("off", "ema", "kalman"), help="temporal filter on log Pa, log Pd/Pa")
+        s.add_argument("--filter-strength", type=float, metavar="S", help="filter strength in [0, 1]")
+        s.add_argument("--quiet", action="store_true", help="no progress bars")
+        if name == "estimate":
+            s.add_argument("--resume", action="store_true", help="keep the frames already in DIR and go on")
+        s.set_defaults(func=func)
+    for name, text in (("run", "estimate, re-light, shade and composite a sequence"), ("view", "web viewer")):
         s = sub.add_parser(name, help=f"{text} (not built yet: {NOT_YET[name]})")
         s.add_argument("scene")
         s.add_argument("--out", metavar="DIR")

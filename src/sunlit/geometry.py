@@ -329,15 +329,70 @@ def cast_view(caster: RayCaster, origin: NDArray, directions: NDArray) -> tuple[
     return pos.reshape(shape + (3,)), hits.normal.reshape(shape + (3,)), hits.distance.reshape(shape)
 
 
+def denoise_operator(position: NDArray, normal: NDArray, footprint_m: NDArray | float, *, radius_px: int = 3,
+                     wrap_columns: bool = False, normal_cos: float = 0.9):
+    """The edge-aware smoothing of :func:`denoise_map` as a sparse matrix over the surface pixels.
+
+    Row ``i`` holds the normalised weights of pixel ``i``'s window neighbours
+    on the same surface: Gaussian in 3D distance (sigma = 2 pixel
+    footprints), zero across a normal change or onto sky. Being linear, it
+    can be applied to any per-pixel estimate at the cost of a sparse product.
+
+    Parameters
+    ----------
+    position, normal : (H, W, 3) float
+        World ENU; NaN where sky.
+    footprint_m : (H, W) float or float
+        Size of a pixel on the surface (distance times pixel angle), metres.
+    wrap_columns : bool
+        True for an equirect panorama (columns wrap around in azimuth).
+
+    Returns
+    -------
+    (P, P) scipy.sparse.csr_matrix, float32
+        Over the surface pixels in row-major order (``np.isfinite(position).all(-1)``).
+    """
+    import scipy.sparse as sp
+
+    h, w = position.shape[:2]
+    valid = np.all(np.isfinite(position), axis=-1)
+    order = np.full((h, w), -1, dtype=np.int64)
+    order[valid] = np.arange(int(valid.sum()))
+    pos = np.where(valid[..., None], position, 0.0).astype(np.float32)
+    nrm = np.where(valid[..., None], normal, 0.0).astype(np.float32)
+    fp = np.broadcast_to(np.asarray(footprint_m, dtype=np.float32), (h, w))
+    inv2s2 = 1.0 / (2.0 * (2.0 * np.maximum(fp, 1e-6)) ** 2)
+    rows_i, cols_i, vals = [], [], []
+    rr, cc = np.nonzero(valid)
+    for dy in range(-radius_px, radius_px + 1):
+        for dx in range(-radius_px, radius_px + 1):
+            r2 = rr + dy
+            c2 = (cc + dx) % w if wrap_columns else cc + dx
+            inside = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
+            r2c, c2c = np.clip(r2, 0, h - 1), np.clip(c2, 0, w - 1)
+            other = order[r2c, c2c]
+            ok = inside & (other >= 0)
+            d2 = np.sum((pos[r2c, c2c] - pos[rr, cc]) ** 2, axis=-1)
+            ok &= np.sum(nrm[r2c, c2c] * nrm[rr, cc], axis=-1) > normal_cos
+            wgt = np.exp(-d2 * inv2s2[rr, cc])
+            rows_i.append(order[rr, cc][ok])
+            cols_i.append(other[ok])
+            vals.append(wgt[ok].astype(np.float32))
+    n = int(valid.sum())
+    m = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows_i), np.concatenate(cols_i))), shape=(n, n))
+    norm = np.asarray(m.sum(axis=1)).ravel()
+    inv = np.where(norm > 0, 1.0 / np.maximum(norm, 1e-30), 0.0).astype(np.float32)
+    return (sp.diags(inv) @ m).tocsr().astype(np.float32)
+
+
 def denoise_map(values: NDArray, position: NDArray, normal: NDArray, footprint_m: NDArray | float, *,
                 radius_px: int = 3, wrap_columns: bool = False, normal_cos: float = 0.9) -> NDArray[np.float32]:
     """Edge-aware smoothing of a per-pixel Monte Carlo estimate over the same surface.
 
     Each pixel averages the pixels of a ``(2r+1)^2`` window that lie on the
-    same surface: Gaussian weight in 3D distance (sigma = 2 pixel
-    footprints), and zero weight across a normal change or onto sky. Sky
-    visibility and irradiance vary slowly along a surface, so this trades
-    a little blur for an effective sample count ~ the window's pixel count.
+    same surface (:func:`denoise_operator`). Sky visibility and irradiance
+    vary slowly along a surface, so this trades a little blur for an
+    effective sample count ~ the window's pixel count.
 
     Parameters
     ----------
@@ -358,30 +413,10 @@ def denoise_map(values: NDArray, position: NDArray, normal: NDArray, footprint_m
     squeeze = v.ndim == 2
     if squeeze:
         v = v[..., None]
-    h, w = v.shape[:2]
     valid = np.all(np.isfinite(position), axis=-1) & np.all(np.isfinite(v), axis=-1)
-    pos = np.where(valid[..., None], position, 0.0).astype(np.float32)
-    nrm = np.where(valid[..., None], normal, 0.0).astype(np.float32)
-    val = np.where(valid[..., None], v, 0.0)
-    fp = np.broadcast_to(np.asarray(footprint_m, dtype=np.float32), (h, w))
-    inv2s2 = 1.0 / (2.0 * (2.0 * np.maximum(fp, 1e-6)) ** 2)
-    r = radius_px
-    mode = "wrap" if wrap_columns else "edge"
-
-    def pad(a):
-        a = np.pad(a, ((r, r), (0, 0)) + ((0, 0),) * (a.ndim - 2), mode="edge")
-        return np.pad(a, ((0, 0), (r, r)) + ((0, 0),) * (a.ndim - 2), mode=mode)
-
-    ppos, pnrm, pval, pvalid = pad(pos), pad(nrm), pad(val), pad(valid)
-    acc = np.zeros_like(val)
-    wsum = np.zeros((h, w), dtype=np.float32)
-    for dy in range(-r, r + 1):
-        for dx in range(-r, r + 1):
-            sl = (slice(r + dy, r + dy + h), slice(r + dx, r + dx + w))
-            d2 = np.sum((ppos[sl] - pos) ** 2, axis=-1)
-            same = pvalid[sl] & (np.sum(pnrm[sl] * nrm, axis=-1) > normal_cos)
-            wgt = np.where(same, np.exp(-d2 * inv2s2), 0.0).astype(np.float32)
-            acc += wgt[..., None] * pval[sl]
-            wsum += wgt
-    out = np.where(valid[..., None], acc / np.maximum(wsum, 1e-12)[..., None], np.nan).astype(np.float32)
+    pos = np.where(valid[..., None], position, np.nan)
+    op = denoise_operator(pos, normal, footprint_m, radius_px=radius_px, wrap_columns=wrap_columns,
+                          normal_cos=normal_cos)
+    out = np.full(v.shape, np.nan, dtype=np.float32)
+    out[valid] = op @ v[valid]
     return out[..., 0] if squeeze else out

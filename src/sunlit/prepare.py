@@ -35,7 +35,7 @@ from .tolerances import tol
 from .transfer import (SKY_BINS_COLS, SKY_BINS_ROWS, NodeLayout, Nodes, Transfer, build_nodes, gather,
                        sky_bin_index, upper_bins)
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2
 MAP_NAMES = ("albedo", "normal", "position", "sky_visibility", "sun_visibility")
 
 
@@ -86,6 +86,7 @@ class Prepared:
     node_sun_visibility: NDArray[np.float32]  # (K,) at capture time
     transfer: dict[str, Transfer]             # "envmap", "camera", "nodes"
     sky_bins: NDArray[np.float32]             # (bins, 3) capture radiance per direction bin
+    sky_bins_seen: NDArray[np.bool_]          # (bins,) measured (not filled in)
     sun_dir_capture: NDArray[np.float64]      # (3,)
     sun_irradiance: NDArray[np.float64]       # (3,) panorama units
     sun_irradiance_source: str                # "given" or "estimated"
@@ -156,7 +157,7 @@ def replace_sun(radiance: NDArray[np.float32], sky: NDArray[np.bool_], sun_dir: 
 
 
 def sky_bin_radiance(radiance: NDArray[np.float32], sky: NDArray[np.bool_], *,
-                     heading_deg: float = 0.0) -> NDArray[np.float32]:
+                     heading_deg: float = 0.0) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
     """Mean panorama radiance per direction bin of the transfer cache.
 
     Upper bins average sky pixels only; bins the capture point cannot see
@@ -166,7 +167,9 @@ def sky_bin_radiance(radiance: NDArray[np.float32], sky: NDArray[np.bool_], *,
 
     Returns
     -------
-    (bins, 3) float32
+    radiance : (bins, 3) float32
+    seen : (bins,) bool
+        Bins that hold measured radiance (the rest were filled in).
     """
     h = radiance.shape[0]
     dirs = equirect_directions(h, heading_deg).reshape(-1, 3)
@@ -180,6 +183,7 @@ def sky_bin_radiance(radiance: NDArray[np.float32], sky: NDArray[np.bool_], *,
     out = np.stack([np.bincount(bins[use], weights=flat[use, k] * omega[use], minlength=n_bins)
                     for k in range(3)], axis=1)
     seen = wsum > 0
+    measured = seen.copy()
     out[seen] /= wsum[seen, None]
     grid = out.reshape(SKY_BINS_ROWS, SKY_BINS_COLS, 3)
     seen = seen.reshape(SKY_BINS_ROWS, SKY_BINS_COLS)
@@ -198,7 +202,7 @@ def sky_bin_radiance(radiance: NDArray[np.float32], sky: NDArray[np.bool_], *,
         else:
             grid[r] = grid[r - 1] if r > 0 else fallback
         seen[r] = True
-    return grid.reshape(-1, 3).astype(np.float32)
+    return grid.reshape(-1, 3).astype(np.float32), measured
 
 
 # ---------------------------------------------------------------- sun irradiance
@@ -470,7 +474,7 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
     with steps.step("sun and sky of the capture"):
         sky = ~env_surface
         radiance, replaced, clipped = replace_sun(env.radiance, sky, sun_dir, heading_deg=env.heading_deg)
-        bins = sky_bin_radiance(radiance, sky, heading_deg=env.heading_deg)
+        bins, bins_seen = sky_bin_radiance(radiance, sky, heading_deg=env.heading_deg)
         diffuse = env.diffuse_mask if env.diffuse_mask is not None else np.ones(env_surface.shape, bool)
         usable = env_surface & diffuse & ~clipped
         # the panorama's measured radiance of each node (Lambertian: the same towards every viewer)
@@ -552,7 +556,7 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         "lost_ray_fraction": {k: float(t.lost.mean()) if len(t.lost) else 0.0 for k, t in transfers.items()},
     }
     return Prepared(env_maps, cam_maps, nodes, node_albedo, measured, node_s.astype(np.float32), transfers,
-                    bins, sun_dir, e_sun, "given" if given is not None else "estimated", info)
+                    bins, bins_seen, sun_dir, e_sun, "given" if given is not None else "estimated", info)
 
 
 # ---------------------------------------------------------------- cache and outputs
@@ -606,7 +610,8 @@ def save_prepared(prep: Prepared, cache_dir: Path, key: str, seconds: dict[str, 
                                                                    n.layout.max_level]),
                    "nodes.viewpoints": n.layout.viewpoints, "nodes.albedo": prep.node_albedo,
                    "nodes.measured": prep.node_measured, "nodes.sun_visibility": prep.node_sun_visibility,
-                   "sky_bins": prep.sky_bins, "sun_dir_capture": prep.sun_dir_capture,
+                   "sky_bins": prep.sky_bins, "sky_bins_seen": prep.sky_bins_seen,
+                   "sun_dir_capture": prep.sun_dir_capture,
                    "sun_irradiance": prep.sun_irradiance})
     with atomic_path(cache_dir / "cache" / "prepared.npz") as tmp:
         with open(tmp, "wb") as fh:
@@ -646,7 +651,7 @@ def load_prepared(cache_dir: Path) -> Prepared:
         layout = NodeLayout(float(spacing), float(near), z["nodes.viewpoints"], int(max_level))
         nodes = Nodes(layout, z["nodes.keys"], z["nodes.position"], z["nodes.normal"], z["nodes.area"])
         return Prepared(views["envmap"], views["camera"], nodes, z["nodes.albedo"], z["nodes.measured"],
-                        z["nodes.sun_visibility"], transfers, z["sky_bins"], z["sun_dir_capture"],
+                        z["nodes.sun_visibility"], transfers, z["sky_bins"], z["sky_bins_seen"], z["sun_dir_capture"],
                         z["sun_irradiance"], record["sun_irradiance_source"], record.get("info", {}))
 
 

@@ -130,3 +130,52 @@ def prepare_report(scene, prep, out_dir: Path) -> list[Path]:
         lines.append(f"{k}: {v}")
     write_text(out_dir / "prepare.txt", "\n".join(lines) + "\n")
     return written
+
+
+def plot_estimates(rows: list[dict], path: Path, *, title: str = "", truth: list[dict] | None = None) -> None:
+    """``Pa`` and ``Pd`` per channel over time (and ``Pd/Pa``), statuses other than ok marked.
+
+    With ``truth`` (the frames of a ``truth.json``) the true values are drawn dashed.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    frames = np.array([r["frame"] for r in rows])
+    colours = ("tab:red", "tab:green", "tab:blue")
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for k, ch in enumerate("rgb"):
+        pa = np.array([r[f"ambient_{ch}"] for r in rows], float)
+        pd = np.array([r[f"direct_{ch}"] for r in rows], float)
+        axes[0].plot(frames, pa, "-o", ms=3, color=colours[k], label=f"Pa {ch}")
+        axes[1].plot(frames, pd, "-o", ms=3, color=colours[k], label=f"Pd {ch}")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            axes[2].plot(frames, pd / pa, "-o", ms=3, color=colours[k], label=f"Pd/Pa {ch}")
+        if truth:
+            n = min(len(truth), len(rows))
+            ta = np.array([t["ambient"][k] for t in truth[:n]])
+            td = np.array([t["direct"][k] for t in truth[:n]])
+            axes[0].plot(frames[:n], ta, "--", color=colours[k], alpha=0.6)
+            axes[1].plot(frames[:n], td, "--", color=colours[k], alpha=0.6)
+            axes[2].plot(frames[:n], td / ta, "--", color=colours[k], alpha=0.6)
+    bad = [(r["frame"], r["status"]) for r in rows if r["status"] != "ok"]
+    for ax in axes:
+        for f, _ in bad:
+            ax.axvline(f, color="0.8", lw=3, zorder=0)
+    axes[0].set_ylabel("Pa (camera units)")
+    axes[1].set_ylabel("Pd (camera units)")
+    axes[2].set_ylabel("Pd / Pa")
+    axes[2].set_xlabel("frame" + ("   (grey: status not ok)" if bad else "")
+                       + ("   (dashed: truth)" if truth else ""))
+    for ax in axes:
+        ax.legend(fontsize=7, ncol=3, loc="upper right")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title or "light estimates")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    tmp.replace(path)

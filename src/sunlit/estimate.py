@@ -1,0 +1,793 @@
+"""Online light estimation (SPEC §6): ``estimate_light`` on arrays and the
+test-then-update estimator of the thesis's pseudo code 1.
+
+Per colour channel, the accepted samples give the least-squares system of
+thesis eq. 6.14, ``pi*P/rho = ambient*Pa + direct*Pd``; it is solved
+non-negatively by iteratively reweighted least squares on relative residuals
+with Tukey's biweight, so that passing cars, people and their shadows (which
+the masks do not all catch) fall out as outliers.
+
+References
+----------
+Andersen, M., Jensen, T. (2005), ch. 6.4-6.6 (eq. 6.14, pseudo code 1), 9.4.
+Holland, P., Welsch, R. (1977). Robust regression using iteratively
+reweighted least-squares. Communications in Statistics 6(9).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .masks import difference_ok, penumbra_ok, saturation_ok
+from .tolerances import tol
+
+TUKEY_C = 4.685
+PATCH_NORMAL_COS = 0.995  # a sample patch lies on one flat surface: normals within ~6 degrees
+BOUNCE_UNCERTAINTY = 3.0  # the bounce part of a prediction counts as this many times less certain than the pixel
+REGIONS_ACROSS = 15       # image regions for the consistency pass: about 15 along the shorter side
+HISTORY_FRAMES = 30       # a region's residual history older than this many frames is forgotten
+HISTORY_RATE = 0.3        # weight of a new frame in a region's history
+MIN_SCALE = 0.01          # floor of the robust residual scale (relative)
+IRLS_ITERATIONS = 8
+
+STATUS_ADVICE = {
+    "ok": "",
+    "no-lit-samples": "no usable sunlit pixels: Pa was estimated from the shadowed ones and Pd carried "
+                      "by the last Pd/Pa ratio; keep some sunlit, diffuse surface in view",
+    "no-shadow-samples": "no usable shadowed pixels: Pd was estimated from the sunlit ones and Pa carried "
+                         "by the last Pd/Pa ratio; keep some shadowed, diffuse surface in view",
+    "too-few-samples": "too few usable pixels in both classes: the last estimate is kept; check the diffuse "
+                       "mask, the exposure and [estimation] saturation",
+    "sun-below-horizon": "the sun is below the horizon: Pd = 0 and only the sky is estimated",
+    "over-exposed": "most pixels are saturated: the last estimate is kept; lower the exposure or widen "
+                    "[estimation] saturation",
+    "unreadable": "the frame could not be read and was skipped",
+}
+
+
+@dataclass
+class LightEstimate:
+    """Sun and sky strength in camera units (SPEC §1).
+
+    Attributes
+    ----------
+    ambient : (3,) float64
+        ``Pa``: the sky's irradiance on open horizontal ground.
+    direct : (3,) float64
+        ``Pd``: the sun's irradiance on a surface facing it.
+    residual : (3,) float64
+        Robust scale of the relative residuals per channel.
+    used : (3,) int
+        Samples that carried information per channel (albedo > 0).
+    outliers : (3,) int
+        Samples the robust solver rejected per channel.
+    """
+
+    ambient: NDArray[np.float64]
+    direct: NDArray[np.float64]
+    residual: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    used: NDArray[np.int64] = field(default_factory=lambda: np.zeros(3, np.int64))
+    outliers: NDArray[np.int64] = field(default_factory=lambda: np.zeros(3, np.int64))
+
+
+def _wls(cols: list[NDArray], y: NDArray, w: NDArray) -> NDArray:
+    """Non-negative weighted least squares in one or two unknowns, per channel.
+
+    Parameters
+    ----------
+    cols : list of (M, C) float
+    y, w : (M, C) float
+
+    Returns
+    -------
+    (len(cols), C) float64
+    """
+    if len(cols) == 1:
+        a = cols[0]
+        den = np.sum(w * a * a, axis=0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = np.where(den > 0, np.sum(w * a * y, axis=0) / den, 0.0)
+        return np.maximum(x, 0.0)[None, :]
+    a, d = cols
+    saa, sad, sdd = np.sum(w * a * a, 0), np.sum(w * a * d, 0), np.sum(w * d * d, 0)
+    sya, syd = np.sum(w * a * y, 0), np.sum(w * d * y, 0)
+    det = saa * sdd - sad * sad
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xa = (sdd * sya - sad * syd) / det
+        xd = (saa * syd - sad * sya) / det
+        # the constrained optimum on an axis, for channels where the free one is infeasible
+        only_a = np.where(saa > 0, np.maximum(sya / saa, 0.0), 0.0)
+        only_d = np.where(sdd > 0, np.maximum(syd / sdd, 0.0), 0.0)
+    free = (det > 1e-12 * np.maximum(saa * sdd, 1e-300)) & (xa >= 0) & (xd >= 0)
+    cost_a = np.sum(w * (y - only_a * a) ** 2, 0)
+    cost_d = np.sum(w * (y - only_d * d) ** 2, 0)
+    pick_a = cost_a <= cost_d
+    out_a = np.where(free, xa, np.where(pick_a, only_a, 0.0))
+    out_d = np.where(free, xd, np.where(pick_a, 0.0, only_d))
+    return np.stack([np.nan_to_num(out_a), np.nan_to_num(out_d)])
+
+
+def _masked_median(values: NDArray, valid: NDArray) -> NDArray:
+    """Median along axis 0 of ``values`` where ``valid``, per column; 0 for an empty column."""
+    v = np.where(valid, values, np.nan)
+    with np.errstate(all="ignore"):
+        out = np.nanmedian(v, axis=0) if v.size else np.zeros(values.shape[1:])
+    return np.nan_to_num(out)
+
+
+def _median_start(y: NDArray, cols: list[NDArray], valid: NDArray) -> NDArray:
+    """A start for IRLS that half the samples cannot spoil: medians of ratios, per channel.
+
+    One unknown: ``median(y / c)``. Two: ``Pa`` from the quarter of samples
+    with the least direct share (``d/a``), then ``Pd`` from the quarter with
+    the most, given that ``Pa``.
+    """
+    if y.shape[0] == 0:
+        return np.zeros((len(cols), y.shape[1]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if len(cols) == 1:
+            r = y / cols[0]
+            return np.maximum(_masked_median(r, valid & np.isfinite(r)), 0.0)[None, :]
+        a, d = cols
+        share = np.where(valid, d / np.maximum(a, 1e-12), np.nan)
+        lo = np.nanquantile(share, 0.25, axis=0)
+        hi = np.nanquantile(share, 0.75, axis=0)
+        low = valid & (share <= lo)
+        high = valid & (share >= hi)
+        pa = _masked_median(y / a, low & np.isfinite(y / a))
+        rd = (y - a * pa) / d
+        pd = np.where(hi > lo, _masked_median(rd, high & np.isfinite(rd)), 0.0)
+    return np.stack([np.maximum(pa, 0.0), np.maximum(pd, 0.0)])
+
+
+def robust_fit(y: NDArray, cols: list[NDArray], *, valid: NDArray | None = None, robust: bool = True,
+               start: NDArray | None = None, uncertain: list[NDArray] | None = None
+               ) -> tuple[NDArray, NDArray, NDArray]:
+    """IRLS with Tukey's biweight on relative residuals; non-negative; every channel at once.
+
+    Parameters
+    ----------
+    y : (M, C) float
+        ``pi * P / rho`` (irradiance seen by the samples).
+    cols : list of (M, C) float
+        Coefficients of the unknowns.
+    valid : (M, C) bool, optional
+        Samples that carry information in a channel (albedo > 0).
+    start : (len(cols), C) float, optional
+        A prior solution (the last frame's); it is rescaled by the median
+        ratio of ``y`` to its prediction (exposure changes) and used to start
+        the iterations. Without it, medians of ratios (:func:`_median_start`).
+    uncertain : list of (M, C) float, optional
+        The part of each column that the model knows least well (the bounce
+        terms). A sample's variance is that of its pixel plus
+        ``BOUNCE_UNCERTAINTY^2`` times that of its predicted bounce light, so a
+        shadowed wall lit mostly by the sunny ground in front of it weighs less
+        on ``Pa`` than open shadowed ground does.
+
+    Returns
+    -------
+    x : (len(cols), C) float64
+    scale : (C,) float64
+        Robust scale (1.4826 MAD) of the relative residuals.
+    outliers : (C,) int
+    """
+    y = np.asarray(y, dtype=np.float64)
+    cols = [np.asarray(c, dtype=np.float64) for c in cols]
+    valid = np.ones(y.shape, bool) if valid is None else np.asarray(valid, bool)
+    y = np.where(valid, y, 0.0)
+    cols = [np.where(valid, c, 0.0) for c in cols]
+    level = np.maximum(_masked_median(np.abs(y), valid), 1e-12)
+    noise2 = (np.abs(y) + 0.05 * level) ** 2          # relative errors: noise grows with the signal
+    unc = [np.where(valid, np.asarray(u, np.float64), 0.0) for u in uncertain] if uncertain is not None else None
+    vw = valid.astype(np.float64)
+
+    def weights(x):
+        if unc is None:
+            return vw / noise2
+        bounce = sum(xi[None, :] * u for xi, u in zip(x, unc))
+        return vw / (noise2 + (BOUNCE_UNCERTAINTY * bounce) ** 2)
+
+    def residual(x):
+        pred = sum(xi[None, :] * c for xi, c in zip(x, cols))
+        return (y - pred) / np.maximum(np.abs(pred), 0.05 * level)
+
+    if not robust:
+        x = _wls(cols, y, weights(np.zeros((len(cols), y.shape[1]))))
+        r = residual(x)
+        med = _masked_median(r, valid)
+        return x, 1.4826 * _masked_median(np.abs(r - med), valid), np.zeros(y.shape[1], np.int64)
+    if start is not None and np.all(np.isfinite(start)) and np.any(np.asarray(start) > 0):
+        s0 = np.asarray(start, np.float64).reshape(len(cols), -1)
+        pred0 = sum(xi[None, :] * c for xi, c in zip(s0, cols))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = y / pred0
+        fac = _masked_median(ratio, valid & np.isfinite(ratio) & (ratio > 0))
+        x = s0 * np.where(fac > 0, fac, 1.0)[None, :]
+    else:
+        x = _median_start(y, cols, valid)
+    tukey = vw
+    scale = np.full(y.shape[1], MIN_SCALE)
+    for _ in range(IRLS_ITERATIONS):
+        r = residual(x)
+        med = _masked_median(r, valid)
+        scale = np.maximum(1.4826 * _masked_median(np.abs(r - med), valid), MIN_SCALE)
+        u = r / (TUKEY_C * scale[None, :])
+        tukey = np.where(valid & (np.abs(u) < 1.0), (1.0 - u * u) ** 2, 0.0)
+        x_new = _wls(cols, y, weights(x) * tukey)
+        done = np.allclose(x_new, x, rtol=1e-5, atol=1e-12)
+        x = x_new
+        if done:
+            break
+    return x, scale, np.sum(valid & (tukey == 0), axis=0)
+
+
+def solve_light(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direct_coef: NDArray, *,
+                mode: str = "both", ratio: NDArray | None = None, robust: bool = True,
+                start: tuple[NDArray, NDArray] | None = None,
+                bounce: tuple[NDArray, NDArray] | None = None) -> LightEstimate:
+    """Solve ``pi*P/rho = ambient_coef*Pa + direct_coef*Pd`` per channel.
+
+    Parameters
+    ----------
+    pixels, albedo, ambient_coef, direct_coef : (M, 3) float
+        Linear pixels, albedo, and the coefficients of ``Pa`` and ``Pd``.
+    mode : str
+        ``"both"``; ``"no_sun"`` (``Pd = 0``); ``"ratio_direct"`` (``Pd =
+        ratio * Pa``, Pa fitted); ``"ratio_ambient"`` (``Pa = Pd / ratio``, Pd fitted).
+    ratio : (3,) float
+        ``Pd/Pa`` for the ratio modes.
+    start : ((3,), (3,)) float, optional
+        A prior (Pa, Pd) to start the robust iterations from.
+    bounce : ((M, 3), (M, 3)) float, optional
+        The ``b_a``, ``b_d`` parts of the coefficients (see :func:`robust_fit`).
+
+    Samples whose albedo is 0 in a channel are skipped in that channel.
+    """
+    if mode not in ("both", "no_sun", "ratio_direct", "ratio_ambient"):
+        raise ValueError(f"mode must be 'both', 'no_sun', 'ratio_direct' or 'ratio_ambient', got {mode!r}")
+    if mode.startswith("ratio") and ratio is None:
+        raise ValueError(f"mode {mode!r} needs the Pd/Pa ratio")
+    p = np.asarray(pixels, dtype=np.float64)
+    rho = np.asarray(albedo, dtype=np.float64)
+    A = np.asarray(ambient_coef, dtype=np.float64)
+    D = np.asarray(direct_coef, dtype=np.float64)
+    valid = (rho > tol.min_albedo) & np.isfinite(p) & np.isfinite(A) & np.isfinite(D)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        y = np.where(valid, np.pi * p / np.where(valid, rho, 1.0), 0.0)
+    ba, bd = (np.asarray(bounce[0], np.float64), np.asarray(bounce[1], np.float64)) if bounce is not None \
+        else (None, None)
+    pa0 = np.asarray(start[0], np.float64) if start is not None else None
+    pd0 = np.asarray(start[1], np.float64) if start is not None else None
+    r = np.asarray(ratio, np.float64) if ratio is not None else None
+    if mode == "both":
+        x, scale, nout = robust_fit(y, [A, D], valid=valid, robust=robust,
+                                    start=None if pa0 is None else np.stack([pa0, pd0]),
+                                    uncertain=None if ba is None else [ba, bd])
+        pa, pd = x
+    elif mode == "no_sun":
+        x, scale, nout = robust_fit(y, [A], valid=valid, robust=robust,
+                                    start=None if pa0 is None else pa0[None], uncertain=None if ba is None else [ba])
+        pa, pd = x[0], np.zeros(3)
+    elif mode == "ratio_direct":
+        x, scale, nout = robust_fit(y, [A + r * D], valid=valid, robust=robust,
+                                    start=None if pa0 is None else pa0[None],
+                                    uncertain=None if ba is None else [ba + r * bd])
+        pa = x[0]
+        pd = r * pa
+    else:
+        safe = np.where(r > 0, r, 1.0)
+        x, scale, nout = robust_fit(y, [A / safe + D], valid=valid, robust=robust,
+                                    start=None if pd0 is None else pd0[None],
+                                    uncertain=None if ba is None else [ba / safe + bd])
+        pd = x[0]
+        pa = np.where(r > 0, pd / safe, 0.0)
+    return LightEstimate(np.asarray(pa, np.float64), np.asarray(pd, np.float64), np.asarray(scale, np.float64),
+                         valid.sum(axis=0).astype(np.int64), np.asarray(nout, np.int64))
+
+
+def estimate_light(pixels: NDArray, albedo: NDArray, ambient_weight: NDArray, sun_visibility: NDArray,
+                   normals: NDArray, sun_dir: NDArray, *, ambient_bounce: NDArray | None = None,
+                   direct_bounce: NDArray | None = None, robust: bool = True) -> LightEstimate:
+    """``Pa`` and ``Pd`` from samples (SPEC §6, §10).
+
+    Parameters
+    ----------
+    pixels : (M, 3) float
+        Linear, decoded pixel values.
+    albedo : (M, 3) float
+        Diffuse albedo, 0..1.
+    ambient_weight : (M,) or (M, 3) float
+        ``c`` (thesis model) or the sky weight ``w``.
+    sun_visibility : (M,) float
+        ``s``: 1 = sunlit, 0 = shadowed by scene geometry.
+    normals : (M, 3) float
+        Unit surface normals, world ENU.
+    sun_dir : (3,) float
+        Unit vector towards the sun, world ENU.
+    ambient_bounce, direct_bounce : (M, 3) float, optional
+        ``b_a``, ``b_d`` of the GI-aware model; without them the thesis model.
+
+    Returns
+    -------
+    LightEstimate
+        ``.ambient`` = ``Pa`` and ``.direct`` = ``Pd``, each (3,), in the pixels' units.
+
+    Raises
+    ------
+    ValueError
+        On mismatched shapes or a non-unit ``sun_dir``.
+    """
+    p = np.asarray(pixels, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"pixels: expected shape (M, 3), got {p.shape}")
+    m = len(p)
+
+    def check(name, a, shapes):
+        a = np.asarray(a, dtype=np.float64)
+        if a.shape not in shapes:
+            raise ValueError(f"{name}: expected shape {' or '.join(map(str, shapes))}, got {a.shape}")
+        return a
+
+    rho = check("albedo", albedo, [(m, 3)])
+    w = check("ambient_weight", ambient_weight, [(m,), (m, 3)])
+    s = check("sun_visibility", sun_visibility, [(m,)])
+    n = check("normals", normals, [(m, 3)])
+    l = check("sun_dir", sun_dir, [(3,)])
+    if abs(np.linalg.norm(l) - 1.0) > tol.unit_norm:
+        raise ValueError(f"sun_dir: expected a unit vector, got {l.tolist()}")
+    A = np.broadcast_to(w[:, None] if w.ndim == 1 else w, (m, 3)).copy()
+    D = np.repeat((s * np.maximum(n @ l, 0.0))[:, None], 3, axis=1)
+    bounce = None
+    if ambient_bounce is not None or direct_bounce is not None:
+        b_a = check("ambient_bounce", ambient_bounce, [(m, 3)]) if ambient_bounce is not None else np.zeros((m, 3))
+        b_d = check("direct_bounce", direct_bounce, [(m, 3)]) if direct_bounce is not None else np.zeros((m, 3))
+        A += b_a
+        D += b_d
+        bounce = (b_a, b_d)
+    return solve_light(p, rho, A, D, mode="both" if l[2] > 0 else "no_sun", robust=robust, bounce=bounce)
+
+
+# ---------------------------------------------------------------- temporal filter
+
+
+class TemporalFilter:
+    """Smoothing of ``log Pa`` and ``log(Pd/Pa)`` over frames (SPEC §6.7).
+
+    ``kind``: ``"off"``, ``"ema"`` (``m = s*m + (1-s)*x`` with strength ``s``)
+    or ``"kalman"`` (random walk; the process-to-measurement noise ratio is
+    ``((1-s)/s)^2``). Exposure changes move ``Pa`` in camera units: filter only
+    when the exposure is fixed or known.
+    """
+
+    def __init__(self, kind: str = "off", strength: float = 0.5):
+        if kind not in ("off", "ema", "kalman"):
+            raise ValueError(f"filter must be 'off', 'ema' or 'kalman', got {kind!r}")
+        self.kind = kind
+        self.strength = float(np.clip(strength, 0.0, 0.999))
+        self.mean: NDArray | None = None
+        self.var: NDArray | None = None
+
+    def __call__(self, ambient: NDArray, direct: NDArray) -> tuple[NDArray, NDArray]:
+        if self.kind == "off":
+            return ambient, direct
+        pa = np.maximum(np.asarray(ambient, np.float64), 1e-12)
+        ratio = np.maximum(np.asarray(direct, np.float64), 0.0) / pa
+        x = np.concatenate([np.log(pa), np.log(np.maximum(ratio, 1e-6))])
+        if self.mean is None:
+            self.mean, self.var = x, np.ones_like(x)
+        elif self.kind == "ema":
+            self.mean = self.strength * self.mean + (1.0 - self.strength) * x
+        else:
+            s = max(self.strength, 1e-3)
+            q = ((1.0 - s) / s) ** 2
+            self.var = self.var + q
+            gain = self.var / (self.var + 1.0)
+            self.mean = self.mean + gain * (x - self.mean)
+            self.var = (1.0 - gain) * self.var
+        pa_f = np.exp(self.mean[:3])
+        ratio_f = np.exp(self.mean[3:])
+        ratio_f = np.where(ratio > 1e-6, ratio_f, 0.0)
+        return pa_f, pa_f * ratio_f
+
+
+# ---------------------------------------------------------------- the estimator
+
+
+@dataclass
+class EstimatorState:
+    """What the estimator remembers between frames (in exposure-normalised units)."""
+
+    ambient: NDArray[np.float64] | None = None
+    direct: NDArray[np.float64] | None = None
+    ratio: NDArray[np.float64] | None = None     # Pd / Pa, survives exposure changes
+    frames_seen: int = 0
+
+
+def _patch_albedo(albedo: NDArray, normal: NDArray, diffuse_mask: NDArray | None
+                  ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """3x3 mean albedo, and where the whole 3x3 patch lies on one flat, diffuse surface."""
+    h, w = albedo.shape[:2]
+    ok = np.all(np.isfinite(albedo), axis=-1) & np.all(np.isfinite(normal), axis=-1)
+    if diffuse_mask is not None:
+        ok &= diffuse_mask
+    a = np.where(ok[..., None], albedo, 0.0).astype(np.float64)
+    n = np.where(ok[..., None], normal, 0.0).astype(np.float64)
+    acc = np.zeros_like(a)
+    usable = ok.copy()
+    usable[0, :] = usable[-1, :] = usable[:, 0] = usable[:, -1] = False
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            sa = np.roll(np.roll(a, dy, 0), dx, 1)
+            acc += sa
+            same = np.roll(np.roll(ok, dy, 0), dx, 1) & (np.sum(np.roll(np.roll(n, dy, 0), dx, 1) * n, axis=-1)
+                                                         > PATCH_NORMAL_COS)
+            usable &= same
+    return acc / 9.0, usable
+
+
+class Estimator:
+    """Thesis pseudo code 1 with sunlit's flight envelope.
+
+    Parameters
+    ----------
+    light_model : sunlit.lighting.LightModel
+        Gives the per-pixel coefficients for a sun position.
+    albedo : (H, W, 3) float32
+        Camera albedo map (NaN where unknown).
+    diffuse_mask : (H, W) bool or None
+        ``psi``.
+    transfer : sunlit.io.images.Transfer
+        Decodes code values.
+    options : sunlit.scene.EstimationOptions
+    initial_ratio : (3,) float
+        ``Pd/Pa`` before any estimate (the capture's), used when the first
+        frame lacks a class.
+    seed : int
+    """
+
+    def __init__(self, light_model, albedo: NDArray, diffuse_mask: NDArray | None, transfer, options,
+                 *, initial_ratio: NDArray, seed: int = 0):
+        self.model = light_model
+        self.opts = options
+        self.transfer = transfer
+        view = light_model.prep.camera
+        self.shape = view.depth.shape
+        self.surface = np.isfinite(view.depth)
+        h, w = self.shape
+        # a sample is a 3x3 patch on one flat, diffuse surface: a ninth of the pixel noise, and
+        # the blur of an albedo resampled from the panorama averages out with the texture
+        patch_albedo, usable = _patch_albedo(albedo, view.normal, diffuse_mask)
+        surf_albedo = patch_albedo[self.surface]
+        pool = usable[self.surface] & (np.max(surf_albedo, axis=1) > tol.min_albedo)
+        self.pool = np.nonzero(pool)[0]                       # indices into the surface pixels
+        self.pixel_index = np.flatnonzero(self.surface)[self.pool]   # flat image indices
+        self.albedo = surf_albedo[self.pool].astype(np.float64)
+        self.pixel_albedo = albedo[self.surface][self.pool].astype(np.float64)
+        self.patch_offsets = (np.arange(-1, 2)[:, None] * w + np.arange(-1, 2)[None, :]).ravel()
+        self._lut = transfer.decode(np.arange(256, dtype=np.float32) / np.float32(255.0)).astype(np.float64)
+        self.rng = np.random.default_rng(seed)
+        self.state = EstimatorState(ratio=np.asarray(initial_ratio, np.float64))
+        self.filter = TemporalFilter(options.filter, options.filter_strength)
+        self.terms = None
+        self.terms_sun: NDArray | None = None
+        self.kappa: NDArray[np.bool_] | None = None
+        self.sun_updates = 0
+        block = max(4, int(round(min(h, w) / REGIONS_ACROSS)))
+        rows, cols = np.divmod(self.pixel_index, w)
+        self.region_of_pool = (rows // block) * (-(-w // block)) + cols // block
+        n_regions = (-(-h // block)) * (-(-w // block))
+        self.region_hist = np.full(n_regions, np.nan)
+        self.region_hist_frame = np.full(n_regions, -10 ** 9, dtype=np.int64)
+        self._last_region_flags = (0, 0)
+
+    # ---------------------------------------------------------- sun-dependent part
+
+    def update_sun(self, sun_dir: NDArray, *, force: bool = False) -> bool:
+        """Refresh the light terms and ``kappa`` when the sun moved more than the tolerance."""
+        sun_dir = np.asarray(sun_dir, np.float64)
+        if not force and self.terms_sun is not None:
+            angle = np.degrees(np.arccos(np.clip(sun_dir @ self.terms_sun, -1.0, 1.0)))
+            if angle <= self.opts.sun_tolerance_deg:
+                return False
+        terms = self.model.terms(sun_dir, views=("camera",))["camera"]
+        shadow = np.zeros(self.shape, bool)
+        shadow[self.surface] = terms.sun_visibility < 0.5
+        kappa = penumbra_ok(shadow, self.opts.penumbra_px, self.surface)
+        self.terms = terms
+        self.kappa = kappa.ravel()[self.pixel_index]
+        self.ambient_coef = terms.ambient[self.pool].astype(np.float64)
+        self.direct_coef = terms.direct[self.pool].astype(np.float64)
+        self.ambient_bounce = terms.ambient_bounce[self.pool].astype(np.float64) if terms.ambient_bounce is not None else None
+        self.direct_bounce = terms.direct_bounce[self.pool].astype(np.float64) if terms.direct_bounce is not None else None
+        self.lit = terms.sun_visibility[self.pool] > 0.5
+        self.terms_sun = sun_dir
+        self.sun_updates += 1
+        return True
+
+    # ---------------------------------------------------------- per frame
+
+    def predict(self, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
+        """Predicted linear pixels of pool samples ``idx`` for ``Pa``, ``Pd``, (M, 3)."""
+        return self.albedo[idx] / np.pi * (self.ambient_coef[idx] * ambient + self.direct_coef[idx] * direct)
+
+    def accepted(self, codes_flat: NDArray, idx: NDArray, exposure_scale: float,
+                 reference: tuple[NDArray, NDArray] | None = None) -> tuple[NDArray, dict, NDArray]:
+        """Acceptance at pool samples ``idx``: ``delta & kappa`` (and ``Delta`` against
+        ``reference = (Pa, Pd)`` when given); the rejection counts; the linear pixels."""
+        codes = codes_flat[self.pixel_index[idx][:, None] + self.patch_offsets[None, :]]   # (M, 9, 3)
+        linear = self._decode(codes).mean(axis=1) / exposure_scale
+        delta = np.all(saturation_ok(codes, self.opts.saturation), axis=1)
+        kappa = self.kappa[idx]
+        ok = delta & kappa
+        counts = {"rejected_saturation": int((~delta).sum()), "rejected_penumbra": int((delta & ~kappa).sum())}
+        if reference is not None:
+            diff = self.difference(linear, idx, *reference)
+            counts["rejected_difference"] = int((ok & ~diff).sum())
+            ok &= diff
+        return ok, counts, linear
+
+    def _decode(self, codes: NDArray) -> NDArray[np.float64]:
+        """Linear values of code values; a table for 8-bit codes."""
+        levels = codes * 255.0
+        q = np.rint(levels)
+        if np.all(np.abs(levels - q) < 1e-3):
+            return self._lut[q.astype(np.intp)]
+        return self.transfer.decode(codes).astype(np.float64)
+
+    def difference(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.bool_]:
+        """``Delta`` at pool samples: chromaticity of ``P/rho`` against the prediction of (Pa, Pd)."""
+        pred = self.ambient_coef[idx] * ambient + self.direct_coef[idx] * direct
+        return difference_ok(linear, self.albedo[idx], pred, self.opts.difference_deviation)
+
+    def _deviation(self, linear: NDArray, idx: NDArray) -> float:
+        pred = self.predict(idx, self.state.ambient, self.state.direct)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rel = np.abs(linear - pred) / pred
+        rel = rel[np.isfinite(rel)]
+        return float(np.mean(rel)) if len(rel) else np.nan
+
+    def _mode(self, lit: NDArray[np.bool_], below: bool) -> tuple[str | None, str]:
+        """Which unknowns the samples can carry: (solve mode or None, status)."""
+        n_lit, n_sh = int(lit.sum()), int((~lit).sum())
+        m = self.opts.accept_min
+        if below:
+            return ("no_sun" if n_lit + n_sh >= m else None), "sun-below-horizon"
+        if n_lit >= m and n_sh >= m:
+            return "both", "ok"
+        if n_sh >= m:
+            return "ratio_direct", "no-lit-samples"
+        if n_lit >= m:
+            return "ratio_ambient", "no-shadow-samples"
+        return None, "too-few-samples"
+
+    def _solve(self, linear: NDArray, sel: NDArray, mode: str,
+               start: tuple[NDArray, NDArray] | None = None) -> LightEstimate:
+        if start is None and self.state.ambient is not None:
+            start = (self.state.ambient, self.state.direct)
+        bounce = (self.ambient_bounce[sel], self.direct_bounce[sel]) if self.ambient_bounce is not None else None
+        return solve_light(linear, self.albedo[sel], self.ambient_coef[sel], self.direct_coef[sel],
+                           mode=mode, ratio=self.state.ratio, start=start, bounce=bounce)
+
+    def _delta_pass(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray
+                    ) -> tuple[NDArray[np.bool_], list[str]]:
+        """``Delta`` against (Pa, Pd) per class, except where it rejects most of a class.
+
+        Delta is there for people and cars, a minority: when it rejects most
+        of a class, the reference no longer fits this frame's light (a cloud,
+        a change of colour) and the robust solver decides for that class instead.
+        """
+        diff = self.difference(linear, idx, ambient, direct)
+        lit = self.lit[idx]
+        keep = np.ones(len(idx), bool)
+        bypassed = []
+        for name, cls in (("lit", lit), ("shadow", ~lit)):
+            rejected = cls & ~diff
+            if rejected.sum() > 0.5 * max(cls.sum(), 1):
+                bypassed.append(name)
+            else:
+                keep &= ~rejected
+        return keep, bypassed
+
+    def _region_medians(self, linear: NDArray, sel: NDArray, est: LightEstimate):
+        """Per image region with >= 3 samples: (region ids, median relative residual, lit majority)."""
+        pred = self.predict(sel, est.ambient, est.direct)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rel = np.nanmean(np.where(pred > 0, (linear - pred) / pred, np.nan), axis=1)
+        region = self.region_of_pool[sel]
+        good = np.isfinite(rel)
+        order = np.lexsort((rel[good], region[good]))
+        reg_sorted, rel_sorted = region[good][order], rel[good][order]
+        lit_sorted = self.lit[sel][good][order]
+        uniq, start, count = np.unique(reg_sorted, return_index=True, return_counts=True)
+        enough = count >= 3
+        med = rel_sorted[start[enough] + (count[enough] - 1) // 2]
+        lit_share = np.add.reduceat(lit_sorted.astype(float), start)[enough] / count[enough] if len(start) else np.zeros(0)
+        return uniq[enough], med, lit_share > 0.5
+
+    def _inconsistent_regions(self, linear: NDArray, sel: NDArray, est: LightEstimate) -> NDArray[np.bool_]:
+        """Samples in image regions that disagree with the fit, or changed against their own history.
+
+        A car, a person and the light they block or reflect spoil whole
+        regions by a few to tens of percent: too little, per pixel, for the
+        robust solver to call them outliers, but consistent within the
+        region. Each region (a block of the image) has a median relative
+        residual ``r``. A region is dropped when ``r`` is further than
+        ``max(region_deviation, 3 robust scales)`` from the median of all
+        regions, or when ``r`` moved that far from the region's own recent
+        history (what the model gets wrong there for good, such as an albedo
+        error, is in the history and is not a change); the common shift of
+        each class (the fit's own error) is taken out first.
+        """
+        out = np.zeros(len(sel), bool)
+        rd = self.opts.region_deviation
+        if rd <= 0 or len(sel) < 30:
+            return out
+        regions, med, lit = self._region_medians(linear, sel, est)
+        if len(regions) < 8:
+            return out
+
+        def far(values, mask):
+            v = values[mask]
+            if len(v) < 4:
+                return np.zeros(len(values), bool)
+            centre = np.median(v)
+            spread = 1.4826 * np.median(np.abs(v - centre))
+            hit = np.zeros(len(values), bool)
+            hit[mask] = np.abs(v - centre) > max(rd, 3.0 * spread)
+            return hit
+
+        everything = np.ones(len(regions), bool)
+        inconsistent = far(med, everything)
+        fresh = (self.state.frames_seen - self.region_hist_frame[regions]) <= HISTORY_FRAMES
+        change = med - self.region_hist[regions]
+        changed = np.zeros(len(regions), bool)
+        for cls in (lit, ~lit):
+            changed |= far(change, cls & fresh & np.isfinite(change))
+        # remember the regions that did not change (inconsistent ones too: a lasting model error)
+        steady = ~changed
+        r = regions[steady]
+        old = self.region_hist[r]
+        known = fresh[steady] & np.isfinite(old)
+        self.region_hist[r] = np.where(known, (1 - HISTORY_RATE) * old + HISTORY_RATE * med[steady], med[steady])
+        self.region_hist_frame[r] = self.state.frames_seen
+        self._last_region_flags = (int(inconsistent.sum()), int(changed.sum()))
+        return np.isin(self.region_of_pool[sel], regions[inconsistent | changed])
+
+    def process(self, codes: NDArray | None, sun_dir: NDArray, *, exposure_stops: float | None = None,
+                error: str | None = None) -> dict[str, Any]:
+        """Estimate one frame. ``codes``: (H, W, 3) code values in [0, 1], or None if unreadable.
+
+        Thesis pseudo code 1: the last estimate is tested on ``test_samples``
+        per class; only when a class deviates by more than ``deviation`` are
+        ``derivation_samples`` solved for, in three passes: a robust fit on
+        ``psi & kappa & delta``; ``Delta`` against that fit of this very frame
+        (the last estimate's colour would lock out a class after a change of
+        light); and a refit without the image regions that disagree with it.
+
+        Returns the frame's record (light in the frame's camera units, status, counts).
+        """
+        opts = self.opts
+        scale = float(2.0 ** exposure_stops) if exposure_stops is not None else 1.0
+        rec: dict[str, Any] = {"status": "ok", "updated": "none", "samples_lit": 0, "samples_shadow": 0,
+                               "rejected_saturation": 0, "rejected_penumbra": 0, "rejected_difference": 0,
+                               "rejected_region": 0, "rejected_outliers": 0, "difference_bypassed": "",
+                               "residual": np.nan,
+                               "test_deviation_lit": np.nan, "test_deviation_shadow": np.nan, "sun_update": False}
+        if codes is None:
+            rec["status"] = "unreadable"
+            return self._finish(rec, scale, error)
+        self.state.frames_seen += 1
+        below = bool(sun_dir[2] <= 0)
+        rec["sun_update"] = self.update_sun(sun_dir)
+        codes_flat = codes.reshape(-1, 3)
+        want = opts.test_samples + opts.derivation_samples
+        n_cand = 2 * want if len(self.pool) else 0
+        idx = self.rng.integers(0, len(self.pool), size=n_cand) if n_cand else np.zeros(0, np.int64)
+        ok, counts, linear = self.accepted(codes_flat, idx, scale)
+        rec.update(counts)
+        if len(idx) and np.mean(np.any(codes_flat[self.pixel_index[idx]] > opts.saturation[1], axis=1)) > 0.9:
+            rec["status"] = "over-exposed"
+            return self._finish(rec, scale)
+        acc = np.nonzero(ok)[0]
+        have = self.state.ambient is not None
+        if have:
+            test, derive = acc[:opts.test_samples], acc[opts.test_samples:opts.test_samples + opts.derivation_samples]
+            if len(derive) < opts.derivation_samples // 2:
+                derive = acc[:opts.derivation_samples]
+        else:
+            test, derive = acc[:0], acc[:opts.derivation_samples]
+        need = not have
+        if have and len(test):
+            t = test[self.difference(linear[test], idx[test], self.state.ambient, self.state.direct)]
+            need |= len(t) < len(test) // 2      # the last estimate no longer explains the frame's colours
+            lit_t = self.lit[idx[t]]
+            for name, cls in (("lit", lit_t), ("shadow", ~lit_t)):
+                if cls.sum() >= max(3, opts.accept_min // 4):
+                    dev = self._deviation(linear[t[cls]], idx[t[cls]])
+                    rec[f"test_deviation_{name}"] = dev
+                    need |= bool(dev > opts.deviation)
+        lit_d = self.lit[idx[derive]]
+        rec["samples_lit"], rec["samples_shadow"] = int(lit_d.sum()), int((~lit_d).sum())
+        mode, status = self._mode(lit_d, below)
+        rec["status"] = status
+        if mode is None:
+            return self._finish(rec, scale)
+        if status != "ok":
+            need = True
+        if not need:
+            return self._finish(rec, scale)
+        # pass 1: Delta against the last estimate (per class, unless it has gone stale), robust fit
+        sel = idx[derive]
+        if have:
+            keep, bypassed = self._delta_pass(linear[derive], sel, self.state.ambient, self.state.direct)
+            mode1, _ = self._mode(self.lit[sel[keep]], below)
+            if mode1 == mode:
+                derive, sel = derive[keep], sel[keep]
+            rec["difference_bypassed"] = ",".join(bypassed)
+        first = self._solve(linear[derive], sel, mode)
+        # pass 2: Delta against this frame's own first fit
+        keep = self.difference(linear[derive], sel, first.ambient, first.direct)
+        rec["rejected_difference"] = int((~keep).sum())
+        mode2, status2 = self._mode(self.lit[sel[keep]], below)
+        if mode2 is not None:
+            derive, sel, mode, rec["status"] = derive[keep], sel[keep], mode2, status2
+        est = self._solve(linear[derive], sel, mode, start=(first.ambient, first.direct))
+        # pass 3: without the regions that disagree with the fit
+        bad = self._inconsistent_regions(linear[derive], sel, est)
+        if bad.any():
+            mode3, status3 = self._mode(self.lit[sel[~bad]], below)
+            if mode3 == mode:
+                derive, sel = derive[~bad], sel[~bad]
+                est = self._solve(linear[derive], sel, mode, start=(est.ambient, est.direct))
+                rec["rejected_region"] = int(bad.sum())
+        lit_final = self.lit[sel]
+        rec["samples_lit"], rec["samples_shadow"] = int(lit_final.sum()), int((~lit_final).sum())
+        rec["residual"] = float(np.mean(est.residual))
+        rec["rejected_outliers"] = int(np.max(est.outliers))
+        self.state.ambient, self.state.direct = est.ambient, est.direct
+        if mode == "both":
+            with np.errstate(divide="ignore", invalid="ignore"):
+                r = est.direct / est.ambient
+            self.state.ratio = np.where(np.isfinite(r), r, self.state.ratio)
+            rec["updated"] = "both"
+        elif mode in ("ratio_direct", "no_sun"):
+            rec["updated"] = "ambient"
+        else:
+            rec["updated"] = "direct"
+        return self._finish(rec, scale)
+
+    def _finish(self, rec: dict, scale: float, error: str | None = None) -> dict:
+        if self.state.ambient is None:
+            pa, pd = np.full(3, np.nan), np.full(3, np.nan)
+        else:
+            pa, pd = self.filter(self.state.ambient, self.state.direct) if rec["status"] != "unreadable" \
+                else (self.state.ambient, self.state.direct)
+            pa, pd = np.asarray(pa) * scale, np.asarray(pd) * scale
+        rec["ambient"], rec["direct"] = pa, pd
+        advice = STATUS_ADVICE[rec["status"]]
+        rec["advice"] = f"{advice} ({error})" if error else advice
+        return rec
+
+    # ---------------------------------------------------------- evaluation helper
+
+    def reconstruction_levels(self, codes: NDArray, ambient: NDArray, direct: NDArray,
+                              exposure_stops: float | None = None) -> tuple[float, float, int]:
+        """Signed mean and std of (reconstruction - frame) in 8-bit levels over the accepted pixels
+        of the whole frame (SPEC §9), for an estimate in the frame's units."""
+        all_idx = np.arange(len(self.pool))
+        scale = float(2.0 ** exposure_stops) if exposure_stops is not None else 1.0
+        ref = (np.asarray(ambient) / scale, np.asarray(direct) / scale)
+        ok, _, _ = self.accepted(codes.reshape(-1, 3), all_idx, scale, reference=ref)
+        if not ok.any():
+            return np.nan, np.nan, 0
+        sel = all_idx[ok]
+        irr = self.ambient_coef[sel] * np.asarray(ambient) + self.direct_coef[sel] * np.asarray(direct)
+        pred = self.pixel_albedo[sel] / np.pi * irr          # each pixel with its own albedo
+        pred_codes = self.transfer.encode(pred) * 255.0
+        obs = codes.reshape(-1, 3)[self.pixel_index[all_idx[ok]]] * 255.0
+        err = (pred_codes - obs).ravel()
+        return float(err.mean()), float(err.std()), int(ok.sum())

@@ -1,0 +1,147 @@
+"""Metrics against ground truth (SPEC §9): ``sunlit eval``.
+
+Reads ``DIR/estimates.csv`` if present (else runs the estimation), compares
+with the bundle's ``truth.json`` and writes ``DIR/eval.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .scene import Scene
+from .validate import InputError
+
+
+def _median(values) -> float:
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return float(np.median(v)) if len(v) else float("nan")
+
+
+def _rel(est: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """Per-frame relative error, averaged over the channels, (N,)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.mean(np.abs(est - true) / np.abs(true), axis=1)
+
+
+def light_metrics(rows: list[dict], truth_frames: list[dict]) -> dict[str, Any]:
+    """Relative errors of Pa, Pd, Pd/Pa per frame, their medians, the trends, and subsets."""
+    n = min(len(rows), len(truth_frames))
+    rows, tf = rows[:n], truth_frames[:n]
+    pa = np.array([[r[f"ambient_{c}"] for c in "rgb"] for r in rows], float)
+    pd = np.array([[r[f"direct_{c}"] for c in "rgb"] for r in rows], float)
+    ta = np.array([t["ambient"] for t in tf], float)
+    td = np.array([t["direct"] for t in tf], float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e_pa, e_pd, e_ratio = _rel(pa, ta), _rel(pd, td), _rel(pd / pa, td / ta)
+    out: dict[str, Any] = {
+        "frames": n,
+        "median_rel_error": {"ambient": _median(e_pa), "direct": _median(e_pd), "ratio": _median(e_ratio)},
+        "per_frame": [{"frame": int(r["frame"]), "status": r["status"], "ambient": float(a), "direct": float(d),
+                       "ratio": float(q)} for r, a, d, q in zip(rows, e_pa, e_pd, e_ratio)],
+    }
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out["trend"] = {
+            "ambient_est": (pa.mean(1) / pa[0].mean()).tolist(), "ambient_true": (ta.mean(1) / ta[0].mean()).tolist(),
+            "direct_est": (pd.mean(1) / pd[0].mean()).tolist(), "direct_true": (td.mean(1) / td[0].mean()).tolist(),
+        }
+    subsets = {}
+    cloud = np.array([t.get("sun_scale", 1.0) < 1.0 for t in tf])
+    car = np.array([bool(t.get("car")) for t in tf])
+    for name, mask in (("cloud", cloud), ("clear", ~cloud), ("moving_object", car)):
+        if mask.any():
+            subsets[name] = {"frames": [int(i) for i in np.nonzero(mask)[0]],
+                             "median_rel_error": {"ambient": _median(e_pa[mask]), "direct": _median(e_pd[mask]),
+                                                  "ratio": _median(e_ratio[mask])},
+                             "max_rel_error": {"ambient": float(np.nanmax(e_pa[mask])),
+                                               "direct": float(np.nanmax(e_pd[mask])),
+                                               "ratio": float(np.nanmax(e_ratio[mask]))}}
+    out["subsets"] = subsets
+    recon_mean = np.array([r.get("recon_mean_levels", np.nan) for r in rows], float)
+    recon_std = np.array([r.get("recon_std_levels", np.nan) for r in rows], float)
+    out["reconstruction_levels"] = {
+        "mean": {"min": float(np.nanmin(recon_mean)) if np.isfinite(recon_mean).any() else None,
+                 "max": float(np.nanmax(recon_mean)) if np.isfinite(recon_mean).any() else None,
+                 "median": _median(recon_mean)},
+        "std": {"min": float(np.nanmin(recon_std)) if np.isfinite(recon_std).any() else None,
+                "max": float(np.nanmax(recon_std)) if np.isfinite(recon_std).any() else None,
+                "median": _median(recon_std)},
+    }
+    return out
+
+
+def albedo_metrics(scene: Scene, prep, truth: dict) -> dict[str, Any]:
+    """Median relative error of the panorama (and camera) albedo over diffuse pixels with true albedo > 0.02."""
+    from .io.images import read_hdr
+
+    out = {}
+    for key, view, mask in (("envmap_albedo", prep.envmap, scene.envmap.diffuse_mask),
+                            ("camera_albedo", prep.camera, scene.camera.diffuse_mask)):
+        if key not in truth:
+            continue
+        true = read_hdr(scene.root / truth[key])
+        est = view.albedo
+        use = np.all(np.isfinite(est), -1) & (true.min(-1) > 0.02)
+        if mask is not None:
+            use &= mask
+        if use.any():
+            out[key] = {"median_rel_error": float(np.median(np.abs(est[use] - true[use]) / true[use])),
+                        "pixels": int(use.sum())}
+    if "envmap_sun_irradiance" in truth:
+        t = np.asarray(truth["envmap_sun_irradiance"], float)
+        out["sun_irradiance"] = {"estimated": prep.sun_irradiance.tolist(), "true": t.tolist(),
+                                 "rel_error": (np.abs(prep.sun_irradiance - t) / t).tolist(),
+                                 "source": prep.sun_irradiance_source}
+    return out
+
+
+def run_eval(scene: Scene, out_dir: Path, *, cache_dir: Path | None = None, model: str | None = None,
+             albedo_path: str | Path | None = None, options=None, progress: bool = True) -> dict[str, Any]:
+    """Evaluate the estimates in ``out_dir`` (running them first when missing); write ``eval.json``."""
+    from .io.atomic import write_text
+    from .pipeline import read_estimates, run_estimate
+    from .prepare import prepare
+    from .report import plot_estimates
+
+    if scene.truth_path is None:
+        raise InputError(scene.file, "truth", "sunlit eval needs a [truth] file")
+    out_dir = Path(out_dir)
+    truth = json.loads(scene.truth_path.read_text())
+    if not (out_dir / "estimates.jsonl").is_file():
+        run_estimate(scene, out_dir, cache_dir=cache_dir, model=model, albedo_path=albedo_path, options=options,
+                     progress=progress)
+    rows = read_estimates(out_dir)
+    prep, _ = prepare(scene, cache_dir=cache_dir, progress=progress)
+    result = {"scene": str(scene.root), "light": light_metrics(rows, truth.get("frames", [])),
+              "albedo": albedo_metrics(scene, prep, truth)}
+    write_text(out_dir / "eval.json", json.dumps(result, indent=1) + "\n")
+    plot_estimates(rows, out_dir / "estimates_vs_truth.png", title=f"{scene.root.name}: estimates (solid) and truth "
+                   "(dashed)", truth=truth.get("frames"))
+    return result
+
+
+def summary_lines(result: dict) -> list[str]:
+    light = result["light"]
+    m = light["median_rel_error"]
+    lines = [f"frames: {light['frames']}",
+             f"median relative error: Pa {m['ambient']:.2%}, Pd {m['direct']:.2%}, Pd/Pa {m['ratio']:.2%}"]
+    for name, sub in light.get("subsets", {}).items():
+        sm, sx = sub["median_rel_error"], sub["max_rel_error"]
+        lines.append(f"  {name} frames ({len(sub['frames'])}): median Pa {sm['ambient']:.2%}, Pd {sm['direct']:.2%}, "
+                     f"Pd/Pa {sm['ratio']:.2%}; max Pd/Pa {sx['ratio']:.2%}")
+    rec = light["reconstruction_levels"]
+    if rec["mean"]["min"] is not None:
+        lines.append(f"reconstruction (8-bit levels): mean {rec['mean']['min']:+.2f} .. {rec['mean']['max']:+.2f}, "
+                     f"std {rec['std']['min']:.2f} .. {rec['std']['max']:.2f}")
+    alb = result.get("albedo", {})
+    for key in ("envmap_albedo", "camera_albedo"):
+        if key in alb:
+            lines.append(f"{key}: median relative error {alb[key]['median_rel_error']:.2%}")
+    if "sun_irradiance" in alb:
+        lines.append("sun irradiance at capture: rel. error " +
+                     ", ".join(f"{x:.2%}" for x in alb["sun_irradiance"]["rel_error"]))
+    return lines

@@ -1,0 +1,204 @@
+"""The light model of SPEC §2: per point, the coefficients of ``Pa`` and ``Pd``.
+
+For a scene point ``x`` with albedo ``rho`` the linear pixel is
+
+    P(x) = rho/pi * ( ambient(x) * Pa + direct(x) * Pd )
+
+with, for the GI-aware model (``model="gi"``, sunlit's default),
+
+    ambient = w + b_a,      direct = s * max(0, n.l) + b_d
+
+``w`` the sky weight (the fitted sky distribution seen through the point's
+cached hemisphere rays, plus the distant ground below the horizon), ``b_a``
+and ``b_d`` the light that reaches ``x`` from other surfaces per unit of sky
+and of sun, over ``bounces`` inter-reflections through the surface nodes.
+The thesis model (``model="thesis"``) is ``ambient = c`` (uniform sky
+visibility), ``direct = s * max(0, n.l)``.
+
+Everything here depends on the sun direction only: it is recomputed on a
+sun move and is array indexing per frame.
+
+References
+----------
+Andersen, M., Jensen, T. (2005), eq. 6.13 / 8.7.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .geometry import RayCaster, sun_visibility
+from .prepare import Prepared
+from .sky import SkyModel, fit_sky, uniform_distribution
+from .transfer import Transfer, upper_bins
+
+MODELS = ("gi", "thesis")
+
+
+@dataclass
+class LightTerms:
+    """Coefficients of ``Pa`` and ``Pd`` for a set of points at one sun position.
+
+    Attributes
+    ----------
+    ambient : (P, 3) float32
+        ``w + b_a`` (``c`` for the thesis model).
+    direct : (P, 3) float32
+        ``s * max(0, n.l) + b_d``.
+    sun_visibility : (P,) float32
+        ``s``: 1 where the sun reaches the point (and it faces the sun).
+    sun_dir : (3,) float64
+    ambient_bounce, direct_bounce : (P, 3) float32 or None
+        The ``b_a``, ``b_d`` parts of ``ambient`` and ``direct`` (light from other
+        surfaces): the least certain part of the model.
+    """
+
+    ambient: NDArray[np.float32]
+    direct: NDArray[np.float32]
+    sun_visibility: NDArray[np.float32]
+    sun_dir: NDArray[np.float64]
+    ambient_bounce: NDArray[np.float32] | None = None
+    direct_bounce: NDArray[np.float32] | None = None
+
+    def irradiance(self, ambient: NDArray, direct: NDArray) -> NDArray[np.float32]:
+        """``ambient * Pa + direct * Pd`` per point, (P, 3)."""
+        return self.ambient * np.asarray(ambient, np.float32) + self.direct * np.asarray(direct, np.float32)
+
+
+class LightModel:
+    """Builds :class:`LightTerms` for the camera (and panorama) pixels from the prepared cache.
+
+    Parameters
+    ----------
+    prep : Prepared
+    caster : RayCaster
+        The static scene, for sun visibility.
+    model : "gi" or "thesis"
+    bounces : int
+        Inter-reflections beyond the first for ``b_a``, ``b_d``.
+    pixel_angle : dict, optional
+        Angle per pixel (radians) of each view (``"camera"``: 1/fx; ``"envmap"``:
+        pi/H): the smooth parts of the coefficients (sky weight, bounce) are
+        Monte Carlo estimates from the cached rays, denoised along each surface
+        with :func:`~sunlit.geometry.denoise_operator` at this pixel footprint.
+    """
+
+    def __init__(self, prep: Prepared, caster: RayCaster, *, model: str = "gi", bounces: int = 3,
+                 pixel_angle: dict[str, float] | None = None):
+        if model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+        self.prep = prep
+        self.caster = caster
+        self.model = model
+        self.bounces = bounces
+        self.sky: SkyModel = fit_sky(prep.sky_bins, prep.sky_bins_seen, prep.sun_dir_capture)
+        self._up = upper_bins()
+        nodes = prep.nodes
+        up_normal = nodes.normal[:, 2] > 0.9
+        measured = prep.node_measured & up_normal
+        pool = prep.node_albedo[measured] if measured.any() else prep.node_albedo
+        self.ground_albedo = np.median(pool, axis=0).astype(np.float32) if len(pool) else np.full(3, 0.2, np.float32)
+        self._views = {"camera": prep.camera, "envmap": prep.envmap}
+        self._surface = {k: np.isfinite(v.depth) for k, v in self._views.items()}
+        self._pixel_angle = pixel_angle or {}
+        self._denoise: dict = {}
+
+    def _smooth(self, name: str, values: NDArray) -> NDArray:
+        """Denoise per-pixel smooth coefficients of a view's surface pixels, (P, C)."""
+        if name not in self._pixel_angle:
+            return values
+        if name not in self._denoise:
+            from .geometry import denoise_operator
+
+            view = self._views[name]
+            footprint = np.where(self._surface[name], view.depth, 0.0) * self._pixel_angle[name]
+            self._denoise[name] = denoise_operator(view.position, view.normal, footprint,
+                                                   wrap_columns=name == "envmap")
+        return np.asarray(self._denoise[name] @ values, dtype=np.float32)
+
+    # -------------------------------------------------------------- pieces
+
+    def sky_distribution(self, sun_dir: NDArray) -> NDArray[np.float64]:
+        """Sky radiance per unit ``Pa`` per upper bin, (upper bins, 3)."""
+        if self.model == "thesis":
+            return uniform_distribution()
+        return self.sky.distribution(sun_dir)
+
+    def _sky_weight(self, t: Transfer, dist: NDArray, sun_dir: NDArray) -> tuple[NDArray, NDArray]:
+        """(w per unit Pa, distant-ground term per unit Pd) of a point set, each (P, 3)."""
+        sky_up = t.sky[:, self._up]
+        w = np.pi * np.asarray(sky_up @ dist, dtype=np.float32)
+        if self.model == "thesis":
+            return w, np.zeros_like(w)
+        down = np.asarray(t.sky[:, ~self._up].sum(axis=1), dtype=np.float32)
+        # rays that escape below the horizon see distant open ground: rho_g/pi * (Pa + Pd * max(0, l_z))
+        w = w + down * self.ground_albedo
+        ground_direct = down * self.ground_albedo * max(0.0, float(sun_dir[2]))
+        return w, ground_direct
+
+    def node_sources(self, sun_dir: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        """Nodes' own irradiance per unit Pa and per unit Pd, and their sun visibility."""
+        nodes = self.prep.nodes
+        s = sun_visibility(self.caster, nodes.position, nodes.normal, sun_dir) if sun_dir[2] > 0 else \
+            np.zeros(len(nodes), np.float32)
+        w, ground = self._sky_weight(self.prep.transfer["nodes"], self.sky_distribution(sun_dir), sun_dir)
+        ndl = np.maximum(nodes.normal @ sun_dir, 0.0).astype(np.float32)
+        direct = (s * ndl)[:, None] + ground
+        return w, direct, s
+
+    # -------------------------------------------------------------- terms
+
+    def terms(self, sun_dir: NDArray, views: tuple[str, ...] = ("camera",)) -> dict[str, LightTerms]:
+        """:class:`LightTerms` of the surface pixels of each view (``"camera"``, ``"envmap"``).
+
+        The arrays hold the view's surface pixels in row-major order
+        (``view.position[np.isfinite(view.depth)]``).
+        """
+        from .transfer import gather_bounce, node_bounce
+
+        sun_dir = np.asarray(sun_dir, dtype=np.float64)
+        dist = self.sky_distribution(sun_dir)
+        out = {}
+        if self.model == "gi":
+            src_a, src_d, _ = self.node_sources(sun_dir)
+            rho = self.prep.node_albedo
+            t_nodes = self.prep.transfer["nodes"]
+            bounce_a = node_bounce(t_nodes, rho, src_a, bounces=self.bounces)
+            bounce_d = node_bounce(t_nodes, rho, src_d, bounces=self.bounces)
+        for name in views:
+            view = self._views[name]
+            surf = self._surface[name]
+            pos, nrm = view.position[surf], view.normal[surf]
+            if sun_dir[2] > 0:
+                s = sun_visibility(self.caster, pos, nrm, sun_dir)
+            else:
+                s = np.zeros(len(pos), np.float32)
+            ndl = np.maximum(nrm @ sun_dir, 0.0).astype(np.float32)
+            t = self.prep.transfer[name]
+            if self.model == "thesis":
+                c = np.nan_to_num(view.sky_visibility[surf], nan=0.0)
+                ambient = np.repeat(c[:, None], 3, axis=1).astype(np.float32)
+                direct = np.repeat((s * ndl)[:, None], 3, axis=1).astype(np.float32)
+                b_a = b_d = None
+            else:
+                w, ground = self._sky_weight(t, dist, sun_dir)
+                smooth = self._smooth(name, np.hstack([w, gather_bounce(t, rho, src_a, bounce_a),
+                                                       ground + gather_bounce(t, rho, src_d, bounce_d)]))
+                w, b_a, b_d = smooth[:, :3], smooth[:, 3:6], smooth[:, 6:]
+                ambient = w + b_a
+                direct = (s * ndl)[:, None] + b_d
+            out[name] = LightTerms(ambient.astype(np.float32), direct.astype(np.float32), s.astype(np.float32),
+                                   sun_dir, b_a, b_d)
+        return out
+
+    def capture_sky_irradiance(self) -> NDArray[np.float64]:
+        """The capture's sky irradiance on open horizontal ground, panorama units (3,)."""
+        from .sky import bin_solid_angles
+        from .transfer import sky_bin_directions
+
+        up = self._up
+        weight = sky_bin_directions()[up, 2] * bin_solid_angles()[up]
+        return weight @ self.prep.sky_bins[up].astype(np.float64)

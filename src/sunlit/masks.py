@@ -1,0 +1,75 @@
+"""Acceptance maps of SPEC §6.3, each 1 = usable.
+
+- ``kappa``: not within ``penumbra_px`` of a shadow edge (between the dilated
+  and the eroded shadow map);
+- ``delta``: every channel's code value inside the ``saturation`` range;
+- ``Delta``: the chromaticity of ``P/rho`` matches the last estimate's
+  prediction (rejects people and cars; skipped on the first frame);
+- ``psi``: the diffuse mask.
+
+The per-frame ones (``delta``, ``Delta``) are evaluated at the samples only;
+``kappa`` is a full-resolution map made once per sun move.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+def penumbra_ok(shadow: NDArray[np.bool_], penumbra_px: int, surface: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
+    """``kappa``: False within ``penumbra_px`` of a shadow edge, (H, W) bool.
+
+    Parameters
+    ----------
+    shadow : (H, W) bool
+        True where the sun does not reach the surface (cast shadow or facing away).
+    surface : (H, W) bool, optional
+        Where there is a surface; sky never counts as an edge.
+    """
+    import cv2
+
+    if penumbra_px <= 0:
+        return np.ones(shadow.shape, bool)
+    s = shadow.astype(np.uint8)
+    if surface is not None:
+        # sky takes the value of its neighbours' class so that a silhouette is no shadow edge
+        s = np.where(surface, s, cv2.dilate(s, np.ones((3, 3), np.uint8))).astype(np.uint8)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * penumbra_px + 1, 2 * penumbra_px + 1))
+    dilated = cv2.dilate(s, k).astype(bool)
+    eroded = cv2.erode(s, k).astype(bool)
+    return ~(dilated & ~eroded)
+
+
+def saturation_ok(codes: NDArray, saturation: tuple[float, float]) -> NDArray[np.bool_]:
+    """``delta``: every channel's code value (in [0, 1]) inside ``[low, high]``, (M,) bool."""
+    lo, hi = saturation
+    c = np.asarray(codes)
+    return np.all((c >= lo) & (c <= hi), axis=-1)
+
+
+def chromaticity(values: NDArray) -> NDArray[np.float64]:
+    """``q_k = v_k / sum(v)``, (M, 3); NaN where the sum is not positive."""
+    v = np.asarray(values, dtype=np.float64)
+    total = v.sum(axis=-1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(total > 0, v / total, np.nan)
+
+
+def difference_ok(pixels: NDArray, albedo: NDArray, predicted_irradiance: NDArray,
+                  max_deviation: float) -> NDArray[np.bool_]:
+    """``Delta``: ``max_k |q_k - q^_k| / q^_k <= max_deviation``, (M,) bool.
+
+    Parameters
+    ----------
+    pixels, albedo : (M, 3) float
+        Linear pixels and their albedo; ``q`` is the chromaticity of ``P/rho``.
+    predicted_irradiance : (M, 3) float
+        ``ambient*Pa + direct*Pd`` of the last estimate; ``q^`` its chromaticity.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = chromaticity(np.asarray(pixels) / np.asarray(albedo))
+    q_hat = chromaticity(predicted_irradiance)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dev = np.max(np.abs(q - q_hat) / q_hat, axis=-1)
+    return np.isfinite(dev) & (dev <= max_deviation)
