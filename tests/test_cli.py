@@ -16,7 +16,7 @@ def test_every_subcommand_has_help(command):
 
 
 def test_stages_not_built_yet_say_so_with_exit_code_1(capsys, courtyard):
-    assert main(["estimate", str(courtyard)]) == 1
+    assert main(["run", str(courtyard)]) == 1
     assert "not implemented yet" in capsys.readouterr().err
 
 
@@ -42,6 +42,13 @@ def test_prepare_cli_writes_the_outputs_and_reuses_its_cache(bundle_copy, tmp_pa
     assert (cache / "prepare.json").is_file() and (cache / "maps" / "camera_albedo.exr").is_file()
     second = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0 and "cache is current" in second.stdout
+
+
+def test_estimate_cli_bad_options_are_exit_code_2(courtyard, tmp_path, capsys):
+    assert main(["estimate", str(courtyard), "--out", str(tmp_path), "--albedo", "nowhere.exr", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--albedo" in err[0] and "not found" in err[0]
+    assert main(["eval", str(courtyard), "--out", str(tmp_path), "--filter-strength", "2", "--quiet"]) == 2
 
 
 def test_bench_prepare_smoke(tmp_path):

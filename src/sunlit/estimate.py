@@ -33,6 +33,8 @@ HISTORY_FRAMES = 30       # a region's residual history older than this many fra
 HISTORY_RATE = 0.3        # weight of a new frame in a region's history
 MIN_SCALE = 0.01          # floor of the robust residual scale (relative)
 IRLS_ITERATIONS = 8
+IRLS_TOLERANCE = 1e-3
+CANDIDATE_FACTOR = 1.5    # candidates drawn per wanted sample (some fail the acceptance maps)     # relative change of the solution that ends the iterations
 
 STATUS_ADVICE = {
     "ok": "",
@@ -93,16 +95,20 @@ def _wls(cols: list[NDArray], y: NDArray, w: NDArray) -> NDArray:
             x = np.where(den > 0, np.sum(w * a * y, axis=0) / den, 0.0)
         return np.maximum(x, 0.0)[None, :]
     a, d = cols
-    saa, sad, sdd = np.sum(w * a * a, 0), np.sum(w * a * d, 0), np.sum(w * d * d, 0)
-    sya, syd = np.sum(w * a * y, 0), np.sum(w * d * y, 0)
+    wa, wd = w * a, w * d
+    saa, sad, sdd = np.einsum("mc,mc->c", wa, a), np.einsum("mc,mc->c", wa, d), np.einsum("mc,mc->c", wd, d)
+    sya, syd = np.einsum("mc,mc->c", wa, y), np.einsum("mc,mc->c", wd, y)
     det = saa * sdd - sad * sad
     with np.errstate(divide="ignore", invalid="ignore"):
         xa = (sdd * sya - sad * syd) / det
         xd = (saa * syd - sad * sya) / det
-        # the constrained optimum on an axis, for channels where the free one is infeasible
+    free = (det > 1e-12 * np.maximum(saa * sdd, 1e-300)) & (xa >= 0) & (xd >= 0)
+    if free.all():
+        return np.stack([xa, xd])
+    # the constrained optimum lies on an axis for the channels where the free one is infeasible
+    with np.errstate(divide="ignore", invalid="ignore"):
         only_a = np.where(saa > 0, np.maximum(sya / saa, 0.0), 0.0)
         only_d = np.where(sdd > 0, np.maximum(syd / sdd, 0.0), 0.0)
-    free = (det > 1e-12 * np.maximum(saa * sdd, 1e-300)) & (xa >= 0) & (xd >= 0)
     cost_a = np.sum(w * (y - only_a * a) ** 2, 0)
     cost_d = np.sum(w * (y - only_d * d) ** 2, 0)
     pick_a = cost_a <= cost_d
@@ -112,11 +118,16 @@ def _wls(cols: list[NDArray], y: NDArray, w: NDArray) -> NDArray:
 
 
 def _masked_median(values: NDArray, valid: NDArray) -> NDArray:
-    """Median along axis 0 of ``values`` where ``valid``, per column; 0 for an empty column."""
-    v = np.where(valid, values, np.nan)
-    with np.errstate(all="ignore"):
-        out = np.nanmedian(v, axis=0) if v.size else np.zeros(values.shape[1:])
-    return np.nan_to_num(out)
+    """Median along axis 0 of ``values`` where ``valid``, per column (the lower middle); 0 for an empty column."""
+    if values.shape[0] == 0:
+        return np.zeros(values.shape[1:])
+    if valid.all():
+        return np.median(values, axis=0)
+    v = np.sort(np.where(valid, values, np.inf), axis=0)
+    n = valid.sum(axis=0)
+    k = np.maximum((n - 1) // 2, 0)
+    out = np.take_along_axis(v, k[None, :], axis=0)[0]
+    return np.where(n > 0, out, 0.0)
 
 
 def _median_start(y: NDArray, cols: list[NDArray], valid: NDArray) -> NDArray:
@@ -218,7 +229,7 @@ def robust_fit(y: NDArray, cols: list[NDArray], *, valid: NDArray | None = None,
         u = r / (TUKEY_C * scale[None, :])
         tukey = np.where(valid & (np.abs(u) < 1.0), (1.0 - u * u) ** 2, 0.0)
         x_new = _wls(cols, y, weights(x) * tukey)
-        done = np.allclose(x_new, x, rtol=1e-5, atol=1e-12)
+        done = np.allclose(x_new, x, rtol=IRLS_TOLERANCE, atol=1e-12)
         x = x_new
         if done:
             break
@@ -663,10 +674,11 @@ class Estimator:
 
         Thesis pseudo code 1: the last estimate is tested on ``test_samples``
         per class; only when a class deviates by more than ``deviation`` are
-        ``derivation_samples`` solved for, in three passes: a robust fit on
-        ``psi & kappa & delta``; ``Delta`` against that fit of this very frame
-        (the last estimate's colour would lock out a class after a change of
-        light); and a refit without the image regions that disagree with it.
+        ``derivation_samples`` solved for, in two passes: a robust fit on
+        ``psi & kappa & delta`` and ``Delta`` against the last estimate (per
+        class, unless it rejects most of the class: then the light has changed
+        colour); then ``Delta`` against that fit of this very frame and a refit
+        without the image regions that disagree with it.
 
         Returns the frame's record (light in the frame's camera units, status, counts).
         """
@@ -685,7 +697,7 @@ class Estimator:
         rec["sun_update"] = self.update_sun(sun_dir)
         codes_flat = codes.reshape(-1, 3)
         want = opts.test_samples + opts.derivation_samples
-        n_cand = 2 * want if len(self.pool) else 0
+        n_cand = int(CANDIDATE_FACTOR * want) if len(self.pool) else 0
         idx = self.rng.integers(0, len(self.pool), size=n_cand) if n_cand else np.zeros(0, np.int64)
         ok, counts, linear = self.accepted(codes_flat, idx, scale)
         rec.update(counts)
@@ -729,21 +741,20 @@ class Estimator:
                 derive, sel = derive[keep], sel[keep]
             rec["difference_bypassed"] = ",".join(bypassed)
         first = self._solve(linear[derive], sel, mode)
-        # pass 2: Delta against this frame's own first fit
+        # pass 2: Delta against this frame's own first fit, and without the image regions that
+        # disagree with it; one refit
         keep = self.difference(linear[derive], sel, first.ambient, first.direct)
         rec["rejected_difference"] = int((~keep).sum())
         mode2, status2 = self._mode(self.lit[sel[keep]], below)
         if mode2 is not None:
             derive, sel, mode, rec["status"] = derive[keep], sel[keep], mode2, status2
-        est = self._solve(linear[derive], sel, mode, start=(first.ambient, first.direct))
-        # pass 3: without the regions that disagree with the fit
-        bad = self._inconsistent_regions(linear[derive], sel, est)
+        bad = self._inconsistent_regions(linear[derive], sel, first)
         if bad.any():
-            mode3, status3 = self._mode(self.lit[sel[~bad]], below)
+            mode3, _ = self._mode(self.lit[sel[~bad]], below)
             if mode3 == mode:
                 derive, sel = derive[~bad], sel[~bad]
-                est = self._solve(linear[derive], sel, mode, start=(est.ambient, est.direct))
                 rec["rejected_region"] = int(bad.sum())
+        est = self._solve(linear[derive], sel, mode, start=(first.ambient, first.direct))
         lit_final = self.lit[sel]
         rec["samples_lit"], rec["samples_shadow"] = int(lit_final.sum()), int((~lit_final).sum())
         rec["residual"] = float(np.mean(est.residual))

@@ -157,8 +157,8 @@ def run_estimate(scene: Scene, out_dir: Path, *, cache_dir: Path | None = None, 
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    albedo = load_albedo_override(scene, albedo_path) if albedo_path else None   # bad input first
     prep, _ = prepare(scene, cache_dir=cache_dir, progress=progress)
-    albedo = load_albedo_override(scene, albedo_path) if albedo_path else None
     est = make_estimator(scene, prep, model=model, albedo=albedo, options=options)
     frames = scene.frames.frames
     suns = sun_direction([f.time for f in frames], scene.site.latitude, scene.site.longitude,

@@ -526,8 +526,8 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
     env_albedo = np.full(env_pos.shape, np.nan, np.float32)
     env_albedo[env_surface] = albedo_pix
     env_c = np.full(env_surface.shape, np.nan, np.float32)
-    env_c[env_surface] = _denoise_points(t_env.sky_visibility(), env_surface, env_pos, env_nrm, env_footprint,
-                                         wrap=True)
+    env_c[env_surface] = np.clip(_denoise_points(t_env.sky_visibility(), env_surface, env_pos, env_nrm,
+                                                 env_footprint, wrap=True), 0.0, 1.0)   # a fraction: rounding stays in
 
     with steps.step("camera maps"):
         visible = np.zeros(cam_surface.shape, bool)
@@ -541,8 +541,8 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         cam_albedo.reshape(-1, 3)[fill] = node_albedo[flat_node[fill]]
         cam_c = np.full(cam_surface.shape, np.nan, np.float32)
         cam_footprint = np.where(cam_surface, cam_depth, 0.0) / cam.fx
-        cam_c[cam_surface] = _denoise_points(transfers["camera"].sky_visibility(), cam_surface, cam_pos, cam_nrm,
-                                             cam_footprint)
+        cam_c[cam_surface] = np.clip(_denoise_points(transfers["camera"].sky_visibility(), cam_surface, cam_pos,
+                                                     cam_nrm, cam_footprint), 0.0, 1.0)
 
     env_maps = ViewMaps(env_pos, env_nrm, env_depth, env_c, env_s, env_albedo, env_node)
     cam_maps = ViewMaps(cam_pos, cam_nrm, cam_depth, cam_c, cam_s, cam_albedo.astype(np.float32), cam_node)

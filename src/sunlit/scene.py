@@ -381,8 +381,8 @@ def _frames(t: dict, f: Path, root: Path, site: Site, camera: Camera) -> Frames:
     for fr in frames:
         try:
             size = image_size(fr.file)
-        except Exception as exc:  # PIL raises several types for a broken header
-            raise InputError(fr.file, "frames.images", f"unreadable image: {exc}") from None
+        except Exception:  # a broken file is the frame's problem: reported and skipped when it is read
+            continue
         if size != (camera.width, camera.height):
             raise InputError(fr.file, "frames.images", f"image is {size[0]}x{size[1]}, "
                              f"camera is {camera.width}x{camera.height}")

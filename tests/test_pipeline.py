@@ -1,0 +1,178 @@
+"""Online estimation on the Mitsuba time-lapse (examples/courtyard): accuracy against the path
+tracer's truth, the flight envelope, outputs, resume. Ground truth: truth.json (Mitsuba 3)."""
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from sunlit.evaluate import light_metrics, run_eval, summary_lines
+from sunlit.pipeline import CSV_COLUMNS, make_estimator, run_estimate
+from sunlit.prepare import prepare
+from sunlit.scene import load_scene
+from sunlit.solar import sun_direction
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def cache(courtyard, tmp_path_factory):
+    path = tmp_path_factory.mktemp("prepared")
+    prepare(load_scene(courtyard), cache_dir=path, progress=False, report=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def truth(courtyard):
+    return json.loads((courtyard / "truth.json").read_text())["frames"]
+
+
+def _run(courtyard, cache, out, **kw):
+    return run_estimate(load_scene(courtyard), out, cache_dir=cache, progress=False, **kw)
+
+
+@pytest.fixture(scope="module")
+def recovered(courtyard, cache, tmp_path_factory):
+    out = tmp_path_factory.mktemp("gi")
+    return out, _run(courtyard, cache, out)
+
+
+def _report(name, m):
+    e, sub = m["median_rel_error"], m["subsets"]
+    print(f"{name}: median Pa {e['ambient']:.4f}, Pd {e['direct']:.4f}, Pd/Pa {e['ratio']:.4f}; "
+          f"cloud frames median Pd/Pa {sub['cloud']['median_rel_error']['ratio']:.4f} "
+          f"(max {sub['cloud']['max_rel_error']['ratio']:.4f}); car frames max Pd/Pa "
+          f"{sub['moving_object']['max_rel_error']['ratio']:.4f}")
+
+
+def test_gi_model_with_recovered_albedo(recovered, truth):
+    _, rows = recovered
+    m = light_metrics(rows, truth)
+    _report("gi, recovered albedo", m)
+    e = m["median_rel_error"]
+    assert e["ratio"] <= 0.05 and e["ambient"] <= 0.10 and e["direct"] <= 0.10
+    assert m["subsets"]["moving_object"]["max_rel_error"]["ratio"] <= 0.10
+    assert len(m["subsets"]["cloud"]["frames"]) == 7 and len(m["subsets"]["moving_object"]["frames"]) == 8
+    assert all(r["status"] == "ok" for r in rows)
+
+
+def test_gi_model_with_true_albedo(courtyard, cache, truth, tmp_path):
+    rows = _run(courtyard, cache, tmp_path, albedo_path="truth/camera_albedo.exr")
+    m = light_metrics(rows, truth)
+    _report("gi, true albedo", m)
+    e = m["median_rel_error"]
+    assert e["ratio"] <= 0.05 and e["ambient"] <= 0.05 and e["direct"] <= 0.05
+    assert m["subsets"]["moving_object"]["max_rel_error"]["ratio"] <= 0.10
+
+
+def test_thesis_model_books_bounce_light_as_sky(courtyard, cache, truth, tmp_path, recovered):
+    rows = _run(courtyard, cache, tmp_path, albedo_path="truth/camera_albedo.exr",
+                options=load_scene(courtyard).estimation.__class__(model="thesis"))
+    m = light_metrics(rows, truth)
+    _report("thesis model, true albedo", m)
+    gi = light_metrics(recovered[1], truth)
+    # with the true albedo the thesis model puts Pa far too high (interreflections counted as sky)
+    pa = np.array([[r[f"ambient_{c}"] for c in "rgb"] for r in rows])
+    ta = np.array([t["ambient"] for t in truth])
+    assert np.median(pa / ta) > 1.3
+    assert m["median_rel_error"]["ambient"] > 5 * gi["median_rel_error"]["ambient"]
+
+
+def test_reconstruction_in_8_bit_levels(recovered):
+    _, rows = recovered
+    means = np.array([r["recon_mean_levels"] for r in rows])
+    stds = np.array([r["recon_std_levels"] for r in rows])
+    print(f"reconstruction: mean {means.min():+.2f} .. {means.max():+.2f}, std {stds.min():.2f} .. {stds.max():.2f} levels")
+    assert np.all(np.abs(means) < 2.0)
+    assert np.all(stds < 10.0)
+
+
+def test_outputs(recovered):
+    out, rows = recovered
+    with open(out / "estimates.csv") as fh:
+        reader = csv.reader(fh)
+        header = next(reader)
+        body = list(reader)
+    assert header[: len(CSV_COLUMNS)] == CSV_COLUMNS
+    assert len(body) == 36 and body[0][0] == "0" and body[0][1].endswith("+02:00")
+    lines = (out / "estimates.jsonl").read_text().splitlines()
+    assert len(lines) == 36 and json.loads(lines[5])["frame"] == 5
+    assert (out / "estimates.png").stat().st_size > 10_000
+
+
+def _estimator(courtyard, cache, **kw):
+    scene = load_scene(courtyard)
+    prep, _ = prepare(scene, cache_dir=cache, progress=False)
+    return scene, prep, make_estimator(scene, prep, **kw)
+
+
+def test_all_in_shadow_is_no_lit_samples_and_carries_the_ratio(courtyard, cache, truth):
+    from sunlit.io.images import read_ldr_codes
+
+    scene, prep, est = _estimator(courtyard, cache)
+    frames = scene.frames.frames
+    suns = sun_direction([f.time for f in frames[:3]], scene.site.latitude, scene.site.longitude,
+                         scene.site.elevation_m)
+    est.process(read_ldr_codes(frames[0].file), suns[0])
+    ratio = est.state.ratio.copy()
+    # frame 1 seen through a view that holds only shadowed surfaces
+    est.update_sun(suns[1], force=True)
+    est.pool, est.pixel_index = est.pool[~est.lit], est.pixel_index[~est.lit]
+    for name in ("albedo", "pixel_albedo", "region_of_pool"):
+        setattr(est, name, getattr(est, name)[~est.lit])
+    est.terms_sun = None
+    est.update_sun(suns[1])
+    assert not est.lit.any()
+    rec = est.process(read_ldr_codes(frames[1].file), suns[1])
+    assert rec["status"] == "no-lit-samples" and rec["updated"] == "ambient" and rec["advice"]
+    np.testing.assert_allclose(rec["direct"], ratio * rec["ambient"])
+    np.testing.assert_allclose(rec["ambient"], truth[1]["ambient"], rtol=0.05)
+
+
+def test_all_white_frame_is_over_exposed_and_changes_nothing(courtyard, cache):
+    from sunlit.io.images import read_ldr_codes
+
+    scene, _, est = _estimator(courtyard, cache)
+    f0 = scene.frames.frames[0]
+    sun = sun_direction([f0.time], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
+    before = est.process(read_ldr_codes(f0.file), sun)
+    rec = est.process(np.ones((240, 320, 3), np.float32), sun)
+    assert rec["status"] == "over-exposed" and rec["updated"] == "none"
+    np.testing.assert_array_equal(rec["ambient"], before["ambient"])
+    np.testing.assert_array_equal(rec["direct"], before["direct"])
+
+
+def test_corrupt_frame_is_reported_and_skipped(bundle_copy, cache, tmp_path):
+    (bundle_copy / "frames" / "0003.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)
+    text = (bundle_copy / "scene.toml").read_text()
+    (bundle_copy / "scene.toml").write_text(text.replace('images = "frames/*.png"', 'images = "frames/*.png"\ncount = 6'))
+    shutil.copytree(cache, bundle_copy / ".sunlit")
+    rows = run_estimate(load_scene(bundle_copy), tmp_path / "out", progress=False)
+    assert [r["status"] for r in rows] == ["ok", "ok", "ok", "unreadable", "ok", "ok"]
+    assert "0003.png" in rows[3]["advice"]
+    assert np.isfinite(rows[4]["ambient_r"])
+
+
+def test_resume_keeps_the_frames_done(courtyard, cache, tmp_path):
+    out = tmp_path / "out"
+    first = _run(courtyard, cache, out)
+    lines = (out / "estimates.jsonl").read_text().splitlines()
+    (out / "estimates.jsonl").write_text("\n".join(lines[:10]) + "\n")   # as if killed after frame 9
+    (out / "estimates.csv").unlink()
+    again = _run(courtyard, cache, out, resume=True)
+    assert [r["frame"] for r in again] == list(range(36))
+    kept = [json.loads(line) for line in lines[:10]]
+    assert [r["ambient_g"] for r in again[:10]] == [k["ambient_g"] for k in kept]   # taken over, not recomputed
+    np.testing.assert_allclose([r["ambient_g"] for r in again[10:]], [r["ambient_g"] for r in first[10:]], rtol=0.03)
+
+
+def test_eval_writes_eval_json(courtyard, cache, recovered):
+    out, _ = recovered
+    result = run_eval(load_scene(courtyard), out, cache_dir=cache, progress=False)
+    saved = json.loads((out / "eval.json").read_text())
+    assert saved["light"]["frames"] == 36
+    assert saved["albedo"]["envmap_albedo"]["median_rel_error"] <= 0.05
+    assert {"trend", "reconstruction_levels", "subsets", "per_frame"} <= set(saved["light"])
+    assert any("median relative error" in line for line in summary_lines(result))
