@@ -73,11 +73,12 @@ def test_thesis_model_books_bounce_light_as_sky(courtyard, cache, truth, tmp_pat
     m = light_metrics(rows, truth)
     _report("thesis model, true albedo", m)
     gi = light_metrics(recovered[1], truth)
-    # with the true albedo the thesis model puts Pa far too high (interreflections counted as sky)
-    pa = np.array([[r[f"ambient_{c}"] for c in "rgb"] for r in rows])
-    ta = np.array([t["ambient"] for t in truth])
-    assert np.median(pa / ta) > 1.3
+    # the thesis model has no bounce light: fitted to path-traced frames with the true albedo its Pa
+    # swings between several times too high (early frames, whole images of sunny-ground bounce
+    # booked as sky) and too low (when the region pass has left out the walls it explains worst);
+    # its errors stay many times the GI model's
     assert m["median_rel_error"]["ambient"] > 5 * gi["median_rel_error"]["ambient"]
+    assert m["median_rel_error"]["ratio"] > 5 * gi["median_rel_error"]["ratio"]
 
 
 def test_reconstruction_in_8_bit_levels(recovered):

@@ -33,7 +33,8 @@ HISTORY_FRAMES = 30       # a region's residual history older than this many fra
 HISTORY_RATE = 0.3        # weight of a new frame in a region's history
 MIN_SCALE = 0.01          # floor of the robust residual scale (relative)
 IRLS_ITERATIONS = 8
-IRLS_TOLERANCE = 1e-3
+IRLS_TOLERANCE = 2e-3
+FIRST_PASS_ITERATIONS = 3 # the first pass only selects samples and starts the second
 CANDIDATE_FACTOR = 1.5    # candidates drawn per wanted sample (some fail the acceptance maps)     # relative change of the solution that ends the iterations
 
 STATUS_ADVICE = {
@@ -156,8 +157,8 @@ def _median_start(y: NDArray, cols: list[NDArray], valid: NDArray) -> NDArray:
 
 
 def robust_fit(y: NDArray, cols: list[NDArray], *, valid: NDArray | None = None, robust: bool = True,
-               start: NDArray | None = None, uncertain: list[NDArray] | None = None
-               ) -> tuple[NDArray, NDArray, NDArray]:
+               start: NDArray | None = None, uncertain: list[NDArray] | None = None,
+               iterations: int | None = None) -> tuple[NDArray, NDArray, NDArray]:
     """IRLS with Tukey's biweight on relative residuals; non-negative; every channel at once.
 
     Parameters
@@ -222,10 +223,11 @@ def robust_fit(y: NDArray, cols: list[NDArray], *, valid: NDArray | None = None,
         x = _median_start(y, cols, valid)
     tukey = vw
     scale = np.full(y.shape[1], MIN_SCALE)
-    for _ in range(IRLS_ITERATIONS):
+    for it in range(iterations or IRLS_ITERATIONS):
         r = residual(x)
-        med = _masked_median(r, valid)
-        scale = np.maximum(1.4826 * _masked_median(np.abs(r - med), valid), MIN_SCALE)
+        if it < 2:   # the scale settles with the first fits; later steps keep it (and save two medians)
+            med = _masked_median(r, valid)
+            scale = np.maximum(1.4826 * _masked_median(np.abs(r - med), valid), MIN_SCALE)
         u = r / (TUKEY_C * scale[None, :])
         tukey = np.where(valid & (np.abs(u) < 1.0), (1.0 - u * u) ** 2, 0.0)
         x_new = _wls(cols, y, weights(x) * tukey)
@@ -239,7 +241,7 @@ def robust_fit(y: NDArray, cols: list[NDArray], *, valid: NDArray | None = None,
 def solve_light(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direct_coef: NDArray, *,
                 mode: str = "both", ratio: NDArray | None = None, robust: bool = True,
                 start: tuple[NDArray, NDArray] | None = None,
-                bounce: tuple[NDArray, NDArray] | None = None) -> LightEstimate:
+                bounce: tuple[NDArray, NDArray] | None = None, iterations: int | None = None) -> LightEstimate:
     """Solve ``pi*P/rho = ambient_coef*Pa + direct_coef*Pd`` per channel.
 
     Parameters
@@ -255,6 +257,8 @@ def solve_light(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direct_
         A prior (Pa, Pd) to start the robust iterations from.
     bounce : ((M, 3), (M, 3)) float, optional
         The ``b_a``, ``b_d`` parts of the coefficients (see :func:`robust_fit`).
+    iterations : int, optional
+        At most this many IRLS steps (default ``IRLS_ITERATIONS``).
 
     Samples whose albedo is 0 in a channel are skipped in that channel.
     """
@@ -275,23 +279,23 @@ def solve_light(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direct_
     pd0 = np.asarray(start[1], np.float64) if start is not None else None
     r = np.asarray(ratio, np.float64) if ratio is not None else None
     if mode == "both":
-        x, scale, nout = robust_fit(y, [A, D], valid=valid, robust=robust,
+        x, scale, nout = robust_fit(y, [A, D], valid=valid, robust=robust, iterations=iterations,
                                     start=None if pa0 is None else np.stack([pa0, pd0]),
                                     uncertain=None if ba is None else [ba, bd])
         pa, pd = x
     elif mode == "no_sun":
-        x, scale, nout = robust_fit(y, [A], valid=valid, robust=robust,
+        x, scale, nout = robust_fit(y, [A], valid=valid, robust=robust, iterations=iterations,
                                     start=None if pa0 is None else pa0[None], uncertain=None if ba is None else [ba])
         pa, pd = x[0], np.zeros(3)
     elif mode == "ratio_direct":
-        x, scale, nout = robust_fit(y, [A + r * D], valid=valid, robust=robust,
+        x, scale, nout = robust_fit(y, [A + r * D], valid=valid, robust=robust, iterations=iterations,
                                     start=None if pa0 is None else pa0[None],
                                     uncertain=None if ba is None else [ba + r * bd])
         pa = x[0]
         pd = r * pa
     else:
         safe = np.where(r > 0, r, 1.0)
-        x, scale, nout = robust_fit(y, [A / safe + D], valid=valid, robust=robust,
+        x, scale, nout = robust_fit(y, [A / safe + D], valid=valid, robust=robust, iterations=iterations,
                                     start=None if pd0 is None else pd0[None],
                                     uncertain=None if ba is None else [ba / safe + bd])
         pd = x[0]
@@ -479,7 +483,9 @@ class Estimator:
         self.albedo = surf_albedo[self.pool].astype(np.float64)
         self.pixel_albedo = albedo[self.surface][self.pool].astype(np.float64)
         self.patch_offsets = (np.arange(-1, 2)[:, None] * w + np.arange(-1, 2)[None, :]).ravel()
-        self._lut = transfer.decode(np.arange(256, dtype=np.float32) / np.float32(255.0)).astype(np.float64)
+        levels = np.arange(256, dtype=np.float32) / np.float32(255.0)
+        self._lut = transfer.decode(levels).astype(np.float64)
+        self._in_range = (levels >= options.saturation[0]) & (levels <= options.saturation[1])
         self.rng = np.random.default_rng(seed)
         self.state = EstimatorState(ratio=np.asarray(initial_ratio, np.float64))
         self.filter = TemporalFilter(options.filter, options.filter_strength)
@@ -530,8 +536,14 @@ class Estimator:
         """Acceptance at pool samples ``idx``: ``delta & kappa`` (and ``Delta`` against
         ``reference = (Pa, Pd)`` when given); the rejection counts; the linear pixels."""
         codes = codes_flat[self.pixel_index[idx][:, None] + self.patch_offsets[None, :]]   # (M, 9, 3)
-        linear = self._decode(codes).mean(axis=1) / exposure_scale
-        delta = np.all(saturation_ok(codes, self.opts.saturation), axis=1)
+        probe = codes.reshape(-1)[:256] * 255.0
+        if np.all(np.abs(probe - np.rint(probe)) < 1e-3):     # 8-bit codes (checked on a few): tables
+            q = (codes * 255.0 + 0.5).astype(np.intp)
+            linear = self._lut[q].mean(axis=1) / exposure_scale
+            delta = self._in_range[q].all(axis=(1, 2))
+        else:
+            linear = self.transfer.decode(codes).astype(np.float64).mean(axis=1) / exposure_scale
+            delta = np.all(saturation_ok(codes, self.opts.saturation), axis=1)
         kappa = self.kappa[idx]
         ok = delta & kappa
         counts = {"rejected_saturation": int((~delta).sum()), "rejected_penumbra": int((delta & ~kappa).sum())}
@@ -540,14 +552,6 @@ class Estimator:
             counts["rejected_difference"] = int((ok & ~diff).sum())
             ok &= diff
         return ok, counts, linear
-
-    def _decode(self, codes: NDArray) -> NDArray[np.float64]:
-        """Linear values of code values; a table for 8-bit codes."""
-        levels = codes * 255.0
-        q = np.rint(levels)
-        if np.all(np.abs(levels - q) < 1e-3):
-            return self._lut[q.astype(np.intp)]
-        return self.transfer.decode(codes).astype(np.float64)
 
     def difference(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.bool_]:
         """``Delta`` at pool samples: chromaticity of ``P/rho`` against the prediction of (Pa, Pd)."""
@@ -576,12 +580,12 @@ class Estimator:
         return None, "too-few-samples"
 
     def _solve(self, linear: NDArray, sel: NDArray, mode: str,
-               start: tuple[NDArray, NDArray] | None = None) -> LightEstimate:
+               start: tuple[NDArray, NDArray] | None = None, iterations: int = IRLS_ITERATIONS) -> LightEstimate:
         if start is None and self.state.ambient is not None:
             start = (self.state.ambient, self.state.direct)
         bounce = (self.ambient_bounce[sel], self.direct_bounce[sel]) if self.ambient_bounce is not None else None
         return solve_light(linear, self.albedo[sel], self.ambient_coef[sel], self.direct_coef[sel],
-                           mode=mode, ratio=self.state.ratio, start=start, bounce=bounce)
+                           mode=mode, ratio=self.state.ratio, start=start, bounce=bounce, iterations=iterations)
 
     def _delta_pass(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray
                     ) -> tuple[NDArray[np.bool_], list[str]]:
@@ -740,7 +744,7 @@ class Estimator:
             if mode1 == mode:
                 derive, sel = derive[keep], sel[keep]
             rec["difference_bypassed"] = ",".join(bypassed)
-        first = self._solve(linear[derive], sel, mode)
+        first = self._solve(linear[derive], sel, mode, iterations=FIRST_PASS_ITERATIONS)
         # pass 2: Delta against this frame's own first fit, and without the image regions that
         # disagree with it; one refit
         keep = self.difference(linear[derive], sel, first.ambient, first.direct)

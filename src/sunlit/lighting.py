@@ -105,6 +105,7 @@ class LightModel:
         self._surface = {k: np.isfinite(v.depth) for k, v in self._views.items()}
         self._pixel_angle = pixel_angle or {}
         self._denoise: dict = {}
+        self._sky_split: dict = {}
 
     def _smooth(self, name: str, values: NDArray) -> NDArray:
         """Denoise per-pixel smooth coefficients of a view's surface pixels, (P, C)."""
@@ -127,13 +128,20 @@ class LightModel:
             return uniform_distribution()
         return self.sky.distribution(sun_dir)
 
+    def _split(self, t: Transfer) -> tuple:
+        """The transfer's sky matrix over the upper bins and its below-horizon row sums (made once)."""
+        key = id(t)
+        if key not in self._sky_split:
+            self._sky_split[key] = (t.sky[:, self._up].tocsr(),
+                                    np.asarray(t.sky[:, ~self._up].sum(axis=1), dtype=np.float32))
+        return self._sky_split[key]
+
     def _sky_weight(self, t: Transfer, dist: NDArray, sun_dir: NDArray) -> tuple[NDArray, NDArray]:
         """(w per unit Pa, distant-ground term per unit Pd) of a point set, each (P, 3)."""
-        sky_up = t.sky[:, self._up]
-        w = np.pi * np.asarray(sky_up @ dist, dtype=np.float32)
+        sky_up, down = self._split(t)
+        w = np.pi * np.asarray(sky_up @ dist.astype(np.float32), dtype=np.float32)
         if self.model == "thesis":
             return w, np.zeros_like(w)
-        down = np.asarray(t.sky[:, ~self._up].sum(axis=1), dtype=np.float32)
         # rays that escape below the horizon see distant open ground: rho_g/pi * (Pa + Pd * max(0, l_z))
         w = w + down * self.ground_albedo
         ground_direct = down * self.ground_albedo * max(0.0, float(sun_dir[2]))

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from . import __version__
 from .conventions import camera_rays, direction_to_equirect, equirect_directions, equirect_solid_angle
-from .geometry import RayCaster, cast_view, denoise_map, sun_visibility, visible_from
+from .geometry import RayCaster, cast_view, denoise_operator, sun_visibility, visible_from
 from .progress import Steps
 from .scene import Scene
 from .solar import sun_direction
@@ -413,15 +413,6 @@ def _node_of(nodes: Nodes, points: NDArray, normals: NDArray) -> NDArray[np.int6
     return idx
 
 
-def _denoise_points(values: NDArray, surface: NDArray[np.bool_], position: NDArray, normal: NDArray,
-                    footprint: NDArray, *, wrap: bool = False) -> NDArray[np.float32]:
-    """:func:`~sunlit.geometry.denoise_map` for values given at the surface pixels only."""
-    v = np.asarray(values)
-    full = np.full(surface.shape + v.shape[1:], np.nan, np.float32)
-    full[surface] = v
-    return denoise_map(full, position, normal, footprint, wrap_columns=wrap)[surface]
-
-
 def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
     """Compute the offline stage for ``scene`` (no caching; see :func:`prepare`)."""
     steps = steps or Steps(enabled=False)
@@ -477,6 +468,11 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         bins, bins_seen = sky_bin_radiance(radiance, sky, heading_deg=env.heading_deg)
         diffuse = env.diffuse_mask if env.diffuse_mask is not None else np.ones(env_surface.shape, bool)
         usable = env_surface & diffuse & ~clipped
+        # a pixel on the capture's shadow edge mixes sun and shade while its sun visibility is that of its
+        # centre: its albedo is wrong, so it is no source for the camera's or the nodes' albedo
+        from .masks import penumbra_ok
+
+        off_edge = penumbra_ok(np.nan_to_num(env_s, nan=1.0) < 0.5, 1, env_surface)
         # the panorama's measured radiance of each node (Lambertian: the same towards every viewer)
         node_meas, node_count = _node_means(env_node, radiance, usable & (env_node >= 0), len(nodes))
         measured = node_count > 0
@@ -497,10 +493,11 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         sun_info: dict[str, Any] = {}
         albedo_pix = np.full(env_p.shape, np.nan)
         env_footprint = np.where(env_surface, env_depth, 0.0) * (np.pi / env.height)
+        # Monte Carlo maps are smoothed along each surface by one linear operator, made once
+        env_smooth = denoise_operator(env_pos, env_nrm, env_footprint, wrap_columns=True)
         for _ in range(max(2, opts.bounces)):
             l_nodes = np.where(measured[:, None], np.nan_to_num(node_meas), node_albedo * node_h / np.pi)
-            e_sky_pix = _denoise_points(e_env_pix + np.pi * np.asarray(t_env.hits @ l_nodes), env_surface,
-                                        env_pos, env_nrm, env_footprint, wrap=True)
+            e_sky_pix = env_smooth @ (e_env_pix + np.pi * np.asarray(t_env.hits @ l_nodes))
             if given is None:
                 e_sky_map = np.full(env_pos.shape, np.nan, np.float64)
                 e_sky_map[env_surface] = e_sky_pix
@@ -515,7 +512,7 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
             use_pix = usable[env_surface] & np.all(np.isfinite(albedo_pix), axis=1)
             alb_map = np.full(env_pos.shape, np.nan)
             alb_map[env_surface] = albedo_pix
-            node_alb_meas, _ = _node_means(env_node, alb_map, usable & np.all(np.isfinite(alb_map), -1)
+            node_alb_meas, _ = _node_means(env_node, alb_map, usable & off_edge & np.all(np.isfinite(alb_map), -1)
                                            & (env_node >= 0), len(nodes))
             node_albedo = _fill_node_albedo(nodes, np.nan_to_num(node_alb_meas, nan=0.3), measured)
             node_h = (e_env_nodes + np.pi * np.asarray(t_nodes.hits @ l_nodes)
@@ -526,13 +523,12 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
     env_albedo = np.full(env_pos.shape, np.nan, np.float32)
     env_albedo[env_surface] = albedo_pix
     env_c = np.full(env_surface.shape, np.nan, np.float32)
-    env_c[env_surface] = np.clip(_denoise_points(t_env.sky_visibility(), env_surface, env_pos, env_nrm,
-                                                 env_footprint, wrap=True), 0.0, 1.0)   # a fraction: rounding stays in
+    env_c[env_surface] = np.clip(env_smooth @ t_env.sky_visibility(), 0.0, 1.0)   # a fraction: rounding stays in
 
     with steps.step("camera maps"):
         visible = np.zeros(cam_surface.shape, bool)
         visible[cam_surface] = visible_from(caster, env.position, cam_p)
-        env_valid = usable & np.all(np.isfinite(env_albedo), axis=-1)
+        env_valid = usable & off_edge & np.all(np.isfinite(env_albedo), axis=-1)
         vals, found = resample_to_camera(cam_pos.reshape(-1, 3), cam_surface.ravel(), visible.ravel(),
                                          env_pos, env_albedo, env_valid, env.position, env.heading_deg)
         cam_albedo = vals.reshape(cam_pos.shape)
@@ -541,8 +537,8 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         cam_albedo.reshape(-1, 3)[fill] = node_albedo[flat_node[fill]]
         cam_c = np.full(cam_surface.shape, np.nan, np.float32)
         cam_footprint = np.where(cam_surface, cam_depth, 0.0) / cam.fx
-        cam_c[cam_surface] = np.clip(_denoise_points(transfers["camera"].sky_visibility(), cam_surface, cam_pos,
-                                                     cam_nrm, cam_footprint), 0.0, 1.0)
+        cam_smooth = denoise_operator(cam_pos, cam_nrm, cam_footprint)
+        cam_c[cam_surface] = np.clip(cam_smooth @ transfers["camera"].sky_visibility(), 0.0, 1.0)
 
     env_maps = ViewMaps(env_pos, env_nrm, env_depth, env_c, env_s, env_albedo, env_node)
     cam_maps = ViewMaps(cam_pos, cam_nrm, cam_depth, cam_c, cam_s, cam_albedo.astype(np.float32), cam_node)

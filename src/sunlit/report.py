@@ -80,12 +80,19 @@ def overview_figure(images: dict[str, NDArray], path: Path, title: str) -> None:
     for ax in axes.ravel()[len(names):]:
         ax.axis("off")
     fig.suptitle(title)
+    _save_figure(fig, path, dpi=110)
+
+
+def _save_figure(fig, path: Path, *, dpi: int) -> None:
+    """Save a matplotlib figure as PNG atomically and close it."""
+    import matplotlib.pyplot as plt
+
+    from .io.atomic import atomic_path
+
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
     plt.close(fig)
-    tmp.replace(path)
 
 
 def prepare_report(scene, prep, out_dir: Path) -> list[Path]:
@@ -173,9 +180,4 @@ def plot_estimates(rows: list[dict], path: Path, *, title: str = "", truth: list
         ax.legend(fontsize=7, ncol=3, loc="upper right")
         ax.grid(alpha=0.3)
     fig.suptitle(title or "light estimates")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(path)
+    _save_figure(fig, Path(path), dpi=100)
