@@ -219,7 +219,7 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
             (derive if rec["updated"] != "none" else test_only).append(time.perf_counter() - t)
         # frames that must re-derive: the exposure jumps every frame (unknown to sunlit)
         for k in range(n_frames):
-            c = np.clip(codes * (1.3 if k % 2 else 0.8), 0, 1).astype(np.float32)
+            c = (np.rint(np.clip(codes * (1.3 if k % 2 else 0.8), 0, 1) * 255.0) / 255.0).astype(np.float32)
             t = time.perf_counter()
             rec = est.process(c, sun)
             (derive if rec["updated"] != "none" else test_only).append(time.perf_counter() - t)

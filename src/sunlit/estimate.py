@@ -422,6 +422,26 @@ class EstimatorState:
     frames_seen: int = 0
 
 
+class _Table:
+    """The per-sample arrays of a set of pool samples, gathered once per frame.
+
+    The passes of a derivation index these small arrays (cache-friendly)
+    instead of the whole pool's.
+    """
+
+    def __init__(self, est: "Estimator", idx: NDArray):
+        self.albedo = est.albedo[idx]
+        self.ambient_coef = est.ambient_coef[idx]
+        self.direct_coef = est.direct_coef[idx]
+        self.ambient_bounce = est.ambient_bounce[idx] if est.ambient_bounce is not None else None
+        self.direct_bounce = est.direct_bounce[idx] if est.direct_bounce is not None else None
+        self.lit = est.lit[idx]
+        self.region_of_pool = est.region_of_pool[idx]
+
+    def predict(self, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
+        return self.albedo[idx] / np.pi * (self.ambient_coef[idx] * ambient + self.direct_coef[idx] * direct)
+
+
 def _patch_albedo(albedo: NDArray, normal: NDArray, diffuse_mask: NDArray | None
                   ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """3x3 mean albedo, and where the whole 3x3 patch lies on one flat, diffuse surface."""
@@ -553,10 +573,12 @@ class Estimator:
             ok &= diff
         return ok, counts, linear
 
-    def difference(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.bool_]:
+    def difference(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray,
+                   table=None) -> NDArray[np.bool_]:
         """``Delta`` at pool samples: chromaticity of ``P/rho`` against the prediction of (Pa, Pd)."""
-        pred = self.ambient_coef[idx] * ambient + self.direct_coef[idx] * direct
-        return difference_ok(linear, self.albedo[idx], pred, self.opts.difference_deviation)
+        t = table or self
+        pred = t.ambient_coef[idx] * ambient + t.direct_coef[idx] * direct
+        return difference_ok(linear, t.albedo[idx], pred, self.opts.difference_deviation)
 
     def _deviation(self, linear: NDArray, idx: NDArray) -> float:
         pred = self.predict(idx, self.state.ambient, self.state.direct)
@@ -580,23 +602,25 @@ class Estimator:
         return None, "too-few-samples"
 
     def _solve(self, linear: NDArray, sel: NDArray, mode: str,
-               start: tuple[NDArray, NDArray] | None = None, iterations: int = IRLS_ITERATIONS) -> LightEstimate:
+               start: tuple[NDArray, NDArray] | None = None, iterations: int = IRLS_ITERATIONS,
+               table=None) -> LightEstimate:
+        t = table or self
         if start is None and self.state.ambient is not None:
             start = (self.state.ambient, self.state.direct)
-        bounce = (self.ambient_bounce[sel], self.direct_bounce[sel]) if self.ambient_bounce is not None else None
-        return solve_light(linear, self.albedo[sel], self.ambient_coef[sel], self.direct_coef[sel],
+        bounce = (t.ambient_bounce[sel], t.direct_bounce[sel]) if t.ambient_bounce is not None else None
+        return solve_light(linear, t.albedo[sel], t.ambient_coef[sel], t.direct_coef[sel],
                            mode=mode, ratio=self.state.ratio, start=start, bounce=bounce, iterations=iterations)
 
-    def _delta_pass(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray
-                    ) -> tuple[NDArray[np.bool_], list[str]]:
+    def _delta_pass(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray,
+                    table=None) -> tuple[NDArray[np.bool_], list[str]]:
         """``Delta`` against (Pa, Pd) per class, except where it rejects most of a class.
 
         Delta is there for people and cars, a minority: when it rejects most
         of a class, the reference no longer fits this frame's light (a cloud,
         a change of colour) and the robust solver decides for that class instead.
         """
-        diff = self.difference(linear, idx, ambient, direct)
-        lit = self.lit[idx]
+        diff = self.difference(linear, idx, ambient, direct, table)
+        lit = (table or self).lit[idx]
         keep = np.ones(len(idx), bool)
         bypassed = []
         for name, cls in (("lit", lit), ("shadow", ~lit)):
@@ -607,23 +631,25 @@ class Estimator:
                 keep &= ~rejected
         return keep, bypassed
 
-    def _region_medians(self, linear: NDArray, sel: NDArray, est: LightEstimate):
+    def _region_medians(self, linear: NDArray, sel: NDArray, est: LightEstimate, table=None):
         """Per image region with >= 3 samples: (region ids, median relative residual, lit majority)."""
-        pred = self.predict(sel, est.ambient, est.direct)
+        t = table or self
+        pred = t.predict(sel, est.ambient, est.direct)
         with np.errstate(divide="ignore", invalid="ignore"):
             rel = np.nanmean(np.where(pred > 0, (linear - pred) / pred, np.nan), axis=1)
-        region = self.region_of_pool[sel]
+        region = t.region_of_pool[sel]
         good = np.isfinite(rel)
         order = np.lexsort((rel[good], region[good]))
         reg_sorted, rel_sorted = region[good][order], rel[good][order]
-        lit_sorted = self.lit[sel][good][order]
+        lit_sorted = t.lit[sel][good][order]
         uniq, start, count = np.unique(reg_sorted, return_index=True, return_counts=True)
         enough = count >= 3
         med = rel_sorted[start[enough] + (count[enough] - 1) // 2]
         lit_share = np.add.reduceat(lit_sorted.astype(float), start)[enough] / count[enough] if len(start) else np.zeros(0)
         return uniq[enough], med, lit_share > 0.5
 
-    def _inconsistent_regions(self, linear: NDArray, sel: NDArray, est: LightEstimate) -> NDArray[np.bool_]:
+    def _inconsistent_regions(self, linear: NDArray, sel: NDArray, est: LightEstimate,
+                              table=None) -> NDArray[np.bool_]:
         """Samples in image regions that disagree with the fit, or changed against their own history.
 
         A car, a person and the light they block or reflect spoil whole
@@ -641,7 +667,7 @@ class Estimator:
         rd = self.opts.region_deviation
         if rd <= 0 or len(sel) < 30:
             return out
-        regions, med, lit = self._region_medians(linear, sel, est)
+        regions, med, lit = self._region_medians(linear, sel, est, table)
         if len(regions) < 8:
             return out
 
@@ -670,7 +696,7 @@ class Estimator:
         self.region_hist[r] = np.where(known, (1 - HISTORY_RATE) * old + HISTORY_RATE * med[steady], med[steady])
         self.region_hist_frame[r] = self.state.frames_seen
         self._last_region_flags = (int(inconsistent.sum()), int(changed.sum()))
-        return np.isin(self.region_of_pool[sel], regions[inconsistent | changed])
+        return np.isin((table or self).region_of_pool[sel], regions[inconsistent | changed])
 
     def process(self, codes: NDArray | None, sun_dir: NDArray, *, exposure_stops: float | None = None,
                 error: str | None = None) -> dict[str, Any]:
@@ -737,29 +763,31 @@ class Estimator:
         if not need:
             return self._finish(rec, scale)
         # pass 1: Delta against the last estimate (per class, unless it has gone stale), robust fit
-        sel = idx[derive]
+        table = _Table(self, idx[derive])
+        lin = linear[derive]
+        sel = np.arange(len(derive))            # indices into the table
         if have:
-            keep, bypassed = self._delta_pass(linear[derive], sel, self.state.ambient, self.state.direct)
-            mode1, _ = self._mode(self.lit[sel[keep]], below)
+            keep, bypassed = self._delta_pass(lin, sel, self.state.ambient, self.state.direct, table)
+            mode1, _ = self._mode(table.lit[keep], below)
             if mode1 == mode:
-                derive, sel = derive[keep], sel[keep]
+                sel = sel[keep]
             rec["difference_bypassed"] = ",".join(bypassed)
-        first = self._solve(linear[derive], sel, mode, iterations=FIRST_PASS_ITERATIONS)
+        first = self._solve(lin[sel], sel, mode, iterations=FIRST_PASS_ITERATIONS, table=table)
         # pass 2: Delta against this frame's own first fit, and without the image regions that
         # disagree with it; one refit
-        keep = self.difference(linear[derive], sel, first.ambient, first.direct)
+        keep = self.difference(lin[sel], sel, first.ambient, first.direct, table)
         rec["rejected_difference"] = int((~keep).sum())
-        mode2, status2 = self._mode(self.lit[sel[keep]], below)
+        mode2, status2 = self._mode(table.lit[sel[keep]], below)
         if mode2 is not None:
-            derive, sel, mode, rec["status"] = derive[keep], sel[keep], mode2, status2
-        bad = self._inconsistent_regions(linear[derive], sel, first)
+            sel, mode, rec["status"] = sel[keep], mode2, status2
+        bad = self._inconsistent_regions(lin[sel], sel, first, table)
         if bad.any():
-            mode3, _ = self._mode(self.lit[sel[~bad]], below)
+            mode3, _ = self._mode(table.lit[sel[~bad]], below)
             if mode3 == mode:
-                derive, sel = derive[~bad], sel[~bad]
+                sel = sel[~bad]
                 rec["rejected_region"] = int(bad.sum())
-        est = self._solve(linear[derive], sel, mode, start=(first.ambient, first.direct))
-        lit_final = self.lit[sel]
+        est = self._solve(lin[sel], sel, mode, start=(first.ambient, first.direct), table=table)
+        lit_final = table.lit[sel]
         rec["samples_lit"], rec["samples_shadow"] = int(lit_final.sum()), int((~lit_final).sum())
         rec["residual"] = float(np.mean(est.residual))
         rec["rejected_outliers"] = int(np.max(est.outliers))

@@ -163,11 +163,6 @@ class Scene:
     estimation: EstimationOptions = field(default_factory=EstimationOptions)
     truth_path: Path | None = None
 
-    def input_files(self) -> list[Path]:
-        """Every file the offline stage depends on (for the cache hash)."""
-        files = [self.file, self.mesh_path, self.envmap.path]
-        return files
-
 
 # ---------------------------------------------------------------- sections
 
