@@ -33,9 +33,9 @@ HISTORY_FRAMES = 30       # a region's residual history older than this many fra
 HISTORY_RATE = 0.3        # weight of a new frame in a region's history
 MIN_SCALE = 0.01          # floor of the robust residual scale (relative)
 IRLS_ITERATIONS = 8
-IRLS_TOLERANCE = 2e-3
-FIRST_PASS_ITERATIONS = 3 # the first pass only selects samples and starts the second
-CANDIDATE_FACTOR = 1.5    # candidates drawn per wanted sample (some fail the acceptance maps)     # relative change of the solution that ends the iterations
+IRLS_TOLERANCE = 5e-3
+FIRST_PASS_ITERATIONS = 2 # the first pass only selects samples and starts the second
+CANDIDATE_FACTOR = 1.3    # candidates drawn per wanted sample (some fail saturation or Delta)     # relative change of the solution that ends the iterations
 
 STATUS_ADVICE = {
     "ok": "",
@@ -430,13 +430,15 @@ class _Table:
     """
 
     def __init__(self, est: "Estimator", idx: NDArray):
-        self.albedo = est.albedo[idx]
-        self.ambient_coef = est.ambient_coef[idx]
-        self.direct_coef = est.direct_coef[idx]
-        self.ambient_bounce = est.ambient_bounce[idx] if est.ambient_bounce is not None else None
-        self.direct_bounce = est.direct_bounce[idx] if est.direct_bounce is not None else None
-        self.lit = est.lit[idx]
-        self.region_of_pool = est.region_of_pool[idx]
+        rows = est.packed[idx]                   # one gather of every per-sample array
+        self.albedo = rows[:, 0:3]
+        self.ambient_coef = rows[:, 3:6]
+        self.direct_coef = rows[:, 6:9]
+        bounce = est.ambient_bounce is not None
+        self.ambient_bounce = rows[:, 9:12] if bounce else None
+        self.direct_bounce = rows[:, 12:15] if bounce else None
+        self.lit = rows[:, 15] > 0.5
+        self.region_of_pool = rows[:, 16].astype(np.int64)
 
     def predict(self, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
         return self.albedo[idx] / np.pi * (self.ambient_coef[idx] * ambient + self.direct_coef[idx] * direct)
@@ -541,6 +543,12 @@ class Estimator:
         self.ambient_bounce = terms.ambient_bounce[self.pool].astype(np.float64) if terms.ambient_bounce is not None else None
         self.direct_bounce = terms.direct_bounce[self.pool].astype(np.float64) if terms.direct_bounce is not None else None
         self.lit = terms.sun_visibility[self.pool] > 0.5
+        zeros = np.zeros_like(self.ambient_coef)
+        self.packed = np.hstack([self.albedo, self.ambient_coef, self.direct_coef,
+                                 self.ambient_bounce if self.ambient_bounce is not None else zeros,
+                                 self.direct_bounce if self.direct_bounce is not None else zeros,
+                                 self.lit[:, None].astype(np.float64), self.region_of_pool[:, None].astype(np.float64)])
+        self.candidates = np.flatnonzero(self.kappa)   # off the penumbra: the only samples worth drawing
         self.terms_sun = sun_dir
         self.sun_updates += 1
         return True
@@ -727,8 +735,9 @@ class Estimator:
         rec["sun_update"] = self.update_sun(sun_dir)
         codes_flat = codes.reshape(-1, 3)
         want = opts.test_samples + opts.derivation_samples
-        n_cand = int(CANDIDATE_FACTOR * want) if len(self.pool) else 0
-        idx = self.rng.integers(0, len(self.pool), size=n_cand) if n_cand else np.zeros(0, np.int64)
+        n_cand = int(CANDIDATE_FACTOR * want) if len(self.candidates) else 0
+        idx = self.candidates[self.rng.integers(0, len(self.candidates), size=n_cand)] if n_cand \
+            else np.zeros(0, np.int64)
         ok, counts, linear = self.accepted(codes_flat, idx, scale)
         rec.update(counts)
         if len(idx) and np.mean(np.any(codes_flat[self.pixel_index[idx]] > opts.saturation[1], axis=1)) > 0.9:
