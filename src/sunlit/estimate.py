@@ -740,6 +740,8 @@ class Estimator:
             else np.zeros(0, np.int64)
         ok, counts, linear = self.accepted(codes_flat, idx, scale)
         rec.update(counts)
+        # candidates are drawn off the penumbra: report how much of the usable view kappa takes out
+        rec["penumbra_pixels"] = int(len(self.pool) - len(self.candidates))
         if len(idx) and np.mean(np.any(codes_flat[self.pixel_index[idx]] > opts.saturation[1], axis=1)) > 0.9:
             rec["status"] = "over-exposed"
             return self._finish(rec, scale)

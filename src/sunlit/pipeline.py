@@ -29,7 +29,7 @@ from .validate import InputError
 
 CSV_COLUMNS = ["frame", "time", "sun_azimuth_deg", "sun_elevation_deg", "ambient_r", "ambient_g", "ambient_b",
                "direct_r", "direct_g", "direct_b", "status"]
-EXTRA_COLUMNS = ["samples_lit", "samples_shadow", "rejected_saturation", "rejected_penumbra",
+EXTRA_COLUMNS = ["samples_lit", "samples_shadow", "rejected_saturation", "rejected_penumbra", "penumbra_pixels",
                  "rejected_difference", "rejected_region", "difference_bypassed", "rejected_outliers", "residual", "updated", "test_deviation_lit",
                  "test_deviation_shadow", "sun_update", "exposure_stops", "recon_mean_levels",
                  "recon_std_levels", "advice"]
