@@ -1,7 +1,6 @@
 """The offline stage on the Mitsuba courtyard fixture (ground truth from the path tracer)."""
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -119,7 +118,6 @@ def test_cache_is_reused_and_invalidated(bundle_copy):
     scene = load_scene(bundle_copy)
     _, reused = prepare(scene, progress=False, report=False)
     assert not reused and (bundle_copy / ".sunlit" / "prepare.json").is_file()
-    t0 = time.perf_counter()
     again, reused = prepare(load_scene(bundle_copy), progress=False, report=False)
     assert reused
     assert again.envmap.albedo.shape == (256, 512, 3)

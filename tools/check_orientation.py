@@ -16,7 +16,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import mitsuba_setup  # noqa: E402
 
-from sunlit.conventions import direction_to_equirect, equirect_directions, make_camera, project  # noqa: E402
+from sunlit.conventions import direction_to_equirect, make_camera, project  # noqa: E402
 
 MARKERS = {  # name: (world position, emitted colour channel)
     "north": (np.array([0.0, 12.0, 1.6]), 0),

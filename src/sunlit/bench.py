@@ -178,7 +178,6 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
     excluded. Baseline in the same run: a plain least-squares solve over every
     accepted pixel of the frame (no sampling), as a full-image estimator would do.
     """
-    from dataclasses import replace
 
     from .estimate import solve_light
     from .io.images import Transfer

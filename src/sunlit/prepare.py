@@ -509,7 +509,6 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
             with np.errstate(divide="ignore", invalid="ignore"):
                 albedo_pix = np.pi * radiance[env_surface] / h_pix
             albedo_pix[h_pix <= tol.min_irradiance] = np.nan
-            use_pix = usable[env_surface] & np.all(np.isfinite(albedo_pix), axis=1)
             alb_map = np.full(env_pos.shape, np.nan)
             alb_map[env_surface] = albedo_pix
             node_alb_meas, _ = _node_means(env_node, alb_map, usable & off_edge & np.all(np.isfinite(alb_map), -1)

@@ -132,7 +132,7 @@ def prepare_report(scene, prep, out_dir: Path) -> list[Path]:
     lines = [f"sunlit prepare report for {scene.root}",
              f"sun irradiance at capture ({prep.sun_irradiance_source}): "
              + ", ".join(f"{x:.4g}" for x in prep.sun_irradiance),
-             f"sun direction at capture (ENU): " + ", ".join(f"{x:.4f}" for x in prep.sun_dir_capture)]
+             "sun direction at capture (ENU): " + ", ".join(f"{x:.4f}" for x in prep.sun_dir_capture)]
     for k, v in prep.info.items():
         lines.append(f"{k}: {v}")
     write_text(out_dir / "prepare.txt", "\n".join(lines) + "\n")

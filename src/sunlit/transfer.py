@@ -262,7 +262,6 @@ def gather(caster: RayCaster, points: NDArray, normals: NDArray, nodes: Nodes, n
     points, normals : (P, 3) float
         Surface points and unit normals facing the side to integrate over.
     """
-    n_points = len(points)
     n_bins = SKY_BINS_ROWS * SKY_BINS_COLS
     weight = np.float32(1.0 / n_rays)
     nodes.tree()   # build the fallback search tree once, before the threads share it
