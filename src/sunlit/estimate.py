@@ -190,11 +190,13 @@ def robust_fit(y: NDArray, cols: list[NDArray], *, valid: NDArray | None = None,
     y = np.asarray(y, dtype=np.float64)
     cols = [np.asarray(c, dtype=np.float64) for c in cols]
     valid = np.ones(y.shape, bool) if valid is None else np.asarray(valid, bool)
-    y = np.where(valid, y, 0.0)
-    cols = [np.where(valid, c, 0.0) for c in cols]
+    unc = [np.asarray(u, np.float64) for u in uncertain] if uncertain is not None else None
+    if not valid.all():
+        y = np.where(valid, y, 0.0)
+        cols = [np.where(valid, c, 0.0) for c in cols]
+        unc = [np.where(valid, u, 0.0) for u in unc] if unc is not None else None
     level = np.maximum(_masked_median(np.abs(y), valid), 1e-12)
     noise2 = (np.abs(y) + 0.05 * level) ** 2          # relative errors: noise grows with the signal
-    unc = [np.where(valid, np.asarray(u, np.float64), 0.0) for u in uncertain] if uncertain is not None else None
     vw = valid.astype(np.float64)
 
     def weights(x):
@@ -228,14 +230,14 @@ def robust_fit(y: NDArray, cols: list[NDArray], *, valid: NDArray | None = None,
         if it < 2:   # the scale settles with the first fits; later steps keep it (and save two medians)
             med = _masked_median(r, valid)
             scale = np.maximum(1.4826 * _masked_median(np.abs(r - med), valid), MIN_SCALE)
-        u = r / (TUKEY_C * scale[None, :])
-        tukey = np.where(valid & (np.abs(u) < 1.0), (1.0 - u * u) ** 2, 0.0)
+        u2 = (r * (1.0 / (TUKEY_C * scale))[None, :]) ** 2
+        tukey = np.where(u2 < 1.0, (1.0 - u2) ** 2, 0.0) * vw
         x_new = _wls(cols, y, weights(x) * tukey)
-        done = np.allclose(x_new, x, rtol=IRLS_TOLERANCE, atol=1e-12)
+        done = bool(np.all(np.abs(x_new - x) <= IRLS_TOLERANCE * np.abs(x) + 1e-12))
         x = x_new
         if done:
             break
-    return x, scale, np.sum(valid & (tukey == 0), axis=0)
+    return x, scale, np.sum(valid & (tukey <= 0), axis=0)
 
 
 def solve_light(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direct_coef: NDArray, *,
