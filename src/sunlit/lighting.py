@@ -204,9 +204,6 @@ class LightModel:
 
     def capture_sky_irradiance(self) -> NDArray[np.float64]:
         """The capture's sky irradiance on open horizontal ground, panorama units (3,)."""
-        from .sky import bin_solid_angles
-        from .transfer import sky_bin_directions
+        from .sky import open_ground_weights
 
-        up = self._up
-        weight = sky_bin_directions()[up, 2] * bin_solid_angles()[up]
-        return weight @ self.prep.sky_bins[up].astype(np.float64)
+        return open_ground_weights() @ self.prep.sky_bins[self._up].astype(np.float64)

@@ -404,15 +404,6 @@ def _view_points(maps_pos, maps_norm):
     return surface, maps_pos[surface].astype(np.float64), maps_norm[surface].astype(np.float64)
 
 
-def _node_of(nodes: Nodes, points: NDArray, normals: NDArray) -> NDArray[np.int64]:
-    """Node of each surface point: its voxel's node, else the nearest node facing the same way."""
-    idx = nodes.lookup(nodes.layout.keys(points, normals))
-    lost = idx < 0
-    if lost.any():
-        idx[lost] = nodes.nearest(points[lost], normals[lost])
-    return idx
-
-
 def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
     """Compute the offline stage for ``scene`` (no caching; see :func:`prepare`)."""
     steps = steps or Steps(enabled=False)
@@ -450,9 +441,9 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
             transfers[name] = gather(caster, pts, nrm, nodes, opts.sky_rays, rng, progress=advance)
 
     env_node = np.full(env_surface.shape, -1, dtype=np.int64)
-    env_node[env_surface] = _node_of(nodes, env_p, env_n)
+    env_node[env_surface] = nodes.locate(env_p, env_n)
     cam_node = np.full(cam_surface.shape, -1, dtype=np.int64)
-    cam_node[cam_surface] = _node_of(nodes, cam_p, cam_n)
+    cam_node[cam_surface] = nodes.locate(cam_p, cam_n)
 
     with steps.step("sun visibility at capture"):
         sun_dir = sun_direction([env.captured_at], lat, lon, elev)[0]

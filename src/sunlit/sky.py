@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from .conventions import equirect_solid_angle
 from .transfer import SKY_BINS_COLS, SKY_BINS_ROWS, sky_bin_directions, upper_bins
 
 CLEAR_SKY = np.array([-1.0, -0.32, 10.0, -3.0, 0.45])   # CIE type 12 (a, b, c, d, e)
@@ -28,9 +29,14 @@ PARAM_HI = np.array([5.0, -0.05, 30.0, -0.1, 3.0])
 
 def bin_solid_angles() -> NDArray[np.float64]:
     """Solid angle of each direction bin, (bins,) steradians."""
-    edges = np.pi * np.arange(SKY_BINS_ROWS + 1) / SKY_BINS_ROWS
-    row = (np.cos(edges[:-1]) - np.cos(edges[1:])) * (2 * np.pi / SKY_BINS_COLS)
-    return np.repeat(row, SKY_BINS_COLS)
+    return np.repeat(equirect_solid_angle(SKY_BINS_ROWS), SKY_BINS_COLS)
+
+
+def open_ground_weights() -> NDArray[np.float64]:
+    """``cos(theta) * omega`` of each upper bin: a radiance per bin times these, summed, is the
+    irradiance on open horizontal ground, (upper bins,)."""
+    up = upper_bins()
+    return sky_bin_directions()[up, 2] * bin_solid_angles()[up]
 
 
 def cie_relative(params: NDArray, cos_zenith: NDArray, gamma: NDArray, sun_zenith: float) -> NDArray:
@@ -86,16 +92,13 @@ class SkyModel:
         shape = np.maximum(self.radiance_shape(sun_dir), 1e-9)
         if self.capture_ratio is not None:
             shape = shape * self.capture_ratio
-        up = upper_bins()
-        weight = sky_bin_directions()[up, 2] * bin_solid_angles()[up]
-        return shape / (weight @ shape)
+        return shape / (open_ground_weights() @ shape)
 
 
 def uniform_distribution() -> NDArray[np.float64]:
     """A uniform sky (the thesis model's), (upper bins, 3), normalised like :meth:`SkyModel.distribution`."""
-    up = upper_bins()
-    weight = sky_bin_directions()[up, 2] * bin_solid_angles()[up]
-    return np.full((int(up.sum()), 3), 1.0 / weight.sum())
+    weight = open_ground_weights()
+    return np.full((len(weight), 3), 1.0 / weight.sum())
 
 
 def fit_sky(bin_radiance: NDArray, seen: NDArray[np.bool_], sun_dir: NDArray, *,

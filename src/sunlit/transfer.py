@@ -28,11 +28,12 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from .conventions import equirect_directions
 from .geometry import RayCaster, hemisphere_gather
 from .io.meshes import Mesh
 
 SKY_BINS_ROWS = 44          # ~4 degree bins over the whole sphere; even, so a row edge is the horizon
-SKY_BINS_COLS = 88
+SKY_BINS_COLS = 2 * SKY_BINS_ROWS   # an equirect grid (SPEC §3, heading 0)
 
 
 # ---------------------------------------------------------------- sky bins
@@ -54,13 +55,8 @@ def sky_bin_index(directions: NDArray) -> NDArray[np.int64]:
 
 
 def sky_bin_directions() -> NDArray[np.float64]:
-    """Centre direction of every bin, (rows*cols, 3) world ENU."""
-    theta = np.pi * (np.arange(SKY_BINS_ROWS) + 0.5) / SKY_BINS_ROWS
-    az = 2 * np.pi * ((np.arange(SKY_BINS_COLS) + 0.5) / SKY_BINS_COLS - 0.5)
-    st = np.sin(theta)[:, None]
-    d = np.stack([st * np.sin(az)[None], st * np.cos(az)[None],
-                  np.broadcast_to(np.cos(theta)[:, None], (SKY_BINS_ROWS, SKY_BINS_COLS))], -1)
-    return d.reshape(-1, 3)
+    """Centre direction of every bin, (rows*cols, 3) world ENU (the equirect pixel centres)."""
+    return equirect_directions(SKY_BINS_ROWS).reshape(-1, 3)
 
 
 def upper_bins() -> NDArray[np.bool_]:
@@ -168,6 +164,15 @@ class Nodes:
         first = np.argmax(agree, axis=1)
         return np.where(agree.any(axis=1), idx[np.arange(len(points)), first], -1)
 
+    def locate(self, points: NDArray, normals: NDArray) -> NDArray[np.int64]:
+        """Node of each surface point: its voxel's node, else (a sliver of surface whose voxel
+        holds no node) the nearest node facing the same way; -1 where there is none."""
+        idx = self.lookup(self.layout.keys(points, normals))
+        lost = idx < 0
+        if lost.any():
+            idx[lost] = self.nearest(points[lost], normals[lost])
+        return idx
+
     def lookup(self, keys: NDArray[np.int64]) -> NDArray[np.int64]:
         """Node index of each key, -1 where no node has it."""
         idx = np.searchsorted(self.keys, keys)
@@ -273,10 +278,7 @@ def gather(caster: RayCaster, points: NDArray, normals: NDArray, nodes: Nodes, n
         sky = sp.csr_matrix((np.full(int(miss.sum()), weight), (local[miss], sky_bin_index(dirs[miss]))),
                             shape=(e - s, n_bins), dtype=np.float32)
         hp, hn = hit_points[~miss], hits.normal[~miss]
-        node = nodes.lookup(nodes.layout.keys(hp, hn))
-        miss_key = node < 0
-        if miss_key.any():   # the voxel holds no node (a sliver of surface): the nearest one facing the same way
-            node[miss_key] = nodes.nearest(hp[miss_key], hn[miss_key])
+        node = nodes.locate(hp, hn)
         ok = node >= 0
         rows_hit = local[~miss]
         hit = sp.csr_matrix((np.full(int(ok.sum()), weight), (rows_hit[ok], node[ok])),
