@@ -443,7 +443,13 @@ class _Table:
         self.region_of_pool = rows[:, 16].astype(np.int64)
 
     def predict(self, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
-        return self.albedo[idx] / np.pi * (self.ambient_coef[idx] * ambient + self.direct_coef[idx] * direct)
+        return _predict(self, idx, ambient, direct)
+
+
+def _predict(t, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
+    """Predicted linear pixels ``rho/pi * (ambient_coef*Pa + direct_coef*Pd)`` of samples ``idx``
+    of an estimator's pool or of a gathered table, (M, 3)."""
+    return t.albedo[idx] / np.pi * (t.ambient_coef[idx] * ambient + t.direct_coef[idx] * direct)
 
 
 def _patch_albedo(albedo: NDArray, normal: NDArray, diffuse_mask: NDArray | None
@@ -513,17 +519,14 @@ class Estimator:
         self.rng = np.random.default_rng(seed)
         self.state = EstimatorState(ratio=np.asarray(initial_ratio, np.float64))
         self.filter = TemporalFilter(options.filter, options.filter_strength)
-        self.terms = None
         self.terms_sun: NDArray | None = None
         self.kappa: NDArray[np.bool_] | None = None
-        self.sun_updates = 0
         block = max(4, int(round(min(h, w) / REGIONS_ACROSS)))
         rows, cols = np.divmod(self.pixel_index, w)
         self.region_of_pool = (rows // block) * (-(-w // block)) + cols // block
         n_regions = (-(-h // block)) * (-(-w // block))
         self.region_hist = np.full(n_regions, np.nan)
         self.region_hist_frame = np.full(n_regions, -10 ** 9, dtype=np.int64)
-        self._last_region_flags = (0, 0)
 
     # ---------------------------------------------------------- sun-dependent part
 
@@ -538,7 +541,6 @@ class Estimator:
         shadow = np.zeros(self.shape, bool)
         shadow[self.surface] = terms.sun_visibility < 0.5
         kappa = penumbra_ok(shadow, self.opts.penumbra_px, self.surface)
-        self.terms = terms
         self.kappa = kappa.ravel()[self.pixel_index]
         self.ambient_coef = terms.ambient[self.pool].astype(np.float64)
         self.direct_coef = terms.direct[self.pool].astype(np.float64)
@@ -552,14 +554,13 @@ class Estimator:
                                  self.lit[:, None].astype(np.float64), self.region_of_pool[:, None].astype(np.float64)])
         self.candidates = np.flatnonzero(self.kappa)   # off the penumbra: the only samples worth drawing
         self.terms_sun = sun_dir
-        self.sun_updates += 1
         return True
 
     # ---------------------------------------------------------- per frame
 
     def predict(self, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
         """Predicted linear pixels of pool samples ``idx`` for ``Pa``, ``Pd``, (M, 3)."""
-        return self.albedo[idx] / np.pi * (self.ambient_coef[idx] * ambient + self.direct_coef[idx] * direct)
+        return _predict(self, idx, ambient, direct)
 
     def accepted(self, codes_flat: NDArray, idx: NDArray, exposure_scale: float,
                  reference: tuple[NDArray, NDArray] | None = None) -> tuple[NDArray, dict, NDArray]:
@@ -705,7 +706,6 @@ class Estimator:
         known = fresh[steady] & np.isfinite(old)
         self.region_hist[r] = np.where(known, (1 - HISTORY_RATE) * old + HISTORY_RATE * med[steady], med[steady])
         self.region_hist_frame[r] = self.state.frames_seen
-        self._last_region_flags = (int(inconsistent.sum()), int(changed.sum()))
         return np.isin((table or self).region_of_pool[sel], regions[inconsistent | changed])
 
     def process(self, codes: NDArray | None, sun_dir: NDArray, *, exposure_stops: float | None = None,
