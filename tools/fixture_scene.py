@@ -155,3 +155,57 @@ class Sky:
         tint = tint * (1.0 - 0.5 * glow) + 0.5 * glow * np.array([1.6, 1.45, 1.2])
         out = self.zenith * rel[..., None] * tint
         return np.where((dz > 0)[..., None], out, self.ground).astype(np.float32)
+
+
+# ---------------------------------------------------------------- the virtual object
+
+
+def _lathe(profile: np.ndarray, segments: int) -> tuple[np.ndarray, np.ndarray]:
+    """A surface of revolution about +z from a (z, r) profile, bottom to top; r = 0 ends close it.
+
+    Vertices are shared around the seam and along the profile, so the surface
+    is smooth (``Mesh.vertex_normals``).
+    """
+    phi = 2.0 * np.pi * np.arange(segments) / segments
+    verts, rings = [], []
+    for z, r in profile:
+        if r <= 0.0:
+            rings.append([len(verts)])
+            verts.append([0.0, 0.0, z])
+        else:
+            rings.append(list(range(len(verts), len(verts) + segments)))
+            verts += [[r * np.cos(p), r * np.sin(p), z] for p in phi]
+    faces = []
+    for lower, upper in zip(rings[:-1], rings[1:]):
+        for j in range(segments):
+            j1 = (j + 1) % segments
+            if len(lower) == 1:
+                faces.append([lower[0], upper[j], upper[j1]])
+            elif len(upper) == 1:
+                faces.append([lower[j], lower[j1], upper[0]])
+            else:
+                faces += [[lower[j], lower[j1], upper[j1]], [lower[j], upper[j1], upper[j]]]
+    return np.asarray(verts, float), np.asarray(faces, np.int64)
+
+
+def statue(segments: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    """A statue-like object: a 0.9 m square plinth and a turned figure, 2.3 m tall, base at z = 0.
+
+    The plinth's faces have their own vertices (sharp edges); the figure is one
+    smooth surface of revolution closed at its foot and its crown.
+    """
+    parts = box("plinth", [-0.45, -0.45, 0.0], [0.45, 0.45, 0.5], wall="stone", roof="stone", uv_scale_m=1.0)
+    verts, faces, off = [], [], 0
+    for p in parts:
+        verts.append(p.vertices)
+        faces.append(p.faces + off)
+        off += len(p.vertices)
+    head = [(2.02 + 0.2 * np.sin(a), 0.2 * np.cos(a)) for a in np.linspace(-np.pi / 2 + 0.35, np.pi / 2, 10)]
+    profile = np.array([(0.5, 0.0), (0.5, 0.34), (0.58, 0.34), (0.66, 0.27), (0.8, 0.18), (0.95, 0.15),
+                        (1.15, 0.19), (1.35, 0.26), (1.5, 0.27), (1.62, 0.24), (1.72, 0.17), (1.8, 0.1)]
+                       + head[1:] + [(2.22, 0.0)])
+    profile[-2] = (2.215, 0.03)
+    lv, lf = _lathe(profile, segments)
+    verts.append(lv)
+    faces.append(lf + off)
+    return np.concatenate(verts), np.concatenate(faces)

@@ -94,14 +94,16 @@ def perspective_sensor(mi, position, look_at, up, width: int, height: int, fov_d
             "sampler": {"type": "independent", "sample_count": spp, "seed": seed}}
 
 
-def write_ply_uv(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None = None) -> None:
-    """Binary little-endian PLY with optional per-vertex u, v (Mitsuba reads them)."""
+def write_ply_uv(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None = None,
+                 normals: np.ndarray | None = None) -> None:
+    """Binary little-endian PLY with optional per-vertex u, v and normals (Mitsuba reads them)."""
     path = Path(path)
-    props = ["x", "y", "z"] + (["u", "v"] if uv is not None else [])
+    props = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals is not None else []) + (["u", "v"] if uv is not None else [])
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(vertices)}"]
     header += [f"property float {p}" for p in props]
     header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
-    cols = [vertices.astype(np.float32)] + ([uv.astype(np.float32)] if uv is not None else [])
+    cols = [vertices.astype(np.float32)] + ([normals.astype(np.float32)] if normals is not None else []) \
+        + ([uv.astype(np.float32)] if uv is not None else [])
     vdata = np.hstack(cols).astype("<f4").tobytes()
     fdata = b"".join(struct.pack("<Biii", 3, *map(int, f)) for f in faces)
     path.write_bytes(("\n".join(header) + "\n").encode() + vdata + fdata)

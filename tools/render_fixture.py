@@ -45,6 +45,9 @@ CAMERA = {"width": 320, "height": 240, "fov_deg": 62.0, "position": [10.0, 17.0,
 SKY_HEIGHT = 256
 
 
+STATUE = {"position": [3.0, 10.0, 0.0], "rotation_deg": [0.0, 0.0, 20.0], "scale": 1.0,
+          "albedo": [0.72, 0.70, 0.66]}   # the virtual object: in the bundle, rendered only into the composites
+
 CAR_SIZE = np.array([4.4, 1.8, 1.45])          # a car-sized box, in neither the geometry nor the panorama
 CAR_ALBEDO = [0.55, 0.07, 0.05]
 BASE_GAIN = 0.7
@@ -76,8 +79,22 @@ def sky_irradiance(bitmap: np.ndarray) -> np.ndarray:
     return np.einsum("r,rck->k", w, bitmap.astype(np.float64))
 
 
+def placed_statue() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The statue's world vertices, faces and smooth vertex normals, placed as the bundle says.
+
+    Placement (SPEC §4): scaled, rotated about world x, then y, then z
+    (extrinsic XYZ, R = Rz Ry Rx), moved to ``position``.
+    """
+    from scipy.spatial.transform import Rotation
+
+    v, f = fixture_scene.statue()
+    rot = Rotation.from_euler("xyz", STATUE["rotation_deg"], degrees=True).as_matrix()
+    world = (STATUE["scale"] * v) @ rot.T + np.asarray(STATUE["position"])
+    return world, f, Mesh(world, f).vertex_normals()
+
+
 def build_scene(mi, parts, tex, sky_bmp, sun_dir, sun_irr, sensor, *, integrator=None, override=None, workdir: Path,
-                car=None):
+                car=None, statue: bool = False):
     """A Mitsuba scene dict: every part as a PLY with UVs, textured diffuse or window BSDF."""
     scene = {"type": "scene", "integrator": integrator or {"type": "path", "max_depth": 8},
              "sensor": sensor,
@@ -105,6 +122,13 @@ def build_scene(mi, parts, tex, sky_bmp, sun_dir, sun_irr, sensor, *, integrator
         scene["car"] = {"type": "cube", "to_world": mi.ScalarTransform4f().translate(
             [float(car[0]), float(car[1]), CAR_SIZE[2] / 2]).scale((CAR_SIZE / 2).tolist()),
             "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": CAR_ALBEDO}}}
+    if statue:
+        ply = workdir / "statue_world.ply"
+        if not ply.exists():
+            v, f, n = placed_statue()
+            mitsuba_setup.write_ply_uv(ply, v, f, normals=n)
+        scene["statue"] = {"type": "ply", "filename": str(ply), "face_normals": False,
+                           "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": STATUE["albedo"]}}}
     return scene
 
 
@@ -163,6 +187,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frame-spp", type=int, default=256)
     ap.add_argument("--frames", type=int, default=36)
     ap.add_argument("--variant", default=None)
+    ap.add_argument("--no-composites", action="store_true",
+                    help="skip the truth composites (each frame again with the statue in place)")
     args = ap.parse_args(argv)
     t0 = _time.time()
     mi = mitsuba_setup.init(args.variant)
@@ -185,6 +211,8 @@ def main(argv=None) -> int:
         faces.append(p.faces + off)
         off += len(p.vertices)
     save_mesh(out / "geometry.ply", Mesh(np.concatenate(verts), np.concatenate(faces)))
+    sv, sf = fixture_scene.statue()
+    save_mesh(out / "statue.ply", Mesh(sv, sf))   # the object as a user supplies it: at the origin, Z up
 
     # ---- panorama at capture time
     cap_sun = sun_direction([CAPTURED_AT], lat, lon, elev)[0]
@@ -218,7 +246,7 @@ def main(argv=None) -> int:
     alb_c[window_c >= 1e-6] = 0.0
     write_exr(out / "truth" / "camera_albedo.exr", alb_c)
     srgb = Transfer("srgb")
-    truth_frames, rows = [], ["file,time"]
+    truth_frames, rows, composites = [], ["file,time"], []
     for i, fs in enumerate(frames):
         tf = _time.time()
         sdir = sun_direction([fs.time], lat, lon, elev)[0]
@@ -235,6 +263,14 @@ def main(argv=None) -> int:
                              "ambient": (fs.exposure * sky_irradiance(sky_bmp)).tolist(),
                              "exposure_stops": fs.exposure_stops, "sun_scale": fs.sun_scale,
                              "sky_scale": fs.sky_scale, "car": list(fs.car) if fs.car else None})
+        if not args.no_composites:
+            # the same frame, same seeds, with the statue in place: the composite's ground truth
+            radiance = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sdir, e_sun, sensor_c,
+                                                            workdir=work, car=fs.car, statue=True), args.frame_spp)[..., :3]
+            comp = f"truth/composite/{i:04d}.png"
+            (out / comp).parent.mkdir(exist_ok=True)
+            write_png(out / comp, np.rint(srgb.encode(radiance * fs.exposure) * 255.0).astype(np.uint8))
+            composites.append(comp)
         print(f"frame {i} ({fs.time.isoformat()}) in {_time.time() - tf:.0f} s", flush=True)
     (out / "frames.csv").write_text("\n".join(rows) + "\n")
     truth = {"frames": truth_frames, "envmap_albedo": "truth/envmap_albedo.exr",
@@ -243,6 +279,8 @@ def main(argv=None) -> int:
              "envmap_sky_irradiance": sky_irradiance(cap_sky).tolist(),
              "renderer": f"mitsuba {mi.__version__} {mi.variant()}",
              "pano_spp": args.pano_spp, "frame_spp": args.frame_spp}
+    if composites:
+        truth["composites"] = composites
     (out / "truth.json").write_text(json.dumps(truth, indent=1) + "\n")
     toml = f"""# Rendered by tools/render_fixture.py with Mitsuba 3 (see README.md beside this file).
 [site]
@@ -273,6 +311,13 @@ diffuse_mask = "camera_diffuse.png"
 [frames]
 images = "frames/*.png"
 timestamps = "frames.csv"
+
+[[objects]]
+mesh = "statue.ply"
+position = {STATUE['position']}
+rotation_deg = {STATUE['rotation_deg']}
+scale = {STATUE['scale']}
+albedo = {STATUE['albedo']}
 
 [truth]
 file = "truth.json"

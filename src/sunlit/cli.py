@@ -14,9 +14,7 @@ from . import __version__
 from .validate import InputError
 
 NOT_YET = {
-    "run": "issue #4 (re-lighting, probes and compositing)",
     "view": "issue #5 (web viewer)",
-    "bench run": "issue #4 (re-lighting, probes and compositing)",
 }
 
 
@@ -101,6 +99,24 @@ def cmd_estimate(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    from .pipeline import run_run
+    from .scene import load_scene
+
+    scene = load_scene(args.scene)
+    out = Path(args.out)
+    if not scene.objects:
+        print("sunlit run: the scene has no [[objects]]: the composite is the input sequence", file=sys.stderr)
+    rows = run_run(scene, out, cache_dir=Path(args.cache) if args.cache else None, albedo_path=args.albedo,
+                   options=_estimation_options(scene, args), progress=not args.quiet, resume=args.resume,
+                   save_frames=args.save_frames)
+    _print_estimate_summary(rows, out)
+    print(f"  {out / 'composite.mp4'}")
+    if args.save_frames:
+        print(f"  {out / 'composite'}/NNNN.png")
+    return 0
+
+
 def cmd_eval(args) -> int:
     from .evaluate import run_eval, summary_lines
     from .scene import load_scene
@@ -167,6 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, text, func in (("estimate", "online stage: Pa and Pd per frame (estimates.csv, .jsonl, .png)",
                               cmd_estimate),
+                             ("run", "estimate, re-light, shade and composite the [[objects]] into every frame "
+                              "(composite.mp4 and the estimate files)", cmd_run),
                              ("eval", "metrics against the bundle's truth.json (eval.json); estimates first "
                               "when DIR has none", cmd_eval)):
         s = sub.add_parser(name, help=text)
@@ -179,10 +197,12 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--filter", choices=("off", "ema", "kalman"), help="temporal filter on log Pa, log Pd/Pa")
         s.add_argument("--filter-strength", type=float, metavar="S", help="filter strength in [0, 1]")
         s.add_argument("--quiet", action="store_true", help="no progress bars")
-        if name == "estimate":
+        if name in ("estimate", "run"):
             s.add_argument("--resume", action="store_true", help="keep the frames already in DIR and go on")
+        if name == "run":
+            s.add_argument("--save-frames", action="store_true", help="also write DIR/composite/NNNN.png")
         s.set_defaults(func=func)
-    for name, text in (("run", "estimate, re-light, shade and composite a sequence"), ("view", "web viewer")):
+    for name, text in (("view", "web viewer"),):
         s = sub.add_parser(name, help=f"{text} (not built yet: {NOT_YET[name]})")
         s.add_argument("scene")
         s.add_argument("--out", metavar="DIR")

@@ -214,6 +214,12 @@ def camera_rays(camera: Camera) -> NDArray[np.float64]:
         Direction of the ray through pixel centre ``(u+0.5, v+0.5)``, world ENU.
     """
     u, v = np.meshgrid(np.arange(camera.width) + 0.5, np.arange(camera.height) + 0.5)
+    return pixel_rays(camera, u, v)
+
+
+def pixel_rays(camera: Camera, u: ArrayLike, v: ArrayLike) -> NDArray[np.float64]:
+    """Unit world directions through continuous pixel coordinates ``(u, v)`` (..., 3)."""
+    u, v = np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64)
     x, y = _undistort(camera, u, v)
     local = np.stack([x, y, np.ones_like(x)], axis=-1)
     d = local @ camera.rotation.T

@@ -520,6 +520,7 @@ class Estimator:
         self.state = EstimatorState(ratio=np.asarray(initial_ratio, np.float64))
         self.filter = TemporalFilter(options.filter, options.filter_strength)
         self.terms_sun: NDArray | None = None
+        self.terms = None
         self.kappa: NDArray[np.bool_] | None = None
         block = max(4, int(round(min(h, w) / REGIONS_ACROSS)))
         rows, cols = np.divmod(self.pixel_index, w)
@@ -553,6 +554,7 @@ class Estimator:
                                  self.direct_bounce if self.direct_bounce is not None else zeros,
                                  self.lit[:, None].astype(np.float64), self.region_of_pool[:, None].astype(np.float64)])
         self.candidates = np.flatnonzero(self.kappa)   # off the penumbra: the only samples worth drawing
+        self.terms = terms                             # the compositor's shadow ratio reads them
         self.terms_sun = sun_dir
         return True
 

@@ -99,6 +99,78 @@ def albedo_metrics(scene: Scene, prep, truth: dict) -> dict[str, Any]:
     return out
 
 
+# ---------------------------------------------------------------- composites
+
+
+def ssim_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """SSIM per pixel (Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, K = 0.01, 0.03),
+    mean over the channels, for 8-bit level images (H, W, 3)."""
+    from scipy.ndimage import gaussian_filter
+
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    out = np.zeros(a.shape[:2])
+    for c in range(a.shape[2]):
+        x, y = a[..., c].astype(np.float64), b[..., c].astype(np.float64)
+        f = lambda im: gaussian_filter(im, 1.5, truncate=3.5, mode="reflect")   # noqa: E731  (11x11 window)
+        mx, my = f(x), f(y)
+        sxx, syy, sxy = f(x * x) - mx * mx, f(y * y) - my * my, f(x * y) - mx * my
+        out += ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+    return out / a.shape[2]
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """PSNR in dB of 8-bit level images over ``mask`` (all pixels when None)."""
+    d = (a.astype(np.float64) - b.astype(np.float64)) ** 2
+    mse = float(d[mask].mean()) if mask is not None else float(d.mean())
+    return float("inf") if mse == 0 else 10.0 * np.log10(255.0 ** 2 / mse)
+
+
+def changed_region(truth_composite: np.ndarray, plain: np.ndarray) -> np.ndarray:
+    """SPEC §9: ``dilate(max_channel |T_obj - T_plain| > 2 levels, 5 px)``, (H, W) bool."""
+    import cv2
+
+    diff = np.abs(truth_composite.astype(np.int32) - plain.astype(np.int32)).max(axis=2) > 2
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (11, 11))
+    return cv2.dilate(diff.astype(np.uint8), kernel).astype(bool)
+
+
+def composite_metrics(scene: Scene, out_dir: Path, truth: dict) -> dict[str, Any] | None:
+    """PSNR and SSIM of ``DIR/composite/NNNN.png`` against the truth composites, over the frame and the
+    changed region, and the same for the do-nothing baseline (the plain frame)."""
+    from .io.images import read_ldr_codes
+    from .pipeline import composite_path
+
+    files = truth.get("composites")
+    if not files:
+        return None
+    per_frame = []
+    for i, (rel, frame) in enumerate(zip(files, scene.frames.frames)):
+        ours_path = composite_path(out_dir, i)
+        if not ours_path.is_file() or frame.file is None:
+            continue
+        t = np.rint(read_ldr_codes(scene.root / rel) * 255.0)
+        plain = np.rint(read_ldr_codes(frame.file) * 255.0)
+        ours = np.rint(read_ldr_codes(ours_path) * 255.0)
+        region = changed_region(t, plain)
+        s_ours, s_plain = ssim_map(ours, t), ssim_map(plain, t)
+        rec = {"frame": i, "region_pixels": int(region.sum())}
+        for name, img, smap in (("sunlit", ours, s_ours), ("baseline", plain, s_plain)):
+            rec[name] = {"psnr_frame": psnr(img, t), "ssim_frame": float(smap.mean()),
+                         "psnr_region": psnr(img, t, region) if region.any() else None,
+                         "ssim_region": float(smap[region].mean()) if region.any() else None}
+        per_frame.append(rec)
+    if not per_frame:
+        return None
+
+    def med(who, key):
+        return _median([r[who][key] for r in per_frame if r[who][key] is not None])
+
+    summary = {who: {k: med(who, k) for k in ("psnr_frame", "ssim_frame", "psnr_region", "ssim_region")}
+               for who in ("sunlit", "baseline")}
+    summary["min_psnr_region"] = float(np.nanmin([r["sunlit"]["psnr_region"] or np.nan for r in per_frame]))
+    return {"frames": len(per_frame), "median": summary, "per_frame": per_frame}
+
+
 def run_eval(scene: Scene, out_dir: Path, *, cache_dir: Path | None = None, model: str | None = None,
              albedo_path: str | Path | None = None, options=None, progress: bool = True) -> dict[str, Any]:
     """Evaluate the estimates in ``out_dir`` (running them first when missing); write ``eval.json``."""
@@ -111,13 +183,23 @@ def run_eval(scene: Scene, out_dir: Path, *, cache_dir: Path | None = None, mode
         raise InputError(scene.file, "truth", "sunlit eval needs a [truth] file")
     out_dir = Path(out_dir)
     truth = json.loads(scene.truth_path.read_text())
-    if not (out_dir / "estimates.jsonl").is_file():
+    want_composites = bool(truth.get("composites")) and bool(scene.objects)
+    have_composites = (out_dir / "composite").is_dir() and any((out_dir / "composite").glob("*.png"))
+    if want_composites and not have_composites:
+        from .pipeline import run_run
+
+        run_run(scene, out_dir, cache_dir=cache_dir, model=model, albedo_path=albedo_path, options=options,
+                progress=progress, save_frames=True, resume=(out_dir / "estimates.jsonl").is_file())
+    elif not (out_dir / "estimates.jsonl").is_file():
         run_estimate(scene, out_dir, cache_dir=cache_dir, model=model, albedo_path=albedo_path, options=options,
                      progress=progress)
     rows = read_estimates(out_dir)
     prep, _ = prepare(scene, cache_dir=cache_dir, progress=progress)
     result = {"scene": str(scene.root), "light": light_metrics(rows, truth.get("frames", [])),
               "albedo": albedo_metrics(scene, prep, truth)}
+    comp = composite_metrics(scene, out_dir, truth)
+    if comp is not None:
+        result["composite"] = comp
     write_text(out_dir / "eval.json", json.dumps(result, indent=1) + "\n")
     plot_estimates(rows, out_dir / "estimates_vs_truth.png", title=f"{scene.root.name}: estimates (solid) and truth "
                    "(dashed)", truth=truth.get("frames"))
@@ -144,4 +226,12 @@ def summary_lines(result: dict) -> list[str]:
     if "sun_irradiance" in alb:
         lines.append("sun irradiance at capture: rel. error " +
                      ", ".join(f"{x:.2%}" for x in alb["sun_irradiance"]["rel_error"]))
+    comp = result.get("composite")
+    if comp:
+        m = comp["median"]
+        lines.append(f"composites ({comp['frames']} frames, medians): changed region PSNR "
+                     f"{m['sunlit']['psnr_region']:.2f} dB (doing nothing: {m['baseline']['psnr_region']:.2f} dB), "
+                     f"SSIM {m['sunlit']['ssim_region']:.4f} ({m['baseline']['ssim_region']:.4f}); whole frame PSNR "
+                     f"{m['sunlit']['psnr_frame']:.2f} dB ({m['baseline']['psnr_frame']:.2f} dB); "
+                     f"worst frame's region {m['min_psnr_region']:.2f} dB")
     return lines

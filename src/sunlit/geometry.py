@@ -29,11 +29,15 @@ class Hits:
         for a miss.
     triangle : (N,) int64
         Index of the hit triangle, -1 for a miss.
+    barycentric : (N, 2) float32 or None
+        ``(u, v)`` of the hit in its triangle (the point is
+        ``(1-u-v)*a + u*b + v*c``), when asked for.
     """
 
     distance: NDArray[np.float32]
     normal: NDArray[np.float32]
     triangle: NDArray[np.int64]
+    barycentric: NDArray[np.float32] | None = None
 
     @property
     def hit(self) -> NDArray[np.bool_]:
@@ -57,9 +61,15 @@ class RayCaster:
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
                                  o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
+        self.vertices = np.asarray(vertices, dtype=np.float64)
+        self.faces = np.asarray(faces, dtype=np.int64)
         self.rays_cast = 0
         extent = np.abs(np.asarray(vertices)).max() if len(vertices) else 0.0
         self.offset_m = tol.ray_offset_m + tol.ray_offset_rel * float(extent)
+
+    @property
+    def n_faces(self) -> int:
+        return len(self.faces)
 
     def _rays(self, origins: NDArray, directions: NDArray):
         rays = np.empty((len(origins), 6), dtype=np.float32)
@@ -67,17 +77,20 @@ class RayCaster:
         rays[:, 3:] = directions
         return self._o3c.Tensor(rays)
 
-    def cast(self, origins: NDArray, directions: NDArray) -> Hits:
+    def cast(self, origins: NDArray, directions: NDArray, *, barycentric: bool = False) -> Hits:
         """First hit of each ray; directions must be unit length.
 
         Parameters
         ----------
         origins, directions : (N, 3) float
+        barycentric : bool
+            Also return each hit's barycentric coordinates.
         """
         n = len(origins)
         distance = np.empty(n, dtype=np.float32)
         normal = np.empty((n, 3), dtype=np.float32)
         triangle = np.empty(n, dtype=np.int64)
+        bary = np.empty((n, 2), dtype=np.float32) if barycentric else None
         for s in range(0, n, CHUNK_RAYS):
             e = min(n, s + CHUNK_RAYS)
             d = np.asarray(directions[s:e], dtype=np.float32)
@@ -91,8 +104,10 @@ class RayCaster:
             tri = ans["primitive_ids"].numpy().astype(np.int64)
             tri[miss] = -1
             distance[s:e], normal[s:e], triangle[s:e] = t, nn, tri
+            if bary is not None:
+                bary[s:e] = ans["primitive_uvs"].numpy()
         self.rays_cast += n
-        return Hits(distance, normal, triangle)
+        return Hits(distance, normal, triangle, bary)
 
     def occluded(self, origins: NDArray, directions: NDArray,
                  max_distance: float | NDArray = np.inf) -> NDArray[np.bool_]:

@@ -1,4 +1,4 @@
-"""The one place that chains the stages: scene -> prepared maps -> per-frame estimate.
+"""The one place that chains the stages: scene -> prepared maps -> estimate -> re-light -> probes -> shade -> composite.
 
 The CLI (and later the viewer) call this module; no stage reaches into
 another's internals.
@@ -6,10 +6,12 @@ another's internals.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import math
+import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Iterator
@@ -26,6 +28,8 @@ from .progress import Steps
 from .scene import Scene
 from .solar import sun_direction
 from .validate import InputError
+
+STILLS_FPS = 8.0   # composite.mp4 frame rate for a sequence of stills
 
 CSV_COLUMNS = ["frame", "time", "sun_azimuth_deg", "sun_elevation_deg", "ambient_r", "ambient_g", "ambient_b",
                "direct_r", "direct_g", "direct_b", "status"]
@@ -145,62 +149,214 @@ def read_estimates(out_dir: Path) -> list[dict]:
     return rows
 
 
-def run_estimate(scene: Scene, out_dir: Path, *, cache_dir: Path | None = None, model: str | None = None,
-                 albedo_path: str | Path | None = None, options=None, progress: bool = True,
-                 resume: bool = False, reconstruction: bool = True) -> list[dict]:
-    """Estimate ``Pa``, ``Pd`` for every frame; write ``estimates.csv``, ``.jsonl`` and ``.png`` under ``out_dir``.
+class Runner:
+    """The stages chained for one scene: prepared cache, estimator, probes, compositor, re-lighter.
 
-    With ``resume``, frames already in ``out_dir/estimates.jsonl`` are kept and
-    the estimator continues from the last of them.
+    Everything the sun does not change is built once here; :meth:`process`
+    estimates a frame, refreshes the sun-dependent parts when the estimator
+    has moved its sun (more than ``sun_tolerance_deg``) and composites.
+
+    Parameters
+    ----------
+    scene : Scene
+    composite : bool
+        Build the probes and the compositor (the objects of ``[[objects]]``).
+    overrides : dict, optional
+        Object index -> ``position`` / ``rotation_deg`` / ``scale`` replacing the bundle's.
     """
+
+    def __init__(self, scene: Scene, *, cache_dir: Path | None = None, model: str | None = None,
+                 albedo: NDArray | None = None, options=None, progress: bool = True, composite: bool = True,
+                 overrides: dict | None = None):
+        self.scene = scene
+        self.steps = Steps(enabled=progress)
+        self.prep, _ = prepare(scene, cache_dir=cache_dir, progress=progress)
+        self.caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
+        self.estimator = make_estimator(scene, self.prep, model=model, albedo=albedo, caster=self.caster,
+                                        options=options)
+        self.light = self.estimator.model
+        self.warnings: list[str] = []
+        self.compositor = None
+        self.probes = None
+        self.placed = None
+        self._relighter = None
+        if composite and scene.objects:
+            self.place(overrides)
+
+    def place(self, overrides: dict | None = None) -> None:
+        """(Re)build the probes and the compositor for the objects at their (overridden) placement."""
+        from .probes import Probes, build_grid, default_bounds, default_spacing, gather_probes
+        from .shade import Compositor, place_objects, placement_warnings
+
+        scene = self.scene
+        self.placed = place_objects(scene.objects, overrides)
+        given = scene.probes.get("bounds")
+        bounds = given if given is not None else default_bounds(self.placed.bounds)
+        spacing = scene.probes.get("spacing_m") or default_spacing(bounds)
+        self.warnings = placement_warnings(self.placed, self.caster, given)
+        with self.steps.step("irradiance probes"):
+            grid = build_grid(bounds, spacing, self.caster)
+            transfer = gather_probes(self.caster, grid.positions, self.prep.nodes,
+                                     face_normals=scene.mesh.face_normals())
+            self.probes = Probes(grid, transfer)
+        with self.steps.step("objects: pixels, occlusion"):
+            self.compositor = Compositor(scene.camera.camera, self.light, self.caster, self.placed, self.probes,
+                                         seed=scene.prepare.seed)
+        if self.estimator.terms is not None:
+            self.compositor.update_sun(self.estimator.terms_sun, self.estimator.terms)
+
+    @property
+    def relighter(self):
+        """The panorama re-lighter (built on first use: only display and export need it)."""
+        if self._relighter is None:
+            from .prepare import replace_sun
+            from .relight import Relighter
+
+            env = self.scene.envmap
+            radiance, _, _ = replace_sun(env.radiance, ~self.prep.envmap.surface, self.prep.sun_dir_capture,
+                                         heading_deg=env.heading_deg)
+            self._relighter = Relighter(self.light, radiance, heading_deg=env.heading_deg)
+        return self._relighter
+
+    def process(self, frame, codes: NDArray | None, sun: NDArray, *, error: str | None = None,
+                reconstruction: bool = True) -> tuple[dict, NDArray | None]:
+        """Estimate one frame and composite the objects into it: (record, composite codes or None)."""
+        est = self.estimator
+        rec = est.process(codes, sun, exposure_stops=frame.exposure_stops, error=error)
+        rec["exposure_stops"] = frame.exposure_stops if frame.exposure_stops is not None else np.nan
+        good = codes is not None and rec["status"] != "unreadable" and bool(np.all(np.isfinite(rec["ambient"])))
+        if reconstruction and good:
+            m, s, _ = est.reconstruction_levels(codes, rec["ambient"], rec["direct"], frame.exposure_stops)
+            rec["recon_mean_levels"], rec["recon_std_levels"] = m, s
+        else:
+            rec["recon_mean_levels"] = rec["recon_std_levels"] = np.nan
+        return rec, self.composite(codes, rec["ambient"], rec["direct"]) if good else None
+
+    def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray) -> NDArray:
+        """The frame with the objects in for a given light (the frame itself when there are none)."""
+        comp = self.compositor
+        if comp is None:
+            return codes
+        est = self.estimator
+        if est.terms is None:
+            est.update_sun(est.terms_sun if est.terms_sun is not None else self.prep.sun_dir_capture, force=True)
+        if comp.sun_dir is None or not np.array_equal(comp.sun_dir, est.terms_sun):
+            comp.update_sun(est.terms_sun, est.terms)
+        return comp.composite(codes, ambient, direct, self.scene.camera.transfer)
+
+
+def _resume_rows(est: Estimator, out_dir: Path, n_frames: int) -> list[dict]:
+    """Rows already in ``out_dir/estimates.jsonl``; the estimator continues from the last of them."""
+    rows = [r for r in read_estimates(out_dir) if r["frame"] < n_frames]
+    if rows:
+        last = rows[-1]
+        stops = last.get("exposure_stops")
+        scale = 2.0 ** stops if isinstance(stops, (int, float)) and not math.isnan(stops) else 1.0
+        pa = np.array([last[f"ambient_{c}"] for c in "rgb"], float) / scale
+        pd = np.array([last[f"direct_{c}"] for c in "rgb"], float) / scale
+        if np.all(np.isfinite(pa)):
+            est.state.ambient, est.state.direct = pa, pd
+            with np.errstate(divide="ignore", invalid="ignore"):
+                r = pd / pa
+            est.state.ratio = np.where(np.isfinite(r), r, est.state.ratio)
+    return rows
+
+
+def _light_of(row: dict) -> tuple[NDArray, NDArray]:
+    return (np.array([row[f"ambient_{c}"] for c in "rgb"], float),
+            np.array([row[f"direct_{c}"] for c in "rgb"], float))
+
+
+def composite_path(out_dir: Path, index: int) -> Path:
+    """``DIR/composite/NNNN.png`` (SPEC §7.5)."""
+    return Path(out_dir) / "composite" / f"{index:04d}.png"
+
+
+def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: bool = False,
+                 cache_dir: Path | None = None, model: str | None = None, albedo_path: str | Path | None = None,
+                 options=None, progress: bool = True, resume: bool = False, reconstruction: bool = True,
+                 runner: Runner | None = None) -> list[dict]:
+    """Estimate (and with ``composite`` re-light, shade and composite) every frame of a scene.
+
+    Writes under ``out_dir``: ``estimates.csv``, ``.jsonl`` (appended per
+    frame), ``.png``; with ``composite`` also ``composite.mp4`` and with
+    ``save_frames`` ``composite/NNNN.png``. With ``resume``, frames already
+    in ``estimates.jsonl`` keep their estimates (their composites are redone
+    from them, not re-estimated) and the estimator continues from the last.
+    An interrupted run (Ctrl-C) still closes a valid MP4 of the frames done.
+    """
+    from .io.images import write_png
     from .report import plot_estimates
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     albedo = load_albedo_override(scene, albedo_path) if albedo_path else None   # bad input first
-    prep, _ = prepare(scene, cache_dir=cache_dir, progress=progress)
-    est = make_estimator(scene, prep, model=model, albedo=albedo, options=options)
+    if runner is None:
+        runner = Runner(scene, cache_dir=cache_dir, model=model, albedo=albedo, options=options,
+                        progress=progress, composite=composite)
+    for w in runner.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    est = runner.estimator
     frames = scene.frames.frames
     suns = sun_direction([f.time for f in frames], scene.site.latitude, scene.site.longitude,
                          scene.site.elevation_m)
     rows: list[dict] = []
     if resume and (out_dir / "estimates.jsonl").is_file():
-        rows = [r for r in read_estimates(out_dir) if r["frame"] < len(frames)]
-        if rows:
-            last = rows[-1]
-            scale = 2.0 ** last["exposure_stops"] if last.get("exposure_stops") not in (None, "") and \
-                not (isinstance(last["exposure_stops"], float) and math.isnan(last["exposure_stops"])) else 1.0
-            pa = np.array([last[f"ambient_{c}"] for c in "rgb"], float) / scale
-            pd = np.array([last[f"direct_{c}"] for c in "rgb"], float) / scale
-            if np.all(np.isfinite(pa)):
-                est.state.ambient, est.state.direct = pa, pd
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    r = pd / pa
-                est.state.ratio = np.where(np.isfinite(r), r, est.state.ratio)
-    done = {r["frame"] for r in rows}
+        rows = _resume_rows(est, out_dir, len(frames))
+    done = {r["frame"]: r for r in rows}
     steps = Steps(enabled=progress)
     jsonl = out_dir / "estimates.jsonl"
-    with steps.step("estimate frames", total=len(frames)) as advance:
-        with open(jsonl, "a" if rows else "w") as live:   # appended per frame: an interrupted run keeps its frames
-            for frame, codes, error in iter_frame_codes(scene):
-                if frame.index in done:
-                    advance(1)
-                    continue
-                sun = suns[frame.index]
-                rec = est.process(codes, sun, exposure_stops=frame.exposure_stops, error=error)
-                rec["exposure_stops"] = frame.exposure_stops if frame.exposure_stops is not None else np.nan
-                if reconstruction and codes is not None and rec["status"] != "unreadable" \
-                        and np.all(np.isfinite(rec["ambient"])):
-                    m, s, _ = est.reconstruction_levels(codes, rec["ambient"], rec["direct"], frame.exposure_stops)
-                    rec["recon_mean_levels"], rec["recon_std_levels"] = m, s
+    fps = scene.frames.fps or STILLS_FPS
+    writer = None
+    if composite:
+        from .io.video import VideoWriter
+
+        writer = VideoWriter(out_dir / "composite.mp4", fps)
+    last_frame: NDArray | None = None
+    label = "estimate, shade, composite" if composite else "estimate frames"
+    with contextlib.ExitStack() as stack:
+        if writer is not None:
+            stack.enter_context(writer)
+        advance = stack.enter_context(steps.step(label, total=len(frames)))
+        live = stack.enter_context(open(jsonl, "a" if rows else "w"))   # appended per frame: an interrupted run keeps its frames
+        for frame, codes, error in iter_frame_codes(scene):
+            sun = suns[frame.index]
+            if frame.index in done:
+                out_codes = None
+                if composite and codes is not None:
+                    est.update_sun(sun)
+                    pa, pd = _light_of(done[frame.index])
+                    if np.all(np.isfinite(pa)):
+                        out_codes = runner.composite(codes, pa, pd)
+            else:
+                if composite:
+                    rec, out_codes = runner.process(frame, codes, sun, error=error, reconstruction=reconstruction)
                 else:
-                    rec["recon_mean_levels"] = rec["recon_std_levels"] = np.nan
+                    rec, out_codes = runner.process(frame, codes, sun, error=error, reconstruction=reconstruction)[0], None
                 row = _row(frame, sun, rec)
                 rows.append(row)
                 live.write(json.dumps(_jsonable(row)) + "\n")
                 live.flush()
-                advance(1)
+            if composite:
+                if out_codes is None:     # unreadable: hold the last good frame (black before any)
+                    out_codes = last_frame if last_frame is not None else \
+                        np.zeros((scene.camera.camera.height, scene.camera.camera.width, 3), np.float32)
+                elif save_frames:
+                    write_png(composite_path(out_dir, frame.index), out_codes)
+                writer.write(out_codes)
+                last_frame = out_codes
+            advance(1)
     rows.sort(key=lambda r: r["frame"])
     write_estimates(rows, out_dir)
     plot_estimates(rows, out_dir / "estimates.png", title=f"{scene.root.name}: {est.opts.model} model")
     return rows
+
+
+def run_estimate(scene: Scene, out_dir: Path, **kwargs) -> list[dict]:
+    """``sunlit estimate``: ``Pa``, ``Pd`` per frame into ``estimates.csv``, ``.jsonl``, ``.png``."""
+    return run_sequence(scene, out_dir, composite=False, **kwargs)
+
+
+def run_run(scene: Scene, out_dir: Path, **kwargs) -> list[dict]:
+    """``sunlit run``: estimates plus ``composite.mp4`` (and ``composite/NNNN.png`` with ``save_frames``)."""
+    return run_sequence(scene, out_dir, composite=True, **kwargs)

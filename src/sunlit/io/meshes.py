@@ -51,6 +51,20 @@ class Mesh:
         t = self.triangles
         return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
 
+    def vertex_normals(self) -> NDArray[np.float64]:
+        """(V, 3) unit normals: the area-weighted mean of the faces sharing each vertex.
+
+        Faces meet smoothly where they share vertices; a sharp edge is one whose
+        faces have their own vertices (as in the files sunlit writes).
+        """
+        t = self.triangles
+        weighted = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])   # length = 2 * area
+        n = np.zeros_like(self.vertices)
+        for k in range(3):
+            np.add.at(n, self.faces[:, k], weighted)
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
 
 def _srgb_to_linear(c: NDArray) -> NDArray:
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)

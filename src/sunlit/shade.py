@@ -1,0 +1,495 @@
+"""Virtual objects: shading, shadows and compositing into the camera's frames (SPEC §7.3-7.5).
+
+An object pixel's linear value is
+
+    albedo/pi * ( A(x) * E_probe(x, n) + Pd * max(0, n.l) * V(x) )
+
+averaged over the pixel's samples (edge pixels get 4x4 of them: anti-aliased
+silhouettes and occlusion edges), with ``A`` the objects' own ambient
+occlusion, ``E_probe`` the probes' irradiance and ``V`` exact sun visibility
+against the scene and every object. Real geometry in front of an object hides
+it (the camera rays are cast against scene and objects together).
+
+A background pixel keeps its texture and is scaled per channel by the ratio
+rule of SPEC §7.4, extended with what the objects reflect back:
+
+    ((w + b_a - o_a + r_a)*Pa + (s'*n.l + b_d - o_d + r_d)*Pd) / ((w + b_a)*Pa + (s*n.l + b_d)*Pd)
+
+``s'`` is its sun visibility with the objects present; ``o_a``, ``o_d`` the
+light (sky, ground and bounce, per unit Pa and Pd) that its hemisphere rays
+no longer receive because an object is in the way; ``r_a``, ``r_d`` the light
+those objects send back instead. Everything here is fixed per sun position
+except one sparse product per frame; pixels the objects do not touch keep
+their input code values exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from .conventions import Camera, pixel_rays, project
+from .geometry import RayCaster, stratified_cosine_directions
+from .io.meshes import Mesh
+from .lighting import LightModel, LightTerms
+from .probes import Probes, sh_basis
+from .transfer import node_bounce, sky_bin_index, upper_bins
+
+EDGE_SAMPLES = 4            # per axis: 4x4 samples in edge pixels
+AO_RAYS = 64
+CONTACT_RAYS = 64
+CONTACT_REACH = 1.5         # contact occlusion is cast for points within this many object radii
+
+
+def rotation_matrix(rotation_deg: NDArray) -> NDArray[np.float64]:
+    """``R = Rz @ Ry @ Rx`` for rotations in degrees about the world x, y, z axes (SPEC §4)."""
+    ax, ay, az = np.radians(np.asarray(rotation_deg, dtype=np.float64))
+    cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+@dataclass
+class PlacedObjects:
+    """Every ``[[objects]]`` mesh in world coordinates, as one triangle set.
+
+    Attributes
+    ----------
+    mesh : Mesh
+        World vertices and faces of all objects.
+    vertex_normals : (V, 3) float64
+        Smooth shading normals (sharp where faces have their own vertices).
+    face_albedo : (F, 3) float32
+        The mesh's material where it has one, else the bundle's ``albedo`` (else 0.7 grey).
+    object_of_face : (F,) int64
+    bounds : (2, 3) float64
+        Axis-aligned box of all objects.
+    """
+
+    mesh: Mesh
+    vertex_normals: NDArray[np.float64]
+    face_albedo: NDArray[np.float32]
+    object_of_face: NDArray[np.int64]
+    bounds: NDArray[np.float64]
+    per_object_bounds: list[NDArray[np.float64]] = field(default_factory=list)
+
+    @property
+    def centre(self) -> NDArray[np.float64]:
+        return self.bounds.mean(axis=0)
+
+    @property
+    def radius(self) -> float:
+        return float(np.linalg.norm(self.bounds[1] - self.bounds[0]) / 2.0)
+
+
+DEFAULT_ALBEDO = (0.7, 0.7, 0.7)
+
+
+def place_objects(objects: list, overrides: dict[int, dict] | None = None) -> PlacedObjects | None:
+    """Scale, rotate (``R = Rz Ry Rx``) and move each object to its position; None without objects.
+
+    ``overrides`` maps an object's index to replacement ``position``,
+    ``rotation_deg`` or ``scale`` (the viewer's gizmo).
+    """
+    if not objects:
+        return None
+    verts, faces, albedo, owner, normals, boxes = [], [], [], [], [], []
+    off = 0
+    for i, obj in enumerate(objects):
+        o = dict(position=obj.position, rotation_deg=obj.rotation_deg, scale=obj.scale)
+        o.update((overrides or {}).get(i, {}))
+        rot = rotation_matrix(o["rotation_deg"])
+        v = (float(o["scale"]) * obj.mesh.vertices) @ rot.T + np.asarray(o["position"], dtype=np.float64)
+        m = Mesh(v, obj.mesh.faces)
+        verts.append(v)
+        faces.append(obj.mesh.faces + off)
+        normals.append(m.vertex_normals())
+        fallback = np.asarray(obj.albedo if obj.albedo is not None else DEFAULT_ALBEDO, np.float32)
+        a = np.broadcast_to(fallback, (len(obj.mesh.faces), 3)).copy()
+        if obj.mesh.face_albedo is not None:
+            fa = obj.mesh.face_albedo
+            a = np.where(np.isfinite(fa), fa, a).astype(np.float32)
+        albedo.append(a)
+        owner.append(np.full(len(obj.mesh.faces), i, np.int64))
+        boxes.append(np.stack([v.min(axis=0), v.max(axis=0)]))
+        off += len(v)
+    v = np.concatenate(verts)
+    return PlacedObjects(Mesh(v, np.concatenate(faces)), np.concatenate(normals), np.concatenate(albedo),
+                         np.concatenate(owner), np.stack([v.min(axis=0), v.max(axis=0)]), boxes)
+
+
+def placement_warnings(placed: PlacedObjects, scene_caster: RayCaster, probe_bounds: NDArray | None) -> list[str]:
+    """Warnings for objects outside the probe region or cutting through the scene geometry."""
+    out = []
+    for i, box in enumerate(placed.per_object_bounds):
+        if probe_bounds is not None:
+            lo, hi = probe_bounds
+            if np.any(box[0] < lo - 1e-6) or np.any(box[1] > hi + 1e-6):
+                out.append(f"object {i} extends outside the probe region [probes] bounds "
+                           f"{lo.tolist()}..{hi.tolist()}: its lighting there is extrapolated")
+    # edges of the object's triangles, shortened by 1 cm at each end, that pass through scene triangles
+    tri = placed.mesh.triangles
+    a = tri.reshape(-1, 3)
+    b = tri[:, [1, 2, 0]].reshape(-1, 3)
+    v = b - a
+    length = np.linalg.norm(v, axis=1)
+    ok = length > 0.03
+    d = v[ok] / length[ok, None]
+    cut = scene_caster.occluded(a[ok] + 0.01 * d, d, length[ok] - 0.02)
+    if cut.any():
+        face = np.repeat(np.arange(len(tri)), 3)[ok][cut]
+        for i in np.unique(placed.object_of_face[face]):
+            out.append(f"object {i} intersects the scene geometry ({int(np.sum(placed.object_of_face[face] == i))} "
+                       "edges pass through it): parts of it are hidden inside real surfaces")
+    return out
+
+
+# ---------------------------------------------------------------- the object's pixels
+
+
+@dataclass
+class ObjectSamples:
+    """Camera samples that land on an object (several per edge pixel, one per interior pixel)."""
+
+    pixel: NDArray[np.int64]          # (S,) flat pixel index
+    weight: NDArray[np.float64]       # (S,) 1 / samples in its pixel
+    position: NDArray[np.float64]     # (S, 3)
+    normal: NDArray[np.float64]       # (S, 3) shading normal, facing the camera
+    albedo: NDArray[np.float32]       # (S, 3)
+    coverage: NDArray[np.float64]     # (H*W,) fraction of each pixel covered by objects
+    pixels: NDArray[np.int64]         # flat indices of the pixels with coverage > 0
+
+
+def _sample_grid(n: int) -> NDArray[np.float64]:
+    g = (np.arange(n) + 0.5) / n
+    return np.stack(np.meshgrid(g, g, indexing="xy"), axis=-1).reshape(-1, 2)
+
+
+def object_samples(camera: Camera, combined: RayCaster, n_scene_faces: int, placed: PlacedObjects) -> ObjectSamples:
+    """Cast the camera's rays over the objects' screen box against scene + objects."""
+    h, w = camera.height, camera.width
+    lo, hi = placed.bounds
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    u, v, depth = project(camera, corners)
+    coverage = np.zeros(h * w)
+    empty = ObjectSamples(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)),
+                          np.zeros((0, 3), np.float32), coverage, np.zeros(0, np.int64))
+    if np.all(depth <= 0):
+        return empty
+    if np.any(depth <= 0):      # the box reaches behind the camera: the whole frame
+        u0, v0, u1, v1 = 0, 0, w, h
+    else:
+        u0, v0 = max(0, int(np.floor(u.min())) - 2), max(0, int(np.floor(v.min())) - 2)
+        u1, v1 = min(w, int(np.ceil(u.max())) + 2), min(h, int(np.ceil(v.max())) + 2)
+    if u1 <= u0 or v1 <= v0:
+        return empty
+    uu, vv = np.meshgrid(np.arange(u0, u1), np.arange(v0, v1))
+    centre_hit = _cast_pixels(camera, combined, uu + 0.5, vv + 0.5)
+    on_obj = centre_hit.triangle >= n_scene_faces
+    grid = on_obj.reshape(uu.shape)
+    import cv2
+
+    g8 = grid.astype(np.uint8)
+    kernel = np.ones((3, 3), np.uint8)
+    edge = (cv2.dilate(g8, kernel) != cv2.erode(g8, kernel))
+    interior = grid & ~edge
+    # interior: the centre sample; edges: EDGE_SAMPLES^2 stratified samples
+    sub = _sample_grid(EDGE_SAMPLES)
+    ey, ex = np.nonzero(edge)
+    eu = (uu[ey, ex][:, None] + sub[None, :, 0]).ravel()
+    ev = (vv[ey, ex][:, None] + sub[None, :, 1]).ravel()
+    edge_hit = _cast_pixels(camera, combined, eu, ev)
+    iy, ix = np.nonzero(interior)
+    flat_interior = (vv[iy, ix] * w + uu[iy, ix]).astype(np.int64)
+    flat_edge = np.repeat((vv[ey, ex] * w + uu[ey, ex]).astype(np.int64), len(sub))
+    sel_i = np.flatnonzero(interior.ravel())
+    n_sub = len(sub)
+    hit_i = _subset(centre_hit, sel_i)
+    obj_e = edge_hit.triangle >= n_scene_faces
+    hit_e = _subset(edge_hit, np.flatnonzero(obj_e))
+    pixel = np.concatenate([flat_interior, flat_edge[obj_e]])
+    weight = np.concatenate([np.ones(len(flat_interior)), np.full(int(obj_e.sum()), 1.0 / n_sub)])
+    tri = np.concatenate([hit_i["triangle"], hit_e["triangle"]]) - n_scene_faces
+    bary = np.concatenate([hit_i["bary"], hit_e["bary"]]).astype(np.float64)
+    pos = np.concatenate([hit_i["pos"], hit_e["pos"]])
+    faces = placed.mesh.faces[tri]
+    vn = placed.vertex_normals
+    normal = (1.0 - bary.sum(axis=1))[:, None] * vn[faces[:, 0]] + bary[:, :1] * vn[faces[:, 1]] \
+        + bary[:, 1:] * vn[faces[:, 2]]
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    view = pos - camera.position
+    geo = placed.mesh.face_normals()[tri]
+    flip = np.einsum("ij,ij->i", geo, view) > 0            # seen from behind (open meshes): turn around
+    normal[flip] *= -1.0
+    np.add.at(coverage, pixel, weight)
+    return ObjectSamples(pixel, weight, pos, normal, placed.face_albedo[tri], coverage,
+                         np.flatnonzero(coverage > 0))
+
+
+def _cast_pixels(camera: Camera, caster: RayCaster, u: NDArray, v: NDArray):
+    d = pixel_rays(camera, np.ravel(u), np.ravel(v)).reshape(-1, 3)
+    o = np.broadcast_to(camera.position, d.shape)
+    hits = caster.cast(o, d, barycentric=True)
+    hits.origin = o      # type: ignore[attr-defined]
+    hits.direction = d   # type: ignore[attr-defined]
+    return hits
+
+
+def _subset(hits, idx: NDArray) -> dict:
+    pos = hits.origin[idx] + hits.direction[idx] * hits.distance[idx, None]
+    return {"triangle": hits.triangle[idx], "bary": hits.barycentric[idx], "pos": pos}
+
+
+def ambient_occlusion(objects_caster: RayCaster, points: NDArray, normals: NDArray, *, n_rays: int = AO_RAYS,
+                      seed: int = 0) -> NDArray[np.float64]:
+    """Cosine-weighted fraction of each point's hemisphere not blocked by the objects, (N,)."""
+    if len(points) == 0:
+        return np.zeros(0)
+    rng = np.random.default_rng(seed)
+    dirs = stratified_cosine_directions(normals, n_rays, rng).reshape(-1, 3)
+    origins = np.repeat(objects_caster.offset(points, normals), n_rays, axis=0)
+    blocked = objects_caster.occluded(origins, dirs)
+    return 1.0 - blocked.reshape(-1, n_rays).mean(axis=1)
+
+
+# ---------------------------------------------------------------- the compositor
+
+
+class Compositor:
+    """Shades the objects and their effect on the scene for one camera, frame after frame.
+
+    Built once per object placement; :meth:`update_sun` on sun moves (with the
+    light model's terms of the camera); :meth:`composite` per frame.
+
+    Parameters
+    ----------
+    camera : Camera
+    light : LightModel
+        The light model the estimator uses (its prepared cache, sky and nodes).
+    scene_caster : RayCaster
+    placed : PlacedObjects
+    probes : Probes
+    seed : int
+    """
+
+    def __init__(self, camera: Camera, light: LightModel, scene_caster: RayCaster, placed: PlacedObjects,
+                 probes: Probes, *, seed: int = 0):
+        self.camera = camera
+        self.light = light
+        self.prep = light.prep
+        self.placed = placed
+        self.probes = probes
+        self.scene_caster = scene_caster
+        self.n_scene_faces = scene_caster.n_faces
+        self.objects_caster = RayCaster(placed.mesh.vertices, placed.mesh.faces)
+        self.combined = RayCaster(np.concatenate([scene_caster.vertices, placed.mesh.vertices]),
+                                  np.concatenate([scene_caster.faces, placed.mesh.faces + len(scene_caster.vertices)]))
+        self.samples = object_samples(camera, self.combined, self.n_scene_faces, placed)
+        s = self.samples
+        self.ao = ambient_occlusion(self.objects_caster, s.position, s.normal, seed=seed)
+        # per pixel: the probe interpolation, AO, SH basis and albedo of its samples folded into one matrix
+        n_px = camera.width * camera.height
+        self.object_pixels = s.pixels
+        local = np.searchsorted(s.pixels, s.pixel)
+        w = probes.grid.weights(s.position).tocoo()                     # (S, P)
+        y = sh_basis(s.normal)                                          # (S, 9)
+        rows = np.repeat(w.row, 9)
+        cols = (w.col[:, None] * 9 + np.arange(9)[None, :]).ravel()
+        base = (w.data[:, None] * y[w.row]).ravel() * np.repeat(s.weight * self.ao, 1)[rows] / np.pi
+        self.shade_matrix = []
+        for c in range(3):
+            vals = base * s.albedo[rows, c]
+            self.shade_matrix.append(sp.csr_matrix((vals, (local[rows], cols)),
+                                                   shape=(len(s.pixels), len(probes.grid) * 9)))
+        self.sample_to_pixel = sp.csr_matrix((s.weight / np.pi, (local, np.arange(len(s.pixel)))),
+                                             shape=(len(s.pixels), len(s.pixel)))
+        self.coverage = s.coverage[s.pixels]
+        # the scene's surface pixels near the objects get contact occlusion
+        view = self.prep.camera
+        self.surface = np.isfinite(view.depth).ravel()
+        self.surface_index = np.full(n_px, -1, np.int64)
+        self.surface_index[self.surface] = np.arange(int(self.surface.sum()))
+        pos = view.position.reshape(-1, 3)
+        nrm = view.normal.reshape(-1, 3)
+        near = self.surface & _near_box(pos, placed.bounds, CONTACT_REACH * placed.radius)
+        self.contact_pixels = np.flatnonzero(near)
+        self._contact = _contact_rays(self.combined, self.scene_caster, self.n_scene_faces, self.prep.nodes,
+                                      placed, pos[near], nrm[near], seed=seed + 1)
+        self._pos, self._nrm = pos, nrm
+        self.sun_dir: NDArray | None = None
+
+    # ---------------------------------------------------------- per sun position
+
+    def update_sun(self, sun_dir: NDArray, terms: LightTerms) -> None:
+        """Sun-dependent parts: probe sets, the objects' sun term, shadows and occlusion on the scene."""
+        sun_dir = np.asarray(sun_dir, dtype=np.float64)
+        light = self.light
+        prep = self.prep
+        dist = light.sky_distribution(sun_dir)                          # sky per unit Pa, upper bins
+        src_a, src_d, _ = light.node_sources(sun_dir)
+        rho = prep.node_albedo
+        if light.model == "gi":
+            t_nodes = prep.transfer["nodes"]
+            node_a = rho * (src_a + node_bounce(t_nodes, rho, src_a, bounces=light.bounces)) / np.pi
+            node_d = rho * (src_d + node_bounce(t_nodes, rho, src_d, bounces=light.bounces)) / np.pi
+        else:
+            node_a = rho * src_a / np.pi
+            node_d = rho * src_d / np.pi
+        ground_a = light.ground_albedo.astype(np.float64) / np.pi
+        ground_d = ground_a * max(0.0, float(sun_dir[2]))
+        self.probes.update_sun(dist, node_a, node_d, ground_a, ground_d)
+        up = sun_dir[2] > 0
+        s = self.samples
+        # objects: n.l and exact visibility against scene and objects
+        ndl = np.maximum(s.normal @ sun_dir, 0.0)
+        vis = np.zeros(len(s.position))
+        lit = ndl > 0
+        if up and lit.any():
+            origins = self.combined.offset(s.position[lit], s.normal[lit])
+            vis[lit] = ~self.combined.occluded(origins, np.broadcast_to(sun_dir, (int(lit.sum()), 3)))
+        self.object_direct = np.stack([self.sample_to_pixel @ (ndl * vis * s.albedo[:, c]) for c in range(3)], 1)
+        # the scene: where the objects take the sun away (s -> s')
+        surf_idx = np.flatnonzero(self.surface)
+        s_scene = terms.sun_visibility
+        cand = surf_idx[s_scene > 0.5] if up else np.zeros(0, np.int64)
+        shade = np.zeros(0, bool)
+        if len(cand):
+            org = self.objects_caster.offset(self._pos[cand], self._nrm[cand])
+            shade = self.objects_caster.occluded(org, np.broadcast_to(sun_dir, (len(cand), 3)))
+        shadowed = cand[shade]
+        ndl_bg = np.maximum(self._nrm[shadowed] @ sun_dir, 0.0)
+        # contact: light the objects block (sky, ground, bounce) and what they reflect instead
+        c = self._contact
+        lost_a = np.pi * (c.sky @ dist + c.nodes @ node_a + c.ground[:, None] * ground_a[None, :])
+        lost_d = np.pi * (c.nodes @ node_d + c.ground[:, None] * ground_d[None, :])
+        coeff_a = self.probes.per_ambient
+        coeff_d = self.probes.per_direct
+        wgt = self.probes.grid.weights(c.hit_position)
+        e_a = np.einsum("nk,nkc->nc", sh_basis(c.hit_normal), (wgt @ coeff_a.reshape(-1, 27)).reshape(-1, 9, 3))
+        e_d = np.einsum("nk,nkc->nc", sh_basis(c.hit_normal), (wgt @ coeff_d.reshape(-1, 27)).reshape(-1, 9, 3))
+        hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
+        hit_vis = np.zeros(len(hit_ndl))
+        hl = hit_ndl > 0
+        if up and hl.any():
+            org = self.combined.offset(c.hit_position[hl], c.hit_normal[hl])
+            hit_vis[hl] = ~self.combined.occluded(org, np.broadcast_to(sun_dir, (int(hl.sum()), 3)))
+        alb = c.hit_albedo
+        back_a = np.pi * (c.hit_matrix @ (alb / np.pi * e_a))
+        back_d = np.pi * (c.hit_matrix @ (alb / np.pi * (e_d + (hit_ndl * hit_vis)[:, None])))
+        # per affected pixel: numerator coefficients (ambient', direct') and denominator (ambient, direct)
+        affected = np.union1d(shadowed, self.contact_pixels)
+        amb = np.zeros((len(affected), 3))
+        dirc = np.zeros((len(affected), 3))
+        k = self.surface_index[affected]
+        amb0 = terms.ambient[k].astype(np.float64)
+        dir0 = terms.direct[k].astype(np.float64)
+        amb[:] = amb0
+        dirc[:] = dir0
+        pos_s = np.searchsorted(affected, shadowed)
+        dirc[pos_s] -= ndl_bg[:, None]
+        pos_c = np.searchsorted(affected, self.contact_pixels)
+        amb[pos_c] += back_a - lost_a
+        dirc[pos_c] += back_d - lost_d
+        self.affected = affected
+        self.num = (np.maximum(amb, 0.0), np.maximum(dirc, 0.0))
+        self.den = (amb0, dir0)
+        self.sun_dir = sun_dir
+
+    # ---------------------------------------------------------- per frame
+
+    def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray, transfer) -> NDArray:
+        """The frame's code values (H, W, 3) in [0, 1] with the objects in; untouched pixels unchanged."""
+        h, w = self.camera.height, self.camera.width
+        pa, pd = np.asarray(ambient, np.float64), np.asarray(direct, np.float64)
+        flat = codes.reshape(-1, 3)
+        out = flat.copy()
+        # background scaled by the ratio rule
+        touched = np.union1d(self.affected, self.object_pixels)
+        linear = transfer.decode(flat[touched]).astype(np.float64)
+        scale = np.ones((len(touched), 3))
+        ia = np.searchsorted(touched, self.affected)
+        num = self.num[0] * pa + self.num[1] * pd
+        den = self.den[0] * pa + self.den[1] * pd
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale[ia] = np.where(den > 1e-12, num / den, 1.0)
+        bg = linear * scale
+        # objects over it
+        io = np.searchsorted(touched, self.object_pixels)
+        coeff = self.probes.coefficients(pa, pd).reshape(len(self.probes.grid) * 9, 3)
+        obj = np.stack([self.shade_matrix[c] @ coeff[:, c] for c in range(3)], axis=1) + self.object_direct * pd
+        bg[io] = bg[io] * (1.0 - self.coverage[:, None]) + obj
+        encoded = transfer.encode(np.maximum(bg, 0.0))
+        out[touched] = np.clip(encoded, 0.0, 1.0)
+        return out.reshape(h, w, 3)
+
+    def object_mask(self) -> NDArray[np.float64]:
+        """Coverage of each pixel by the objects, (H, W)."""
+        return self.samples.coverage.reshape(self.camera.height, self.camera.width)
+
+
+def _near_box(points: NDArray, box: NDArray, reach: float) -> NDArray[np.bool_]:
+    p = np.nan_to_num(points, nan=1e30)
+    d = np.maximum(np.maximum(box[0] - p, p - box[1]), 0.0)
+    return np.linalg.norm(d, axis=1) <= reach
+
+
+@dataclass
+class ContactRays:
+    """Hemisphere rays of background points that an object blocks, and what they would have seen."""
+
+    sky: sp.csr_matrix          # (N, upper bins) 1/rays per blocked ray that would escape into the bin
+    nodes: sp.csr_matrix        # (N, nodes) 1/rays per blocked ray that would have hit the node
+    ground: NDArray[np.float64]  # (N,) fraction of blocked rays that would see the distant ground
+    hit_matrix: sp.csr_matrix   # (N, H) 1/rays per blocked ray onto object hit H
+    hit_position: NDArray[np.float64]
+    hit_normal: NDArray[np.float64]
+    hit_albedo: NDArray[np.float32]
+
+
+def _contact_rays(combined: RayCaster, scene: RayCaster, n_scene_faces: int, nodes, placed: PlacedObjects,
+                  points: NDArray, normals: NDArray, *, seed: int, n_rays: int = CONTACT_RAYS) -> ContactRays:
+    """Cast cosine rays from background points; keep those whose first hit is an object.
+
+    For each kept ray: where the plain scene would have sent it (a sky bin,
+    the distant ground or a surface node) and the object point it hits.
+    """
+    n = len(points)
+    up = upper_bins()
+    n_up = int(up.sum())
+    up_index = np.cumsum(up) - 1
+    if n == 0:
+        return ContactRays(sp.csr_matrix((0, n_up)), sp.csr_matrix((0, len(nodes))), np.zeros(0),
+                           sp.csr_matrix((0, 0)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3), np.float32))
+    rng = np.random.default_rng(seed)
+    dirs = stratified_cosine_directions(normals, n_rays, rng).reshape(-1, 3).astype(np.float64)
+    origins = np.repeat(combined.offset(points, normals), n_rays, axis=0)
+    first = combined.cast(origins, dirs)
+    blocked = np.flatnonzero(first.triangle >= n_scene_faces)
+    owner = blocked // n_rays
+    o, d = origins[blocked], dirs[blocked]
+    wgt = 1.0 / n_rays
+    plain = scene.cast(o, d)
+    miss = ~plain.hit
+    bins = sky_bin_index(d[miss])
+    sky_up = up[bins]
+    sky = sp.csr_matrix((np.full(int(sky_up.sum()), wgt), (owner[miss][sky_up], up_index[bins[sky_up]])),
+                        shape=(n, n_up))
+    ground = np.bincount(owner[miss][~sky_up], minlength=n) * wgt
+    hp = o[~miss] + d[~miss] * plain.distance[~miss, None]
+    node = nodes.locate(hp, plain.normal[~miss].astype(np.float64))
+    ok = node >= 0
+    node_m = sp.csr_matrix((np.full(int(ok.sum()), wgt), (owner[~miss][ok], node[ok])), shape=(n, len(nodes)))
+    hit_pos = o + d * first.distance[blocked, None]
+    tri = first.triangle[blocked] - n_scene_faces
+    hit_m = sp.csr_matrix((np.full(len(blocked), wgt), (owner, np.arange(len(blocked)))), shape=(n, len(blocked)))
+    return ContactRays(sky, node_m, ground, hit_m, hit_pos, first.normal[blocked].astype(np.float64),
+                       placed.face_albedo[tri])
+
+
+__all__ = ["rotation_matrix", "PlacedObjects", "place_objects", "placement_warnings", "ObjectSamples",
+           "object_samples", "ambient_occlusion", "Compositor"]
