@@ -16,7 +16,7 @@ def test_every_subcommand_has_help(command):
 
 
 def test_stages_not_built_yet_say_so_with_exit_code_1(capsys, courtyard):
-    assert main(["run", str(courtyard)]) == 1
+    assert main(["view", str(courtyard)]) == 1
     assert "not implemented yet" in capsys.readouterr().err
 
 

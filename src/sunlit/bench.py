@@ -256,3 +256,161 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
         write_text(out, json.dumps(result, indent=2) + "\n")
         print(f"results written to {out}")
     return 0
+
+
+def _courtyard_at(folder: Path, width: int, pano_height: int) -> Path:
+    """A copy of the bundled courtyard with its frames, camera and panorama resampled to the given size."""
+    import shutil
+
+    import cv2
+
+    from .cli import bundled_scene
+    from .io.images import read_hdr, read_ldr_codes, read_mask, write_exr, write_png
+
+    src = bundled_scene()
+    shutil.copytree(src, folder, ignore=shutil.ignore_patterns(".sunlit", "truth"))
+    height = width * 3 // 4
+    for f in sorted((folder / "frames").glob("*.png")):
+        codes = read_ldr_codes(f)
+        write_png(f, np.rint(cv2.resize(codes, (width, height), interpolation=cv2.INTER_LINEAR) * 255).astype(np.uint8))
+    mask = read_mask(folder / "camera_diffuse.png").astype(np.float32)
+    write_png(folder / "camera_diffuse.png", cv2.resize(mask, (width, height), interpolation=cv2.INTER_NEAREST))
+    pano = read_hdr(folder / "envmap.exr")
+    write_exr(folder / "envmap.exr", cv2.resize(pano, (2 * pano_height, pano_height), interpolation=cv2.INTER_LINEAR))
+    emask = read_mask(folder / "envmap_diffuse.png").astype(np.float32)
+    write_png(folder / "envmap_diffuse.png", cv2.resize(emask, (2 * pano_height, pano_height),
+                                                        interpolation=cv2.INTER_NEAREST))
+    toml = (folder / "scene.toml").read_text()
+    toml = toml.replace("width = 320", f"width = {width}").replace("height = 240", f"height = {height}")
+    toml = "\n".join(line for line in toml.splitlines() if not line.startswith("[truth]") and "truth.json" not in line)
+    (folder / "scene.toml").write_text(toml + "\n")
+    return folder
+
+
+def path_tracer_seconds(width: int, height: int, spp: int = 256) -> dict | None:
+    """Time the fixture renderer (Mitsuba 3) on the courtyard frame 0 with the statue, at this size."""
+    import sys
+
+    from .cli import bundled_scene
+
+    tools = bundled_scene().parent.parent / "tools"
+    if not (tools / "render_fixture.py").is_file():
+        return None
+    try:
+        sys.path.insert(0, str(tools))
+        import fixture_scene
+        import mitsuba_setup
+        import render_fixture as rf
+    except Exception as exc:   # mitsuba missing: the comparison is skipped, not the benchmark
+        return {"skipped": str(exc)}
+    from .solar import sun_direction
+
+    mi = mitsuba_setup.init()
+    fs = rf.default_frames(36)[0]
+    s = rf.SITE
+    sdir = sun_direction([fs.time], s["latitude"], s["longitude"], s["elevation_m"])[0]
+    cam = rf.CAMERA
+    sensor = mitsuba_setup.perspective_sensor(mi, cam["position"], cam["look_at"], cam["up"], width, height,
+                                              cam["fov_deg"], 32)
+    with tempfile.TemporaryDirectory(prefix="sunlit-mitsuba-") as tmp:
+        scene = rf.build_scene(mi, fixture_scene.courtyard(), fixture_scene.textures(),
+                               rf.sky_bitmap(fixture_scene.Sky(), sdir), sdir, rf.SUN_IRRADIANCE, sensor,
+                               workdir=Path(tmp), statue=True)
+        t = time.perf_counter()
+        mitsuba_setup.render(mi, scene, spp)
+        seconds = time.perf_counter() - t
+    return {"seconds": seconds, "spp": spp, "variant": mi.variant(), "size": [width, height]}
+
+
+def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
+              path_tracer: bool = True) -> int:
+    """The per-frame loop of ``sunlit run``: estimate, probe update, shading, compositing.
+
+    On the bundled courtyard resampled to 640x480 (panorama 1024x512) with its
+    statue on screen; frames decoded beforehand (decoding and encoding
+    excluded). Frames where the sun has not moved past the tolerance (every
+    fourth with an exposure jump that forces a re-derivation, and the frame
+    after it) and frames with a
+    sun-move update are reported apart; re-lighting the panorama for display;
+    and, as the comparison, the path tracer's time for the same frame at the
+    same resolution (the fixture renderer, Mitsuba 3, 256 samples per pixel).
+    """
+    from .io.images import read_ldr_codes
+    from .pipeline import Runner
+    from .scene import load_scene
+    from .solar import sun_direction
+
+    width, pano_h = (160, 64) if small else (640, 512)
+    n_frames = 8 if small else max(20, 10 * repeats)
+    with tempfile.TemporaryDirectory(prefix="sunlit-bench-run-") as tmp:
+        folder = _courtyard_at(Path(tmp) / "courtyard", width, pano_h)
+        scene = load_scene(folder)
+        cam = scene.camera.camera
+        print(f"benchmark: courtyard at {cam.width}x{cam.height}, panorama {2 * pano_h}x{pano_h}, "
+              f"{len(scene.mesh.faces)} scene + {sum(len(o.mesh.faces) for o in scene.objects)} object triangles; "
+              "preparing (not timed) ...", flush=True)
+        t = time.perf_counter()
+        runner = Runner(scene, cache_dir=Path(tmp) / "cache", progress=False)
+        setup_s = time.perf_counter() - t
+        frames = scene.frames.frames
+        suns = sun_direction([f.time for f in frames], scene.site.latitude, scene.site.longitude,
+                             scene.site.elevation_m)
+        codes = [read_ldr_codes(f.file) for f in frames]
+        on_screen = int((runner.compositor.coverage > 0).sum()) if runner.compositor else 0
+        # steady frames: the sun of frame 0 (no move past the tolerance)
+        runner.process(frames[0], codes[0], suns[0], reconstruction=False)
+        test_only, derive = [], []
+        for k in range(n_frames):
+            jump = k % 4 == 3        # every fourth frame the exposure jumps: a re-derivation
+            c = (np.rint(np.clip(codes[0] * (1.3 if k % 8 == 3 else 0.8), 0, 1) * 255) / 255).astype(np.float32) \
+                if jump else codes[0]
+            t = time.perf_counter()
+            rec, _ = runner.process(frames[0], c, suns[0], reconstruction=False)
+            (derive if rec["updated"] != "none" else test_only).append(time.perf_counter() - t)
+        steady = test_only + derive
+        # sun-move frames: the sequence itself (the sun moves ~0.8 degrees between its frames)
+        moves = []
+        for k in range(1, min(len(frames), 1 + max(3, repeats * 2))):
+            t = time.perf_counter()
+            rec, _ = runner.process(frames[k], codes[k], suns[k], reconstruction=False)
+            moves.append(time.perf_counter() - t)
+            assert rec["sun_update"]
+        # re-lighting the panorama for display
+        rl = runner.relighter
+        rl.update_sun(suns[0])
+        buf = np.empty(rl.per_ambient.shape, np.float32)
+        pa, pd = np.array([0.1, 0.12, 0.16]), np.array([1.0, 0.96, 0.88])
+        relight = []
+        for _ in range(max(20, 10 * repeats)):
+            t = time.perf_counter()
+            rl.relight(pa, pd, out=buf)
+            relight.append(time.perf_counter() - t)
+    med = {k: (statistics.median(v) * 1e3 if v else float("nan"))
+           for k, v in (("steady_ms", steady), ("test_only_ms", test_only), ("derivation_ms", derive),
+                        ("sun_move_ms", moves), ("relight_ms", relight))}
+    pt = path_tracer_seconds(cam.width, cam.height) if path_tracer else None
+    print(f"sunlit run per frame at {cam.width}x{cam.height}, object on {on_screen} pixels "
+          "(decoding/encoding excluded), medians:")
+    print(f"  sun not moved (estimate + probes + shading + composite): {med['steady_ms']:7.2f} ms "
+          f"({len(steady)} frames; target <= 16 ms)")
+    print(f"    of which test passes: {med['test_only_ms']:.2f} ms ({len(test_only)}), "
+          f"re-derivation: {med['derivation_ms']:.2f} ms ({len(derive)})")
+    print(f"  sun-move frames (visibility, b_a, b_d, probe sets, shadows): {med['sun_move_ms']:7.1f} ms "
+          f"({len(moves)} frames; target <= 300 ms)")
+    print(f"  re-lighting the {2 * pano_h}x{pano_h} panorama: {med['relight_ms']:7.2f} ms (target <= 8 ms)")
+    print(f"  set-up (prepare cache, probes, object pixels, occlusion; once): {setup_s:.1f} s")
+    if pt and "seconds" in pt:
+        print(f"  baseline: path tracer (Mitsuba {pt['variant']}, {pt['spp']} spp) on the same frame and size: "
+              f"{pt['seconds']:.1f} s = {pt['seconds'] * 1e3 / med['steady_ms']:.0f}x sunlit's steady frame")
+    elif pt:
+        print(f"  path tracer comparison skipped: {pt['skipped']}")
+    result = {"benchmark": "run", "size": [cam.width, cam.height], "panorama": [2 * pano_h, pano_h],
+              "object_pixels": on_screen, "medians": med, "frames": {"test_only": len(test_only),
+              "derivation": len(derive), "sun_move": len(moves)}, "setup_s": setup_s, "path_tracer": pt,
+              "machine": platform.platform(), "cpus": __import__("os").cpu_count()}
+    if out is not None:
+        from .io.atomic import write_text
+
+        write_text(out, json.dumps(result, indent=2) + "\n")
+        print(f"results written to {out}")
+    return 0

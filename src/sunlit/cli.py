@@ -153,11 +153,11 @@ def cmd_demo(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    if args.stage == "run":
-        print(f"sunlit bench run: not implemented yet ({NOT_YET['bench run']})", file=sys.stderr)
-        return 1
-    from .bench import bench_estimate, bench_prepare
+    from .bench import bench_estimate, bench_prepare, bench_run
 
+    if args.stage == "run":
+        return bench_run(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small,
+                         path_tracer=not args.no_path_tracer)
     bench = bench_prepare if args.stage == "prepare" else bench_estimate
     return bench(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small)
 
@@ -219,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     sb.add_argument("--repeats", type=int, default=3, help="repeats of the timed runs (median reported)")
     sb.add_argument("--out", metavar="FILE", help="write the results as JSON")
     sb.add_argument("--small", action="store_true", help="a quick, small configuration (for smoke tests)")
+    sb.add_argument("--no-path-tracer", action="store_true", help="bench run: skip the Mitsuba comparison")
     sb.set_defaults(func=cmd_bench)
     return p
 

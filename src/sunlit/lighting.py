@@ -157,6 +157,33 @@ class LightModel:
         direct = (s * ndl)[:, None] + ground
         return w, direct, s
 
+    def node_light(self, sun_dir: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """Nodes' own irradiance and bounce irradiance per unit Pa and per unit Pd:
+        ``(src_a, src_d, bounce_a, bounce_d)``, each (K, 3); kept for the last sun position
+        (the estimator, the probes and the compositor all ask for the same one)."""
+        from .transfer import node_bounce
+
+        sun_dir = np.asarray(sun_dir, dtype=np.float64)
+        cached = getattr(self, "_node_light", None)
+        if cached is not None and np.array_equal(cached[0], sun_dir):
+            return cached[1]
+        src_a, src_d, _ = self.node_sources(sun_dir)
+        if self.model == "gi":
+            rho = self.prep.node_albedo
+            t_nodes = self.prep.transfer["nodes"]
+            bounce_a = node_bounce(t_nodes, rho, src_a, bounces=self.bounces)
+            bounce_d = node_bounce(t_nodes, rho, src_d, bounces=self.bounces)
+        else:
+            bounce_a = bounce_d = np.zeros_like(src_a)
+        self._node_light = (sun_dir.copy(), (src_a, src_d, bounce_a, bounce_d))
+        return self._node_light[1]
+
+    def node_radiance(self, sun_dir: NDArray) -> tuple[NDArray, NDArray]:
+        """Radiance leaving each node per unit Pa and per unit Pd, ``rho/pi * (own + bounce)``, (K, 3) each."""
+        src_a, src_d, bounce_a, bounce_d = self.node_light(sun_dir)
+        rho = self.prep.node_albedo
+        return rho * (src_a + bounce_a) / np.pi, rho * (src_d + bounce_d) / np.pi
+
     # -------------------------------------------------------------- terms
 
     def terms(self, sun_dir: NDArray, views: tuple[str, ...] = ("camera",)) -> dict[str, LightTerms]:
@@ -165,17 +192,14 @@ class LightModel:
         The arrays hold the view's surface pixels in row-major order
         (``view.position[np.isfinite(view.depth)]``).
         """
-        from .transfer import gather_bounce, node_bounce
+        from .transfer import gather_bounce
 
         sun_dir = np.asarray(sun_dir, dtype=np.float64)
         dist = self.sky_distribution(sun_dir)
         out = {}
         if self.model == "gi":
-            src_a, src_d, _ = self.node_sources(sun_dir)
+            src_a, src_d, bounce_a, bounce_d = self.node_light(sun_dir)
             rho = self.prep.node_albedo
-            t_nodes = self.prep.transfer["nodes"]
-            bounce_a = node_bounce(t_nodes, rho, src_a, bounces=self.bounces)
-            bounce_d = node_bounce(t_nodes, rho, src_d, bounces=self.bounces)
         for name in views:
             view = self._views[name]
             surf = self._surface[name]

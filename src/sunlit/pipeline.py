@@ -314,38 +314,40 @@ def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: b
         writer = VideoWriter(out_dir / "composite.mp4", fps)
     last_frame: NDArray | None = None
     label = "estimate, shade, composite" if composite else "estimate frames"
-    with contextlib.ExitStack() as stack:
-        if writer is not None:
-            stack.enter_context(writer)
-        advance = stack.enter_context(steps.step(label, total=len(frames)))
-        live = stack.enter_context(open(jsonl, "a" if rows else "w"))   # appended per frame: an interrupted run keeps its frames
-        for frame, codes, error in iter_frame_codes(scene):
-            sun = suns[frame.index]
-            if frame.index in done:
-                out_codes = None
-                if composite and codes is not None:
-                    est.update_sun(sun)
-                    pa, pd = _light_of(done[frame.index])
-                    if np.all(np.isfinite(pa)):
-                        out_codes = runner.composite(codes, pa, pd)
-            else:
-                if composite:
-                    rec, out_codes = runner.process(frame, codes, sun, error=error, reconstruction=reconstruction)
+    try:
+        with contextlib.ExitStack() as stack:
+            if writer is not None:
+                stack.enter_context(writer)
+            advance = stack.enter_context(steps.step(label, total=len(frames)))
+            live = stack.enter_context(open(jsonl, "a" if rows else "w"))   # appended per frame: an interrupted run keeps its frames
+            for frame, codes, error in iter_frame_codes(scene):
+                sun = suns[frame.index]
+                if frame.index in done:
+                    out_codes = None
+                    if composite and codes is not None:
+                        est.update_sun(sun)
+                        pa, pd = _light_of(done[frame.index])
+                        if np.all(np.isfinite(pa)):
+                            out_codes = runner.composite(codes, pa, pd)
                 else:
-                    rec, out_codes = runner.process(frame, codes, sun, error=error, reconstruction=reconstruction)[0], None
-                row = _row(frame, sun, rec)
-                rows.append(row)
-                live.write(json.dumps(_jsonable(row)) + "\n")
-                live.flush()
-            if composite:
-                if out_codes is None:     # unreadable: hold the last good frame (black before any)
-                    out_codes = last_frame if last_frame is not None else \
-                        np.zeros((scene.camera.camera.height, scene.camera.camera.width, 3), np.float32)
-                elif save_frames:
-                    write_png(composite_path(out_dir, frame.index), out_codes)
-                writer.write(out_codes)
-                last_frame = out_codes
-            advance(1)
+                    rec, out_codes = runner.process(frame, codes, sun, error=error, reconstruction=reconstruction)
+                    row = _row(frame, sun, rec)
+                    rows.append(row)
+                    live.write(json.dumps(_jsonable(row)) + "\n")
+                    live.flush()
+                if composite:
+                    if out_codes is None:     # unreadable: hold the last good frame (black before any)
+                        out_codes = last_frame if last_frame is not None else \
+                            np.zeros((scene.camera.camera.height, scene.camera.camera.width, 3), np.float32)
+                    elif save_frames:
+                        write_png(composite_path(out_dir, frame.index), out_codes)
+                    writer.write(out_codes)
+                    last_frame = out_codes
+                advance(1)
+    except KeyboardInterrupt:
+        rows.sort(key=lambda r: r["frame"])
+        write_estimates(rows, out_dir)          # the frames done stay valid; --resume goes on from them
+        raise
     rows.sort(key=lambda r: r["frame"])
     write_estimates(rows, out_dir)
     plot_estimates(rows, out_dir / "estimates.png", title=f"{scene.root.name}: {est.opts.model} model")

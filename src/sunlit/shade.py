@@ -36,7 +36,7 @@ from .geometry import RayCaster, stratified_cosine_directions
 from .io.meshes import Mesh
 from .lighting import LightModel, LightTerms
 from .probes import Probes, sh_basis
-from .transfer import node_bounce, sky_bin_index, upper_bins
+from .transfer import sky_bin_index, upper_bins
 
 EDGE_SAMPLES = 4            # per axis: 4x4 samples in edge pixels
 AO_RAYS = 64
@@ -329,17 +329,8 @@ class Compositor:
         """Sun-dependent parts: probe sets, the objects' sun term, shadows and occlusion on the scene."""
         sun_dir = np.asarray(sun_dir, dtype=np.float64)
         light = self.light
-        prep = self.prep
         dist = light.sky_distribution(sun_dir)                          # sky per unit Pa, upper bins
-        src_a, src_d, _ = light.node_sources(sun_dir)
-        rho = prep.node_albedo
-        if light.model == "gi":
-            t_nodes = prep.transfer["nodes"]
-            node_a = rho * (src_a + node_bounce(t_nodes, rho, src_a, bounces=light.bounces)) / np.pi
-            node_d = rho * (src_d + node_bounce(t_nodes, rho, src_d, bounces=light.bounces)) / np.pi
-        else:
-            node_a = rho * src_a / np.pi
-            node_d = rho * src_d / np.pi
+        node_a, node_d = light.node_radiance(sun_dir)
         ground_a = light.ground_albedo.astype(np.float64) / np.pi
         ground_d = ground_a * max(0.0, float(sun_dir[2]))
         self.probes.update_sun(dist, node_a, node_d, ground_a, ground_d)

@@ -72,7 +72,8 @@ class VideoWriter:
 
     ``with VideoWriter(path, fps) as w: w.write(codes)`` with code values in
     [0, 1] or uint8, (H, W, 3) RGB. Written to a temporary file and renamed
-    on close, so an interrupted run never leaves a broken file behind.
+    on close, so a failed run never leaves a broken file behind; a run the
+    user interrupts (Ctrl-C) keeps a valid video of the frames written.
     """
 
     def __init__(self, path: str | Path, fps: float, *, crf: int = 18):
@@ -125,7 +126,8 @@ class VideoWriter:
             self._container.close()
         finally:
             ctx, self._ctx = self._ctx, None
-            if exc_type is None:
+            if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
+                # finished, or stopped by the user: the frames written so far make a valid video
                 ctx.__exit__(None, None, None)
             else:
                 ctx.__exit__(exc_type, exc, tb)

@@ -1,0 +1,59 @@
+"""Object placement, shading pieces and compositing rules (SPEC §7.3-7.5), on small synthetic scenes."""
+
+import numpy as np
+
+from sunlit.io.meshes import Mesh
+from sunlit.shade import ambient_occlusion, place_objects, rotation_matrix
+from sunlit.geometry import RayCaster
+
+
+def test_rotation_is_about_world_x_then_y_then_z():
+    r = rotation_matrix([90.0, 0.0, 90.0])
+    # x first: +y -> +z; then z: +z stays +z
+    np.testing.assert_allclose(r @ [0, 1, 0], [0, 0, 1], atol=1e-12)
+    # x leaves +x; z turns +x -> +y
+    np.testing.assert_allclose(r @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(rotation_matrix([0, 0, 0]), np.eye(3))
+
+
+class _Obj:
+    def __init__(self, mesh, **kw):
+        self.mesh = mesh
+        self.position = np.array(kw.get("position", [0.0, 0.0, 0.0]))
+        self.rotation_deg = np.array(kw.get("rotation_deg", [0.0, 0.0, 0.0]))
+        self.scale = kw.get("scale", 1.0)
+        self.albedo = kw.get("albedo")
+
+
+def _unit_tri():
+    return Mesh(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float), np.array([[0, 1, 2]]))
+
+
+def test_placement_scales_then_rotates_then_moves():
+    placed = place_objects([_Obj(_unit_tri(), position=[10, 0, 0], rotation_deg=[0, 0, 90], scale=2.0)])
+    np.testing.assert_allclose(placed.mesh.vertices, [[10, 0, 0], [10, 2, 0], [8, 0, 0]], atol=1e-12)
+    np.testing.assert_allclose(placed.face_albedo, [[0.7, 0.7, 0.7]])   # no material, no bundle albedo: grey
+
+
+def test_mesh_material_wins_over_the_bundle_albedo():
+    m = _unit_tri()
+    m.face_albedo = np.array([[0.1, 0.2, 0.3]], np.float32)
+    placed = place_objects([_Obj(m, albedo=np.array([0.9, 0.9, 0.9]))])
+    np.testing.assert_allclose(placed.face_albedo, [[0.1, 0.2, 0.3]], rtol=1e-6)
+
+
+def test_vertex_normals_are_smooth_where_shared_and_sharp_where_not():
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=3)
+    n = Mesh(np.asarray(s.vertices), np.asarray(s.faces)).vertex_normals()
+    radial = s.vertices / np.linalg.norm(s.vertices, axis=1, keepdims=True)
+    assert np.min(np.einsum("ij,ij->i", n, radial)) > 0.999
+
+
+def test_ambient_occlusion_of_a_point_under_a_wide_roof_and_in_the_open():
+    roof = Mesh(np.array([[-50, -50, 1], [50, -50, 1], [50, 50, 1], [-50, 50, 1]], float),
+                np.array([[0, 1, 2], [0, 2, 3]]))
+    caster = RayCaster(roof.vertices, roof.faces)
+    ao = ambient_occlusion(caster, np.array([[0, 0, 0.0], [0, 0, 2.0]]), np.array([[0, 0, 1.0], [0, 0, 1.0]]))
+    assert ao[0] < 0.01 and ao[1] > 0.99
