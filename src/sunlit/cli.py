@@ -133,7 +133,7 @@ def cmd_eval(args) -> int:
 
 def cmd_demo(args) -> int:
     from .evaluate import run_eval, summary_lines
-    from .pipeline import run_estimate
+    from .pipeline import run_run
     from .prepare import prepare
     from .scene import load_scene
 
@@ -142,13 +142,17 @@ def cmd_demo(args) -> int:
     cache_dir = out / "prepared"
     prep, reused = prepare(scene, cache_dir=cache_dir, force=args.force, progress=not args.quiet)
     _print_prepare_summary(scene, prep, cache_dir, reused)
-    rows = run_estimate(scene, out, cache_dir=cache_dir, progress=not args.quiet)
+    rows = run_run(scene, out, cache_dir=cache_dir, progress=not args.quiet, save_frames=True)
     _print_estimate_summary(rows, out)
     result = run_eval(scene, out, cache_dir=cache_dir, progress=not args.quiet)
     print("against the path-traced truth:")
     print("  " + "\n  ".join(summary_lines(result)))
-    print(f"demo outputs are under {out.resolve()}")
-    print("  (re-lighting, compositing and the viewer - sunlit run, sunlit view - are not built yet: issues #4, #5)")
+    print(f"demo outputs are under {out.resolve()}:")
+    print(f"  video:  {(out / 'composite.mp4').resolve()}  (the statue composited into the time-lapse)")
+    print(f"  frames: {(out / 'composite').resolve()}/NNNN.png")
+    print(f"  CSV:    {(out / 'estimates.csv').resolve()}")
+    print(f"  plots:  {(out / 'estimates.png').resolve()}, {(out / 'estimates_vs_truth.png').resolve()}")
+    print(f"  eval:   {(out / 'eval.json').resolve()}")
     return 0
 
 
@@ -208,7 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--out", metavar="DIR")
         s.set_defaults(func=cmd_not_yet)
 
-    sd = sub.add_parser("demo", help="prepare the bundled sample scene end to end and say where the outputs are")
+    sd = sub.add_parser("demo", help="prepare and run the bundled sample scene end to end (statue composited into "
+                        "a Mitsuba time-lapse) and say where the video, CSV and plots are")
     sd.add_argument("--out", default="sunlit-demo", metavar="DIR")
     sd.add_argument("--force", action="store_true")
     sd.add_argument("--quiet", action="store_true")

@@ -42,6 +42,7 @@ EDGE_SAMPLES = 4            # per axis: 4x4 samples in edge pixels
 AO_RAYS = 64
 CONTACT_RAYS = 64
 CONTACT_REACH = 1.5         # contact occlusion is cast for points within this many object radii
+PRUNE_EFFECT = 1e-3         # background pixels the objects change by less than this keep their input values
 
 
 def rotation_matrix(rotation_deg: NDArray) -> NDArray[np.float64]:
@@ -321,6 +322,9 @@ class Compositor:
         self._contact = _contact_rays(self.combined, self.scene_caster, self.n_scene_faces, self.prep.nodes,
                                       placed, pos[near], nrm[near], seed=seed + 1)
         self._pos, self._nrm = pos, nrm
+        c = self._contact
+        self._contact_weights = probes.grid.weights(c.hit_position)          # static: the hits do not move
+        self._contact_basis = sh_basis(c.hit_normal)
         self.sun_dir: NDArray | None = None
 
     # ---------------------------------------------------------- per sun position
@@ -358,11 +362,9 @@ class Compositor:
         c = self._contact
         lost_a = np.pi * (c.sky @ dist + c.nodes @ node_a + c.ground[:, None] * ground_a[None, :])
         lost_d = np.pi * (c.nodes @ node_d + c.ground[:, None] * ground_d[None, :])
-        coeff_a = self.probes.per_ambient
-        coeff_d = self.probes.per_direct
-        wgt = self.probes.grid.weights(c.hit_position)
-        e_a = np.einsum("nk,nkc->nc", sh_basis(c.hit_normal), (wgt @ coeff_a.reshape(-1, 27)).reshape(-1, 9, 3))
-        e_d = np.einsum("nk,nkc->nc", sh_basis(c.hit_normal), (wgt @ coeff_d.reshape(-1, 27)).reshape(-1, 9, 3))
+        wgt, basis = self._contact_weights, self._contact_basis
+        e_a = np.einsum("nk,nkc->nc", basis, (wgt @ self.probes.per_ambient.reshape(-1, 27)).reshape(-1, 9, 3))
+        e_d = np.einsum("nk,nkc->nc", basis, (wgt @ self.probes.per_direct.reshape(-1, 27)).reshape(-1, 9, 3))
         hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
         hit_vis = np.zeros(len(hit_ndl))
         hl = hit_ndl > 0
@@ -386,9 +388,18 @@ class Compositor:
         pos_c = np.searchsorted(affected, self.contact_pixels)
         amb[pos_c] += back_a - lost_a
         dirc[pos_c] += back_d - lost_d
-        self.affected = affected
-        self.num = (np.maximum(amb, 0.0), np.maximum(dirc, 0.0))
-        self.den = (amb0, dir0)
+        amb, dirc = np.maximum(amb, 0.0), np.maximum(dirc, 0.0)
+        # pixels whose light changes by less than 0.1 % (at the capture's sun-to-sky ratio) keep their values
+        ref = float(np.mean(self.light.prep.sun_irradiance / np.maximum(self.light.capture_sky_irradiance(), 1e-9)))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            effect = np.abs((amb + ref * dirc) / (amb0 + ref * dir0) - 1.0).max(axis=1)
+        keep = ~(effect <= PRUNE_EFFECT)
+        self.affected = affected[keep]
+        self.num = (amb[keep], dirc[keep])
+        self.den = (amb0[keep], dir0[keep])
+        self.touched = np.union1d(self.affected, self.object_pixels)
+        self._ia = np.searchsorted(self.touched, self.affected)
+        self._io = np.searchsorted(self.touched, self.object_pixels)
         self.sun_dir = sun_dir
 
     # ---------------------------------------------------------- per frame
@@ -400,17 +411,15 @@ class Compositor:
         flat = codes.reshape(-1, 3)
         out = flat.copy()
         # background scaled by the ratio rule
-        touched = np.union1d(self.affected, self.object_pixels)
+        touched, ia, io = self.touched, self._ia, self._io
         linear = transfer.decode(flat[touched]).astype(np.float64)
         scale = np.ones((len(touched), 3))
-        ia = np.searchsorted(touched, self.affected)
         num = self.num[0] * pa + self.num[1] * pd
         den = self.den[0] * pa + self.den[1] * pd
         with np.errstate(divide="ignore", invalid="ignore"):
             scale[ia] = np.where(den > 1e-12, num / den, 1.0)
         bg = linear * scale
         # objects over it
-        io = np.searchsorted(touched, self.object_pixels)
         coeff = self.probes.coefficients(pa, pd).reshape(len(self.probes.grid) * 9, 3)
         obj = np.stack([self.shade_matrix[c] @ coeff[:, c] for c in range(3)], axis=1) + self.object_direct * pd
         bg[io] = bg[io] * (1.0 - self.coverage[:, None]) + obj
