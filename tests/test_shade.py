@@ -57,3 +57,29 @@ def test_ambient_occlusion_of_a_point_under_a_wide_roof_and_in_the_open():
     caster = RayCaster(roof.vertices, roof.faces)
     ao = ambient_occlusion(caster, np.array([[0, 0, 0.0], [0, 0, 2.0]]), np.array([[0, 0, 1.0], [0, 0, 1.0]]))
     assert ao[0] < 0.01 and ao[1] > 0.99
+
+
+def test_relit_panorama_is_linear_in_the_light_and_keeps_the_capture(courtyard):
+    """Re-lit with the capture's own light at the capture's sun, diffuse surfaces and sky come back
+    close to the captured panorama (thesis eq. 8.7 with the GI terms), and the map is linear in Pa, Pd."""
+    import pytest
+
+    pytest.importorskip("open3d")
+    from sunlit.pipeline import Runner
+    from sunlit.scene import load_scene
+
+    runner = Runner(load_scene(courtyard), progress=False, composite=False)
+    rl = runner.relighter
+    prep = runner.prep
+    rl.update_sun(prep.sun_dir_capture)
+    pa0, pd0 = rl.sky_capture, prep.sun_irradiance
+    relit = rl.relight(pa0, pd0)
+    a, b = rl.relight([1, 0, 0], [0, 0, 0]), rl.relight([0, 0, 0], [0, 1, 0])
+    np.testing.assert_allclose(rl.relight([2, 0, 0], [0, 3, 0]), 2 * a + 3 * b, rtol=1e-5, atol=1e-7)
+    sky = ~prep.envmap.surface
+    np.testing.assert_allclose(relit[sky], rl.radiance[sky], rtol=1e-3)      # the captured sky, unchanged
+    diffuse = prep.envmap.surface & np.all(np.isfinite(prep.envmap.albedo), axis=-1)
+    diffuse &= runner.scene.envmap.diffuse_mask if runner.scene.envmap.diffuse_mask is not None else True
+    diffuse &= prep.envmap.sun_visibility > 0.5
+    ratio = relit[diffuse].mean(axis=1) / np.maximum(rl.radiance[diffuse].mean(axis=1), 1e-6)
+    assert abs(np.median(ratio) - 1.0) < 0.05
