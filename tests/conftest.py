@@ -38,3 +38,14 @@ def bundle_copy(tmp_path, courtyard) -> Path:
     dst = tmp_path / "bundle"
     shutil.copytree(courtyard, dst, ignore=shutil.ignore_patterns(".sunlit"))
     return dst
+
+
+@pytest.fixture(scope="session")
+def cache(courtyard, tmp_path_factory) -> Path:
+    """The courtyard prepared once for the session (its offline stage is the slow part of the tests)."""
+    from sunlit.prepare import prepare
+    from sunlit.scene import load_scene
+
+    path = tmp_path_factory.mktemp("prepared")
+    prepare(load_scene(courtyard), cache_dir=path, progress=False, report=False)
+    return path

@@ -18,13 +18,6 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def cache(courtyard, tmp_path_factory):
-    path = tmp_path_factory.mktemp("prepared")
-    prepare(load_scene(courtyard), cache_dir=path, progress=False, report=False)
-    return path
-
-
-@pytest.fixture(scope="module")
 def truth(courtyard):
     return json.loads((courtyard / "truth.json").read_text())["frames"]
 

@@ -12,17 +12,9 @@ from sunlit.evaluate import composite_metrics
 from sunlit.io.images import read_ldr_codes
 from sunlit.io.video import probe_video
 from sunlit.pipeline import Runner, composite_path, run_run
-from sunlit.prepare import prepare
 from sunlit.scene import load_scene
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def cache(courtyard, tmp_path_factory):
-    path = tmp_path_factory.mktemp("prepared")
-    prepare(load_scene(courtyard), cache_dir=path, progress=False, report=False)
-    return path
 
 
 @pytest.fixture(scope="module")

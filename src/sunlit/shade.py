@@ -352,6 +352,11 @@ class Compositor:
         surf_idx = np.flatnonzero(self.surface)
         s_scene = terms.sun_visibility
         cand = surf_idx[s_scene > 0.5] if up else np.zeros(0, np.int64)
+        if len(cand):   # only points whose ray to the sun passes the objects' bounding sphere can lose it
+            rel = self._pos[cand] - self.placed.centre
+            along = rel @ sun_dir
+            off_axis = np.linalg.norm(rel - along[:, None] * sun_dir[None, :], axis=1)
+            cand = cand[(off_axis <= self.placed.radius) & (along <= self.placed.radius)]
         shade = np.zeros(0, bool)
         if len(cand):
             org = self.objects_caster.offset(self._pos[cand], self._nrm[cand])
