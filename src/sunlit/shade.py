@@ -32,7 +32,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from .conventions import Camera, pixel_rays, project
-from .geometry import RayCaster, stratified_cosine_directions
+from .geometry import Hits, RayCaster, stratified_cosine_directions
 from .io.meshes import Mesh
 from .lighting import LightModel, LightTerms
 from .probes import Probes, sh_basis
@@ -232,18 +232,26 @@ def object_samples(camera: Camera, combined: RayCaster, n_scene_faces: int, plac
                          np.flatnonzero(coverage > 0))
 
 
-def _cast_pixels(camera: Camera, caster: RayCaster, u: NDArray, v: NDArray):
+@dataclass
+class _PixelHits:
+    hits: Hits
+    direction: NDArray[np.float64]
+    origin: NDArray[np.float64]
+
+    @property
+    def triangle(self) -> NDArray[np.int64]:
+        return self.hits.triangle
+
+
+def _cast_pixels(camera: Camera, caster: RayCaster, u: NDArray, v: NDArray) -> _PixelHits:
     d = pixel_rays(camera, np.ravel(u), np.ravel(v)).reshape(-1, 3)
-    o = np.broadcast_to(camera.position, d.shape)
-    hits = caster.cast(o, d, barycentric=True)
-    hits.origin = o      # type: ignore[attr-defined]
-    hits.direction = d   # type: ignore[attr-defined]
-    return hits
+    return _PixelHits(caster.cast(np.broadcast_to(camera.position, d.shape), d, barycentric=True), d,
+                      np.asarray(camera.position, dtype=np.float64))
 
 
-def _subset(hits, idx: NDArray) -> dict:
-    pos = hits.origin[idx] + hits.direction[idx] * hits.distance[idx, None]
-    return {"triangle": hits.triangle[idx], "bary": hits.barycentric[idx], "pos": pos}
+def _subset(ph: _PixelHits, idx: NDArray) -> dict:
+    pos = ph.origin + ph.direction[idx] * ph.hits.distance[idx, None]
+    return {"triangle": ph.hits.triangle[idx], "bary": ph.hits.barycentric[idx], "pos": pos}
 
 
 def ambient_occlusion(objects_caster: RayCaster, points: NDArray, normals: NDArray, *, n_rays: int = AO_RAYS,
@@ -301,7 +309,7 @@ class Compositor:
         y = sh_basis(s.normal)                                          # (S, 9)
         rows = np.repeat(w.row, 9)
         cols = (w.col[:, None] * 9 + np.arange(9)[None, :]).ravel()
-        base = (w.data[:, None] * y[w.row]).ravel() * np.repeat(s.weight * self.ao, 1)[rows] / np.pi
+        base = (w.data[:, None] * y[w.row]).ravel() * (s.weight * self.ao)[rows] / np.pi
         self.shade_matrix = []
         for c in range(3):
             vals = base * s.albedo[rows, c]
