@@ -106,6 +106,7 @@ class LightModel:
         self._pixel_angle = pixel_angle or {}
         self._denoise: dict = {}
         self._sky_split: dict = {}
+        self._node_light: tuple | None = None      # (sun_dir, node_light(sun_dir)) of the last sun
 
     def _smooth(self, name: str, values: NDArray) -> NDArray:
         """Denoise per-pixel smooth coefficients of a view's surface pixels, (P, C)."""
@@ -164,9 +165,8 @@ class LightModel:
         from .transfer import node_bounce
 
         sun_dir = np.asarray(sun_dir, dtype=np.float64)
-        cached = getattr(self, "_node_light", None)
-        if cached is not None and np.array_equal(cached[0], sun_dir):
-            return cached[1]
+        if self._node_light is not None and np.array_equal(self._node_light[0], sun_dir):
+            return self._node_light[1]
         src_a, src_d, _ = self.node_sources(sun_dir)
         if self.model == "gi":
             rho = self.prep.node_albedo

@@ -237,9 +237,7 @@ class Runner:
         comp = self.compositor
         if comp is None:
             return codes
-        est = self.estimator
-        if est.terms is None:
-            est.update_sun(est.terms_sun if est.terms_sun is not None else self.prep.sun_dir_capture, force=True)
+        est = self.estimator          # its update_sun (every frame, before this) holds the camera's terms
         if comp.sun_dir is None or not np.array_equal(comp.sun_dir, est.terms_sun):
             comp.update_sun(est.terms_sun, est.terms)
         return comp.composite(codes, ambient, direct, self.scene.camera.transfer)
@@ -252,8 +250,7 @@ def _resume_rows(est: Estimator, out_dir: Path, n_frames: int) -> list[dict]:
         last = rows[-1]
         stops = last.get("exposure_stops")
         scale = 2.0 ** stops if isinstance(stops, (int, float)) and not math.isnan(stops) else 1.0
-        pa = np.array([last[f"ambient_{c}"] for c in "rgb"], float) / scale
-        pd = np.array([last[f"direct_{c}"] for c in "rgb"], float) / scale
+        pa, pd = (x / scale for x in _light_of(last))
         if np.all(np.isfinite(pa)):
             est.state.ambient, est.state.direct = pa, pd
             with np.errstate(divide="ignore", invalid="ignore"):

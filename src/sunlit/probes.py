@@ -250,13 +250,9 @@ def gather_probes(caster: RayCaster, positions: NDArray, nodes: Nodes, *, n_rays
     hp = origins[hit] + d[hit] * hits.distance[hit][:, None]
     node = nodes.locate(hp, hits.normal[hit])
     ok = node >= 0
-    sel = np.flatnonzero(hit)[ok]
-    sel_mask = np.zeros(len(d), bool)
-    sel_mask[sel] = True
-    # the rows of projection() follow the mask's order: node indices in the same order
-    node_full = np.full(len(d), -1, np.int64)
-    node_full[np.flatnonzero(hit)] = node
-    hits_m = projection(sel_mask, node_full[sel_mask], len(nodes))
+    on_node = np.zeros(len(d), bool)
+    on_node[np.flatnonzero(hit)[ok]] = True        # in ray order, as projection() reads its mask
+    hits_m = projection(on_node, node[ok], len(nodes))
     return ProbeTransfer(sky, hits_m, ground, valid)
 
 

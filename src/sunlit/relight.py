@@ -55,8 +55,10 @@ class Relighter:
         pa0, pd0 = self.sky_capture, prep.sun_irradiance
         self._capture_irradiance = (cap.ambient * pa0 + cap.direct * pd0).astype(np.float32)
         self._sky_shape_capture = self._sky_shape(prep.sun_dir_capture)
-        self.per_ambient = np.zeros(self.shape + (3,), np.float32)
-        self.per_direct = np.zeros(self.shape + (3,), np.float32)
+        # (pixels, 6): A then D per pixel; per_ambient / per_direct are (H, 2H, 3) views of it
+        self._packed = np.zeros((self.shape[0] * self.shape[1], 6), np.float32)
+        self.per_ambient = self._packed[:, :3].reshape(self.shape + (3,))
+        self.per_direct = self._packed[:, 3:].reshape(self.shape + (3,))
         self.sun_dir: NDArray | None = None
 
     def _sky_shape(self, sun_dir: NDArray) -> NDArray[np.float64]:
@@ -93,8 +95,6 @@ class Relighter:
             sky = self.radiance[self.sky] / self.sky_capture[None, :].astype(np.float32) * glow
             self.per_ambient[self.sky] = sky.astype(np.float32)
             self.per_direct[self.sky] = 0.0
-        self._packed = np.ascontiguousarray(np.concatenate([self.per_ambient.reshape(-1, 3),
-                                                            self.per_direct.reshape(-1, 3)], axis=1))
         self.sun_dir = sun_dir
 
     def relight(self, ambient: NDArray, direct: NDArray, out: NDArray | None = None) -> NDArray[np.float32]:
