@@ -3,13 +3,14 @@ VENV    ?= .venv
 PYTHON  ?= python3
 PY      := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
-APT_PACKAGES := libusb-1.0-0 libllvm19
+APT_PACKAGES := libusb-1.0-0 libllvm19 chromium
 
 .PHONY: install system-deps test test-fast demo bench clean fixtures
 
 install: $(STAMP)
 
-# Open3D's import needs libusb; Mitsuba's llvm variant needs libLLVM 19 (the machine's 15 aborts it).
+# Open3D's import needs libusb; Mitsuba's llvm variant needs libLLVM 19 (the machine's 15 aborts it);
+# the viewer's test drives Debian's chromium headless (Playwright, no browser download).
 system-deps:
 	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \

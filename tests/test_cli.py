@@ -15,11 +15,6 @@ def test_every_subcommand_has_help(command):
     assert "usage: sunlit" in result.stdout
 
 
-def test_stages_not_built_yet_say_so_with_exit_code_1(capsys, courtyard):
-    assert main(["view", str(courtyard)]) == 1
-    assert "not implemented yet" in capsys.readouterr().err
-
-
 def test_missing_scene_is_exit_code_2(tmp_path, capsys):
     assert main(["prepare", str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -170,3 +170,82 @@ def test_eval_writes_eval_json(courtyard, cache, recovered):
     assert saved["albedo"]["envmap_albedo"]["median_rel_error"] <= 0.05
     assert {"trend", "reconstruction_levels", "subsets", "per_frame"} <= set(saved["light"])
     assert any("median relative error" in line for line in summary_lines(result))
+
+
+def test_samples_record_where_the_frame_was_sampled_and_what_became_of_them(courtyard, cache):
+    """The sample points the viewer draws: on the first frame (derivation only) the used ones are
+    exactly the solved-for samples, direct ones in sun, ambient ones in shadow."""
+    from sunlit.estimate import SAMPLE_AMBIENT, SAMPLE_DIRECT, SAMPLE_REJECTED
+    from sunlit.io.images import read_ldr_codes
+
+    scene, _, est = _estimator(courtyard, cache)
+    f0 = scene.frames.frames[0]
+    sun = sun_direction([f0.time], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
+    rec = est.process(read_ldr_codes(f0.file), sun)
+    s = rec["samples"]
+    count = np.bincount(s.kind, minlength=3)
+    assert count[SAMPLE_DIRECT] == rec["samples_lit"] and count[SAMPLE_AMBIENT] == rec["samples_shadow"]
+    assert count[SAMPLE_REJECTED] > 0
+    visibility = est.terms.sun_visibility.reshape(-1)
+    pool_of_pixel = dict(zip(est.pixel_index.tolist(), range(len(est.pixel_index))))
+    lit = np.array([visibility[est.pool[pool_of_pixel[p]]] > 0.5 for p in s.pixels])
+    assert lit[s.kind == SAMPLE_DIRECT].all() and not lit[s.kind == SAMPLE_AMBIENT].any()
+    # an unreadable frame has none
+    assert est.process(None, sun)["samples"] is None
+
+
+def test_frame_reader_gives_frames_by_index_from_stills_and_video(courtyard, tmp_path):
+    from types import SimpleNamespace
+
+    from sunlit.io.images import read_ldr_codes
+    from sunlit.io.video import VideoWriter, iter_video_codes
+    from sunlit.pipeline import FrameReader
+    from sunlit.scene import Frames
+
+    scene = load_scene(courtyard)
+    reader = FrameReader(scene, keep=2)
+    for k in (5, 1, 5, 30):
+        codes, error = reader.read(k)
+        assert error is None
+        np.testing.assert_array_equal(codes, read_ldr_codes(scene.frames.frames[k].file))
+    assert len(reader._cache) == 2
+    with VideoWriter(tmp_path / "v.mp4", 8.0) as w:
+        for k in range(6):
+            w.write(read_ldr_codes(scene.frames.frames[k].file))
+    decoded = list(iter_video_codes(tmp_path / "v.mp4"))
+    video = SimpleNamespace(frames=Frames(scene.frames.frames[:7], video=tmp_path / "v.mp4", fps=8.0),
+                            camera=scene.camera)
+    reader = FrameReader(video, keep=1)
+    for k in (3, 4, 1, 5):        # forward, then back (the video opened again), then forward
+        codes, error = reader.read(k)
+        assert error is None
+        np.testing.assert_array_equal(codes, decoded[k])
+    assert reader.read(6) == (None, "video ended early")
+
+
+def test_sun_path_is_the_days_arc_above_the_horizon(courtyard):
+    from sunlit.pipeline import frame_suns, sun_path
+
+    scene = load_scene(courtyard)
+    path = sun_path(scene, scene.frames.frames[0].time, step_minutes=5)
+    assert np.all(path[:, 2] > 0) and len(path) > 150          # late May at 57 N: ~17 h of day
+    np.testing.assert_allclose(np.linalg.norm(path, axis=1), 1.0, atol=1e-9)
+    # every frame's sun lies on that arc (within one 5-minute step of it)
+    step = np.radians(360 / (24 * 60) * 5)
+    for sun in frame_suns(scene):
+        assert np.min(np.arccos(np.clip(path @ sun, -1, 1))) < step
+
+
+def test_runner_set_options_keeps_the_light_model_unless_the_model_changes(courtyard, cache):
+    from dataclasses import replace
+
+    from sunlit.pipeline import Runner
+
+    scene = load_scene(courtyard)
+    runner = Runner(scene, cache_dir=cache, progress=False, composite=False)
+    light = runner.light
+    runner.set_options(replace(scene.estimation, derivation_samples=500))
+    assert runner.light is light and runner.estimator.opts.derivation_samples == 500
+    assert runner.estimator.state.ambient is None                 # a fresh estimator
+    runner.set_options(replace(scene.estimation, model="thesis"))
+    assert runner.light is not light and runner.light.model == "thesis"

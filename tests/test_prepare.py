@@ -154,3 +154,4 @@ def test_replace_sun_fills_the_clipped_disc_from_its_rim():
     bins, seen = sky_bin_radiance(fixed, sky)
     assert np.all(np.isfinite(bins)) and bins.max() < 0.2
     assert seen.all()   # a panorama of sky only: every bin is measured
+

@@ -13,9 +13,6 @@ from pathlib import Path
 from . import __version__
 from .validate import InputError
 
-NOT_YET = {
-    "view": "issue #5 (web viewer)",
-}
 
 
 def bundled_scene() -> Path:
@@ -166,9 +163,16 @@ def cmd_bench(args) -> int:
     return bench(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small)
 
 
-def cmd_not_yet(args) -> int:
-    print(f"sunlit {args.command}: not implemented yet ({NOT_YET[args.command]})", file=sys.stderr)
-    return 1
+def cmd_view(args) -> int:
+    from .scene import load_scene
+
+    try:
+        from .viewer import serve
+    except ImportError as exc:      # viser is a dependency; a broken install says what is missing
+        raise InputError(None, None, f"the viewer needs viser: {exc} (pip install viser)") from None
+    scene = load_scene(args.scene)
+    return serve(scene, host=args.host, port=args.port, cache_dir=Path(args.cache) if args.cache else None,
+                 out_dir=Path(args.out) if args.out else None, progress=not args.quiet)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -206,11 +210,16 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "run":
             s.add_argument("--save-frames", action="store_true", help="also write DIR/composite/NNNN.png")
         s.set_defaults(func=func)
-    for name, text in (("view", "web viewer"),):
-        s = sub.add_parser(name, help=f"{text} (not built yet: {NOT_YET[name]})")
-        s.add_argument("scene")
-        s.add_argument("--out", metavar="DIR")
-        s.set_defaults(func=cmd_not_yet)
+    sv = sub.add_parser("view", help="web viewer on localhost: playback, live [estimation] knobs, composite with "
+                        "the sample points, re-lit environment map, Pa/Pd plots, 3D scene with a movable object")
+    sv.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
+    sv.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
+    sv.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    sv.add_argument("--cache", metavar="DIR", help="prepare cache folder (default SCENE/.sunlit)")
+    sv.add_argument("--out", metavar="DIR", help="a sunlit run/estimate output folder whose estimates are plotted "
+                    "(else the viewer estimates the sequence in the background)")
+    sv.add_argument("--quiet", action="store_true", help="no progress bars")
+    sv.set_defaults(func=cmd_view)
 
     sd = sub.add_parser("demo", help="prepare and run the bundled sample scene end to end (statue composited into "
                         "a Mitsuba time-lapse) and say where the video, CSV and plots are")

@@ -52,6 +52,45 @@ STATUS_ADVICE = {
 }
 
 
+SAMPLE_REJECTED = 0   # drawn and examined, then rejected (a mask, Delta or an inconsistent region)
+SAMPLE_DIRECT = 1     # used, in sunlight: carries Pd and Pa
+SAMPLE_AMBIENT = 2    # used, in shadow: carries Pa only
+
+
+@dataclass
+class Samples:
+    """Where a frame's samples were and what became of them (for the viewer and reports).
+
+    Attributes
+    ----------
+    pixels : (M,) int64
+        Flat camera-image indices (``row * width + col``) of the examined samples.
+    kind : (M,) int8
+        ``SAMPLE_DIRECT``, ``SAMPLE_AMBIENT`` or ``SAMPLE_REJECTED``.
+    """
+
+    pixels: NDArray[np.int64]
+    kind: NDArray[np.int8]
+
+
+class _SampleMarks:
+    """The fate of each drawn candidate while a frame is processed (-1: not examined)."""
+
+    def __init__(self, idx: NDArray):
+        self.idx = idx
+        self.kind = np.full(len(idx), -1, np.int8)
+
+    def used(self, positions: NDArray, lit: NDArray) -> None:
+        self.kind[positions] = np.where(lit, SAMPLE_DIRECT, SAMPLE_AMBIENT)
+
+    def rejected(self, positions: NDArray) -> None:
+        self.kind[positions] = SAMPLE_REJECTED
+
+    def result(self, pixel_index: NDArray) -> Samples:
+        shown = self.kind >= 0
+        return Samples(pixel_index[self.idx[shown]], self.kind[shown])
+
+
 @dataclass
 class LightEstimate:
     """Sun and sky strength in camera units (SPEC §1).
@@ -744,11 +783,13 @@ class Estimator:
             else np.zeros(0, np.int64)
         ok, counts, linear = self.accepted(codes_flat, idx, scale)
         rec.update(counts)
+        marks = _SampleMarks(idx)
         # candidates are drawn off the penumbra: report how much of the usable view kappa takes out
         rec["penumbra_pixels"] = int(len(self.pool) - len(self.candidates))
         if len(idx) and np.mean(np.any(codes_flat[self.pixel_index[idx]] > opts.saturation[1], axis=1)) > 0.9:
             rec["status"] = "over-exposed"
-            return self._finish(rec, scale)
+            marks.rejected(np.arange(len(idx)))
+            return self._finish(rec, scale, marks=marks)
         acc = np.nonzero(ok)[0]
         have = self.state.ambient is not None
         if have:
@@ -757,9 +798,13 @@ class Estimator:
                 derive = acc[:opts.derivation_samples]
         else:
             test, derive = acc[:0], acc[:opts.derivation_samples]
+        last = max(test.max(initial=-1), derive.max(initial=-1))     # candidates looked at up to here
+        marks.rejected(np.flatnonzero(~ok[:last + 1]) if last >= 0 else np.flatnonzero(~ok))
         need = not have
         if have and len(test):
             t = test[self.difference(linear[test], idx[test], self.state.ambient, self.state.direct)]
+            marks.rejected(test)
+            marks.used(t, self.lit[idx[t]])
             need |= len(t) < len(test) // 2      # the last estimate no longer explains the frame's colours
             lit_t = self.lit[idx[t]]
             for name, cls in (("lit", lit_t), ("shadow", ~lit_t)):
@@ -772,11 +817,12 @@ class Estimator:
         mode, status = self._mode(lit_d, below)
         rec["status"] = status
         if mode is None:
-            return self._finish(rec, scale)
+            marks.rejected(derive)
+            return self._finish(rec, scale, marks=marks)
         if status != "ok":
             need = True
         if not need:
-            return self._finish(rec, scale)
+            return self._finish(rec, scale, marks=marks)
         # pass 1: Delta against the last estimate (per class, unless it has gone stale), robust fit
         table = _Table(self, idx[derive])
         lin = linear[derive]
@@ -803,6 +849,8 @@ class Estimator:
                 rec["rejected_region"] = int(bad.sum())
         est = self._solve(lin[sel], sel, mode, start=(first.ambient, first.direct), table=table)
         lit_final = table.lit[sel]
+        marks.rejected(derive)
+        marks.used(derive[sel], lit_final)
         rec["samples_lit"], rec["samples_shadow"] = int(lit_final.sum()), int((~lit_final).sum())
         rec["residual"] = float(np.mean(est.residual))
         rec["rejected_outliers"] = int(np.max(est.outliers))
@@ -816,9 +864,10 @@ class Estimator:
             rec["updated"] = "ambient"
         else:
             rec["updated"] = "direct"
-        return self._finish(rec, scale)
+        return self._finish(rec, scale, marks=marks)
 
-    def _finish(self, rec: dict, scale: float, error: str | None = None) -> dict:
+    def _finish(self, rec: dict, scale: float, error: str | None = None, marks: _SampleMarks | None = None) -> dict:
+        rec["samples"] = marks.result(self.pixel_index) if marks is not None else None
         if self.state.ambient is None:
             pa, pd = np.full(3, np.nan), np.full(3, np.nan)
         else:

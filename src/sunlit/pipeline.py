@@ -13,6 +13,7 @@ import json
 import math
 import sys
 from dataclasses import replace
+from datetime import timedelta
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -39,20 +40,24 @@ EXTRA_COLUMNS = ["samples_lit", "samples_shadow", "rejected_saturation", "reject
                  "recon_std_levels", "advice"]
 
 
-def iter_frame_codes(scene: Scene) -> Iterator[tuple[Any, NDArray | None, str | None]]:
-    """Each frame with its code values (or None and the reason when it cannot be read)."""
+def _read_still(scene: Scene, fr) -> tuple[NDArray | None, str | None]:
     from .io.images import read_ldr_codes
 
+    try:
+        codes = read_ldr_codes(fr.file)
+        if codes.shape[:2] != (scene.camera.camera.height, scene.camera.camera.width):
+            raise ValueError(f"size {codes.shape[1]}x{codes.shape[0]}")
+        return codes, None
+    except Exception as exc:  # any decoder failure is the frame's problem, not the run's
+        return None, f"{fr.file.name}: {exc}"
+
+
+def iter_frame_codes(scene: Scene) -> Iterator[tuple[Any, NDArray | None, str | None]]:
+    """Each frame with its code values (or None and the reason when it cannot be read)."""
     frames = scene.frames.frames
     if scene.frames.video is None:
         for fr in frames:
-            try:
-                codes = read_ldr_codes(fr.file)
-                if codes.shape[:2] != (scene.camera.camera.height, scene.camera.camera.width):
-                    raise ValueError(f"size {codes.shape[1]}x{codes.shape[0]}")
-                yield fr, codes, None
-            except Exception as exc:  # any decoder failure is the frame's problem, not the run's
-                yield fr, None, f"{fr.file.name}: {exc}"
+            yield (fr, *_read_still(scene, fr))
         return
     from .io.video import iter_video_codes
 
@@ -64,6 +69,41 @@ def iter_frame_codes(scene: Scene) -> Iterator[tuple[Any, NDArray | None, str | 
             yield fr, None, "video ended early"
         except Exception as exc:
             yield fr, None, str(exc)
+
+
+class FrameReader:
+    """Frames by index, for the viewer: stills read on demand, a video decoded forward
+    (and opened again to go back); the last ``keep`` frames are kept."""
+
+    def __init__(self, scene: Scene, *, keep: int = 16):
+        self.scene = scene
+        self.keep = keep
+        self._cache: dict[int, tuple[NDArray | None, str | None]] = {}
+        self._stream: Iterator | None = None
+        self._next = 0
+
+    def __len__(self) -> int:
+        return len(self.scene.frames.frames)
+
+    def read(self, index: int) -> tuple[NDArray | None, str | None]:
+        """Code values (H, W, 3) float32 in [0, 1] of frame ``index``, or None and why not."""
+        if index in self._cache:
+            return self._cache[index]
+        if self.scene.frames.video is None:
+            got = _read_still(self.scene, self.scene.frames.frames[index])
+        else:
+            if self._stream is None or index < self._next:
+                self._stream, self._next = iter_frame_codes(self.scene), 0
+            while True:
+                _, codes, error = next(self._stream)
+                self._next += 1
+                if self._next - 1 == index:
+                    got = (codes, error)
+                    break
+        self._cache[index] = got
+        while len(self._cache) > self.keep:
+            self._cache.pop(next(iter(self._cache)))
+        return got
 
 
 def load_albedo_override(scene: Scene, path: str | Path) -> NDArray[np.float32]:
@@ -83,13 +123,15 @@ def load_albedo_override(scene: Scene, path: str | Path) -> NDArray[np.float32]:
 
 
 def make_estimator(scene: Scene, prep: Prepared, *, model: str | None = None, albedo: NDArray | None = None,
-                   caster: RayCaster | None = None, options=None) -> Estimator:
+                   caster: RayCaster | None = None, options=None, light: LightModel | None = None) -> Estimator:
+    """An estimator for the scene; ``light`` is reused when it is of the options' model."""
     opts = options or scene.estimation
     if model is not None:
         opts = replace(opts, model=model)
-    caster = caster or RayCaster(scene.mesh.vertices, scene.mesh.faces)
-    pixel_angle = {"camera": 1.0 / scene.camera.camera.fx, "envmap": np.pi / scene.envmap.height}
-    light = LightModel(prep, caster, model=opts.model, bounces=scene.prepare.bounces, pixel_angle=pixel_angle)
+    if light is None or light.model != opts.model:
+        caster = caster or RayCaster(scene.mesh.vertices, scene.mesh.faces)
+        pixel_angle = {"camera": 1.0 / scene.camera.camera.fx, "envmap": np.pi / scene.envmap.height}
+        light = LightModel(prep, caster, model=opts.model, bounces=scene.prepare.bounces, pixel_angle=pixel_angle)
     sky_capture = light.capture_sky_irradiance()
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(sky_capture > 0, prep.sun_irradiance / sky_capture, 5.0)
@@ -98,7 +140,8 @@ def make_estimator(scene: Scene, prep: Prepared, *, model: str | None = None, al
                      initial_ratio=ratio, seed=scene.prepare.seed)
 
 
-def _row(frame, sun_dir, rec) -> dict[str, Any]:
+def frame_row(frame, sun_dir, rec) -> dict[str, Any]:
+    """One `estimates.csv` row (SPEC §6 columns, then the extras) of a frame's record."""
     az, el = vector_to_azimuth_elevation(sun_dir)
     row = {"frame": frame.index, "time": frame.time.isoformat(), "sun_azimuth_deg": float(az),
            "sun_elevation_deg": float(el)}
@@ -172,6 +215,7 @@ class Runner:
         self.steps = Steps(enabled=progress)
         self.prep, _ = prepare(scene, cache_dir=cache_dir, progress=progress)
         self.caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
+        self._albedo = albedo
         self.estimator = make_estimator(scene, self.prep, model=model, albedo=albedo, caster=self.caster,
                                         options=options)
         self.light = self.estimator.model
@@ -179,9 +223,22 @@ class Runner:
         self.compositor = None
         self.probes = None
         self.placed = None
+        self.overrides = overrides
         self._relighter = None
         if composite and scene.objects:
             self.place(overrides)
+
+    def set_options(self, options) -> None:
+        """New ``[estimation]`` options: a fresh estimator (no memory of earlier frames); a
+        change of light model also rebuilds the probes' and compositor's light."""
+        old = self.light
+        self.estimator = make_estimator(self.scene, self.prep, albedo=self._albedo, caster=self.caster,
+                                        options=options, light=old)
+        self.light = self.estimator.model
+        if self.light is not old:
+            self._relighter = None
+            if self.compositor is not None:
+                self.place(self.overrides)
 
     def place(self, overrides: dict | None = None) -> None:
         """(Re)build the probes and the compositor for the objects at their (overridden) placement."""
@@ -189,6 +246,7 @@ class Runner:
         from .shade import Compositor, place_objects, placement_warnings
 
         scene = self.scene
+        self.overrides = overrides
         self.placed = place_objects(scene.objects, overrides)
         given = scene.probes.get("bounds")
         bounds = given if given is not None else default_bounds(self.placed.bounds)
@@ -243,6 +301,32 @@ class Runner:
         return comp.composite(codes, ambient, direct, self.scene.camera.transfer)
 
 
+def sun_at(scene: Scene, times) -> NDArray[np.float64]:
+    """(N, 3) ENU unit vectors towards the sun at the scene's site for ``times``."""
+    return sun_direction(list(times), scene.site.latitude, scene.site.longitude, scene.site.elevation_m)
+
+
+def frame_suns(scene: Scene) -> NDArray[np.float64]:
+    """(N, 3) sun direction at each frame's timestamp."""
+    return sun_at(scene, [f.time for f in scene.frames.frames])
+
+
+def sun_path(scene: Scene, time, *, step_minutes: float = 10.0) -> NDArray[np.float64]:
+    """(M, 3) sun directions above the horizon over the (local) day of ``time``, in time order."""
+    start = time.replace(hour=0, minute=0, second=0, microsecond=0)
+    n = int(24 * 60 / step_minutes) + 1
+    suns = sun_at(scene, [start + timedelta(minutes=step_minutes * k) for k in range(n)])
+    return suns[suns[:, 2] > 0]
+
+
+def iter_estimates(scene: Scene, estimator: Estimator) -> Iterator[dict]:
+    """The rows (``estimates.csv`` columns) of every frame, estimated in order; writes nothing."""
+    suns = frame_suns(scene)
+    for frame, codes, error in iter_frame_codes(scene):
+        rec = estimator.process(codes, suns[frame.index], exposure_stops=frame.exposure_stops, error=error)
+        yield frame_row(frame, suns[frame.index], rec)
+
+
 def _resume_rows(est: Estimator, out_dir: Path, n_frames: int) -> list[dict]:
     """Rows already in ``out_dir/estimates.jsonl``; the estimator continues from the last of them."""
     rows = [r for r in read_estimates(out_dir) if r["frame"] < n_frames]
@@ -295,8 +379,7 @@ def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: b
         print(f"warning: {w}", file=sys.stderr)
     est = runner.estimator
     frames = scene.frames.frames
-    suns = sun_direction([f.time for f in frames], scene.site.latitude, scene.site.longitude,
-                         scene.site.elevation_m)
+    suns = frame_suns(scene)
     rows: list[dict] = []
     if resume and (out_dir / "estimates.jsonl").is_file():
         rows = _resume_rows(est, out_dir, len(frames))
@@ -328,7 +411,7 @@ def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: b
                             out_codes = runner.composite(codes, pa, pd)
                 else:
                     rec, out_codes = runner.process(frame, codes, sun, error=error, reconstruction=reconstruction)
-                    row = _row(frame, sun, rec)
+                    row = frame_row(frame, sun, rec)
                     rows.append(row)
                     live.write(json.dumps(_jsonable(row)) + "\n")
                     live.flush()

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from .estimate import SAMPLE_AMBIENT, SAMPLE_DIRECT, SAMPLE_REJECTED
 from .io.atomic import write_text
 from .io.images import Transfer, write_png
 
@@ -139,20 +140,18 @@ def prepare_report(scene, prep, out_dir: Path) -> list[Path]:
     return written
 
 
-def plot_estimates(rows: list[dict], path: Path, *, title: str = "", truth: list[dict] | None = None) -> None:
-    """``Pa`` and ``Pd`` per channel over time (and ``Pd/Pa``), statuses other than ok marked.
-
-    With ``truth`` (the frames of a ``truth.json``) the true values are drawn dashed.
-    """
+def estimates_figure(rows: list[dict], *, title: str = "", truth: list[dict] | None = None,
+                     size_in: tuple[float, float] = (9, 8), font: float = 7):
+    """The matplotlib figure of ``Pa``, ``Pd`` and ``Pd/Pa`` per channel over frames
+    (statuses other than ok marked grey; ``truth`` frames dashed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    path = Path(path)
     frames = np.array([r["frame"] for r in rows])
     colours = ("tab:red", "tab:green", "tab:blue")
-    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    fig, axes = plt.subplots(3, 1, figsize=size_in, sharex=True)
     for k, ch in enumerate("rgb"):
         pa = np.array([r[f"ambient_{ch}"] for r in rows], float)
         pd = np.array([r[f"direct_{ch}"] for r in rows], float)
@@ -171,13 +170,85 @@ def plot_estimates(rows: list[dict], path: Path, *, title: str = "", truth: list
     for ax in axes:
         for f, _ in bad:
             ax.axvline(f, color="0.8", lw=3, zorder=0)
-    axes[0].set_ylabel("Pa (camera units)")
-    axes[1].set_ylabel("Pd (camera units)")
-    axes[2].set_ylabel("Pd / Pa")
+    axes[0].set_ylabel("Pa (camera units)", fontsize=font + 1)
+    axes[1].set_ylabel("Pd (camera units)", fontsize=font + 1)
+    axes[2].set_ylabel("Pd / Pa", fontsize=font + 1)
     axes[2].set_xlabel("frame" + ("   (grey: status not ok)" if bad else "")
-                       + ("   (dashed: truth)" if truth else ""))
+                       + ("   (dashed: truth)" if truth else ""), fontsize=font + 1)
     for ax in axes:
-        ax.legend(fontsize=7, ncol=3, loc="upper right")
+        ax.legend(fontsize=font, ncol=3, loc="upper right")
         ax.grid(alpha=0.3)
-    fig.suptitle(title or "light estimates")
-    _save_figure(fig, Path(path), dpi=100)
+        ax.tick_params(labelsize=font)
+    fig.suptitle(title or "light estimates", fontsize=font + 3)
+    fig.tight_layout()
+    return fig
+
+
+def plot_estimates(rows: list[dict], path: Path, *, title: str = "", truth: list[dict] | None = None) -> None:
+    """``Pa`` and ``Pd`` per channel over time (and ``Pd/Pa``) as a PNG (:func:`estimates_figure`)."""
+    _save_figure(estimates_figure(rows, title=title, truth=truth), Path(path), dpi=100)
+
+
+class EstimatesPlot:
+    """The estimates figure rendered once to pixels; :meth:`image` marks a frame on it
+    (a line drawn into a copy: no re-rendering while a sequence plays).
+
+    Parameters
+    ----------
+    rows : list of dict
+        ``estimates.csv`` rows (at least one).
+    width, height : int
+        Image size in pixels.
+    """
+
+    def __init__(self, rows: list[dict], *, title: str = "", width: int = 520, height: int = 440):
+        import matplotlib.pyplot as plt
+
+        fig = estimates_figure(rows, title=title, size_in=(width / 100, height / 100), font=6)
+        fig.canvas.draw()
+        self.background = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+        h = self.background.shape[0]
+        ax = fig.axes[0]
+        lo, hi = ax.get_xlim()
+        (x_lo, _), (x_hi, _) = ax.transData.transform([(lo, 0.0), (hi, 0.0)])
+        self._x = (lo, hi, x_lo, x_hi)
+        self._spans = [(int(h - b.y1), int(h - b.y0)) for b in (a.get_window_extent() for a in fig.axes)]
+        plt.close(fig)
+
+    def image(self, frame: float | None = None) -> NDArray[np.uint8]:
+        """(H, W, 3) uint8: the figure with a black line at ``frame`` (none when None)."""
+        img = self.background.copy()
+        if frame is None:
+            return img
+        lo, hi, x_lo, x_hi = self._x
+        if hi > lo:
+            x = int(round(x_lo + (frame - lo) / (hi - lo) * (x_hi - x_lo)))
+            if 0 <= x < img.shape[1]:
+                for top, bottom in self._spans:
+                    img[max(top, 0):bottom, max(x - 1, 0):x + 1] = 0
+        return img
+
+
+SAMPLE_COLOURS = {SAMPLE_REJECTED: (170, 60, 210), SAMPLE_DIRECT: (40, 100, 255), SAMPLE_AMBIENT: (30, 200, 60)}
+
+
+def draw_samples(image: NDArray[np.uint8], samples, *, scale: int = 1, radius: int = 1) -> NDArray[np.uint8]:
+    """``image`` (H, W, 3) uint8 enlarged ``scale`` times (nearest) with the samples drawn
+    on it as small squares: blue = direct sample (in sun), green = ambient sample (in
+    shadow), purple = rejected.
+
+    ``samples`` : :class:`sunlit.estimate.Samples` (flat pixel indices and kinds).
+    """
+    w = image.shape[1]
+    out = np.repeat(np.repeat(image, scale, axis=0), scale, axis=1) if scale > 1 else image.copy()
+    h = out.shape[0]
+    rows, cols = np.divmod(np.asarray(samples.pixels), w)
+    rows, cols = rows * scale + scale // 2, cols * scale + scale // 2
+    w = out.shape[1]
+    for kind, colour in SAMPLE_COLOURS.items():
+        sel = samples.kind == kind
+        r, c = rows[sel], cols[sel]
+        for dy in range(-radius, radius + 1):
+            for dx in range(-radius, radius + 1):
+                out[np.clip(r + dy, 0, h - 1), np.clip(c + dx, 0, w - 1)] = colour
+    return out

@@ -55,6 +55,13 @@ def rotation_matrix(rotation_deg: NDArray) -> NDArray[np.float64]:
     return rz @ ry @ rx
 
 
+def rotation_degrees(matrix: NDArray) -> NDArray[np.float64]:
+    """The ``rotation_deg`` (about world x, y, z) whose :func:`rotation_matrix` is ``matrix`` (3, 3)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(np.asarray(matrix, dtype=np.float64)).as_euler("xyz", degrees=True)
+
+
 @dataclass
 class PlacedObjects:
     """Every ``[[objects]]`` mesh in world coordinates, as one triangle set.
