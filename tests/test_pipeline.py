@@ -249,3 +249,18 @@ def test_runner_set_options_keeps_the_light_model_unless_the_model_changes(court
     assert runner.estimator.state.ambient is None                 # a fresh estimator
     runner.set_options(replace(scene.estimation, model="thesis"))
     assert runner.light is not light and runner.light.model == "thesis"
+
+
+def test_iter_estimates_gives_the_rows_sunlit_estimate_writes(courtyard, cache, tmp_path):
+    """The viewer's background sequence (iter_estimates) against run_estimate's CSV rows."""
+    from sunlit.pipeline import iter_estimates
+
+    scene = load_scene(courtyard)
+    rows = run_estimate(scene, tmp_path, cache_dir=cache, progress=False)
+    _, _, est = _estimator(courtyard, cache)
+    again = list(iter_estimates(scene, est))
+    assert len(again) == len(rows) == len(scene.frames.frames)
+    for a, b in zip(rows, again):
+        assert a["status"] == b["status"]
+        for key in ("ambient_r", "ambient_g", "ambient_b", "direct_r", "direct_g", "direct_b"):
+            assert a[key] == b[key]

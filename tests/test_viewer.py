@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_FLAGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--no-first-run"]
+from sunlit.viewer import CHROMIUM_FLAGS
+from sunlit.viewer import CHROMIUM as CHROMIUM_PATH
+
+CHROMIUM = Path(CHROMIUM_PATH)
 SAMPLES = re.compile(r"samples: (\d+) direct \(blue\), (\d+) ambient \(green\), (\d+) rejected")
 
 
@@ -132,7 +132,7 @@ def test_viewer_page_in_chromium(courtyard, cache, tmp_path):
         assert f"http://127.0.0.1:{port}" in "".join(out)
         with sync_playwright() as pw:
             browser = pw.chromium.launch_persistent_context(
-                str(tmp_path / "profile"), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_FLAGS,
+                str(tmp_path / "profile"), executable_path=str(CHROMIUM), headless=True, args=list(CHROMIUM_FLAGS),
                 viewport={"width": 1600, "height": 1150})
             page = browser.new_page()
             page.goto(f"http://127.0.0.1:{port}/")

@@ -7,4 +7,10 @@ lays out controls and pictures and turns the user's input into calls.
 
 from .app import Viewer, check_port, serve
 
-__all__ = ["Viewer", "check_port", "serve"]
+# Debian's chromium, headless, as the tests and tools/viewer_screenshot.py drive it (software WebGL)
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_FLAGS = ("--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--no-first-run")
+
+__all__ = ["CHROMIUM", "CHROMIUM_FLAGS", "Viewer", "check_port", "serve"]

@@ -208,8 +208,8 @@ class Viewer:
         with gui.add_folder("Sun"):
             self.override = gui.add_checkbox("override date/time", initial_value=False,
                                              hint="light the frame as if taken at this time (the sun model's input)")
-            self.override_time = gui.add_text("date/time (ISO 8601)", initial_value=self.scene.frames.frames[0]
-                                              .time.isoformat())
+            self.override_time = gui.add_text("sun time", initial_value=self.scene.frames.frames[0].time.isoformat(),
+                                              hint="ISO 8601 with a UTC offset, e.g. 2005-05-27T19:30:00+02:00")
             self.override.on_update(lambda _: self.jobs.post("frame"))
             self.override_time.on_update(lambda _: self.override.value and self.jobs.post("frame"))
         with gui.add_folder("Display"):
@@ -417,15 +417,17 @@ class Viewer:
         try:
             when = datetime.fromisoformat(text)
         except ValueError:
-            raise InputError(None, "date/time", f"expected ISO 8601 like 2005-05-27T14:00:00+02:00, got {text!r}") \
+            raise InputError(None, "sun time", f"expected ISO 8601 like 2005-05-27T14:00:00+02:00, got {text!r}") \
                 from None
         if when.tzinfo is None:
-            raise InputError(None, "date/time", f"give a UTC offset (e.g. +02:00), got {text!r}")
+            raise InputError(None, "sun time", f"give a UTC offset (e.g. +02:00), got {text!r}")
         return replace(frame, time=when), sun_at(self.scene, [when])[0]
 
     def _process_frame(self) -> None:
         k = int(self.frame_slider.value)
         frame, sun = self._frame_and_sun(k)
+        if not self.override.value:         # the field starts from the frame's own time when overriding
+            self.override_time.value = frame.time.isoformat()
         codes, error = self.reader.read(k)
         start = time.perf_counter()
         rec, comp = self.runner.process(frame, codes, sun, error=error)
@@ -512,10 +514,15 @@ class Viewer:
         sc = self.server.scene
         visible = bool(self.show_sun.value)
         tip = self.centre + self.radius * sun
-        self.sun_line = sc.add_line_segments("/sun/direction", np.array([[self.centre, tip]], np.float32),
-                                             colors=SUN_COLOUR, thickness=self.radius * 0.006, visible=visible)
-        self.sun_disc = sc.add_icosphere("/sun/disc", radius=self.radius * 0.03, color=SUN_COLOUR,
-                                         position=tuple(tip), visible=visible)
+        segment = np.array([[self.centre, tip]], np.float32)
+        if self.sun_line is None:
+            self.sun_line = sc.add_line_segments("/sun/direction", segment, colors=SUN_COLOUR,
+                                                 thickness=self.radius * 0.006, visible=visible)
+            self.sun_disc = sc.add_icosphere("/sun/disc", radius=self.radius * 0.03, color=SUN_COLOUR,
+                                             position=tuple(tip), visible=visible)
+        else:                       # moved, not re-added: one update per frame, never a stale pair
+            self.sun_line.points = segment
+            self.sun_disc.position = tuple(tip)
         day = when.date()
         if day != self._path_day:
             path = self.centre + self.radius * sun_path(self.scene, when)
