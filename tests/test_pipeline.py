@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sunlit.evaluate import light_metrics, run_eval, summary_lines
-from sunlit.pipeline import CSV_COLUMNS, make_estimator, run_estimate
+from sunlit.pipeline import CSV_COLUMNS, frame_suns, make_estimator, run_estimate
 from sunlit.prepare import prepare
 from sunlit.scene import load_scene
 from sunlit.solar import sun_direction
@@ -255,12 +255,37 @@ def test_iter_estimates_gives_the_rows_sunlit_estimate_writes(courtyard, cache, 
     """The viewer's background sequence (iter_estimates) against run_estimate's CSV rows."""
     from sunlit.pipeline import iter_estimates
 
+    from sunlit.pipeline import Runner
+
     scene = load_scene(courtyard)
     rows = run_estimate(scene, tmp_path, cache_dir=cache, progress=False)
-    _, _, est = _estimator(courtyard, cache)
+    runner = Runner(scene, cache_dir=cache, progress=False, composite=False)      # as the viewer builds it
+    runner.estimator.update_sun(frame_suns(scene)[20])     # its light used for another frame first
+    est = make_estimator(scene, runner.prep, caster=runner.caster, light=runner.light)
     again = list(iter_estimates(scene, est))
     assert len(again) == len(rows) == len(scene.frames.frames)
     for a, b in zip(rows, again):
         assert a["status"] == b["status"]
         for key in ("ambient_r", "ambient_g", "ambient_b", "direct_r", "direct_g", "direct_b"):
-            assert a[key] == b[key]
+            assert a[key] == pytest.approx(b[key], rel=1e-6)     # the sky basis may differ at 1e-7
+
+
+def test_anticipated_sky_basis_gives_the_exact_terms(courtyard, cache):
+    """The sky weight through the anticipated suns' basis against the exact sparse product; a sun
+    that was not anticipated takes the exact product."""
+    scene, prep, est = _estimator(courtyard, cache)
+    light = est.model
+    suns = frame_suns(scene)
+    probe = [0, 17, 35]
+    exact = [light.terms(suns[k])["camera"] for k in probe]
+    light.anticipate(suns)
+    for k, ex in zip(probe, exact):
+        got = light.terms(suns[k])["camera"]
+        assert light._sky_basis is not None and light._sky_basis.shape[1] <= 48
+        np.testing.assert_allclose(got.ambient, ex.ambient, rtol=1e-5, atol=1e-6 * float(ex.ambient.max()))
+        np.testing.assert_array_equal(got.direct, ex.direct)
+    away = np.array([0.0, -0.5, np.sqrt(0.75)])                # 30 degrees from any of the sequence's suns
+    assert light._basis_coefficients(light.sky.distribution(away), away) is None
+    far = light.terms(away)["camera"]
+    light.anticipate(np.zeros((0, 3)))
+    np.testing.assert_array_equal(far.ambient, light.terms(away)["camera"].ambient)

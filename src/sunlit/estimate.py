@@ -560,6 +560,7 @@ class Estimator:
         self.filter = TemporalFilter(options.filter, options.filter_strength)
         self.terms_sun: NDArray | None = None
         self.terms = None
+        self.packed: NDArray | None = None
         self.kappa: NDArray[np.bool_] | None = None
         block = max(4, int(round(min(h, w) / REGIONS_ACROSS)))
         rows, cols = np.divmod(self.pixel_index, w)
@@ -582,16 +583,24 @@ class Estimator:
         shadow[self.surface] = terms.sun_visibility < 0.5
         kappa = penumbra_ok(shadow, self.opts.penumbra_px, self.surface)
         self.kappa = kappa.ravel()[self.pixel_index]
-        self.ambient_coef = terms.ambient[self.pool].astype(np.float64)
-        self.direct_coef = terms.direct[self.pool].astype(np.float64)
-        self.ambient_bounce = terms.ambient_bounce[self.pool].astype(np.float64) if terms.ambient_bounce is not None else None
-        self.direct_bounce = terms.direct_bounce[self.pool].astype(np.float64) if terms.direct_bounce is not None else None
+        # every per-sample array in one (pool, 17) table, filled in place (a fresh one per sun move
+        # cost more than the gathers); the coefficient arrays are its columns
+        if self.packed is None or len(self.packed) != len(self.pool):
+            self.packed = np.zeros((len(self.pool), 17))
+            self.packed[:, 0:3] = self.albedo
+            self.packed[:, 16] = self.region_of_pool
+        packed = self.packed
+        packed[:, 3:6] = terms.ambient[self.pool]
+        packed[:, 6:9] = terms.direct[self.pool]
+        bounce = terms.ambient_bounce is not None
+        if bounce:
+            packed[:, 9:12] = terms.ambient_bounce[self.pool]
+            packed[:, 12:15] = terms.direct_bounce[self.pool]
         self.lit = terms.sun_visibility[self.pool] > 0.5
-        zeros = np.zeros_like(self.ambient_coef)
-        self.packed = np.hstack([self.albedo, self.ambient_coef, self.direct_coef,
-                                 self.ambient_bounce if self.ambient_bounce is not None else zeros,
-                                 self.direct_bounce if self.direct_bounce is not None else zeros,
-                                 self.lit[:, None].astype(np.float64), self.region_of_pool[:, None].astype(np.float64)])
+        packed[:, 15] = self.lit
+        self.ambient_coef, self.direct_coef = packed[:, 3:6], packed[:, 6:9]
+        self.ambient_bounce = packed[:, 9:12] if bounce else None
+        self.direct_bounce = packed[:, 12:15] if bounce else None
         self.candidates = np.flatnonzero(self.kappa)   # off the penumbra: the only samples worth drawing
         self.terms = terms                             # the compositor's shadow ratio reads them
         self.terms_sun = sun_dir

@@ -31,11 +31,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .geometry import RayCaster, sun_visibility
+from .linalg import matmul
 from .prepare import Prepared
 from .sky import SkyModel, fit_sky, uniform_distribution
+from .tolerances import tol
 from .transfer import Transfer, upper_bins
 
 MODELS = ("gi", "thesis")
+
+SKY_BASIS_WINDOW = 32   # consecutive anticipated suns whose sky distributions make one basis
+SKY_BASIS_RANK = 48     # most vectors of a basis (memory: P x rank float32 per view)
+SKY_BASIS_CUT = 1e-7    # singular values below this fraction of the largest are dropped
+SKY_BASIS_NEAR_DEG = 2.0  # a sun farther than this from every anticipated one takes the exact product
 
 
 @dataclass
@@ -107,6 +114,52 @@ class LightModel:
         self._denoise: dict = {}
         self._sky_split: dict = {}
         self._node_light: tuple | None = None      # (sun_dir, node_light(sun_dir)) of the last sun
+        self._anticipated: NDArray | None = None   # suns to come, see anticipate()
+        self._sky_basis: NDArray | None = None     # (upper bins, r)
+        self._sky_basis_products: dict = {}        # id(transfer) -> T_sky @ U, (P, r) float32
+
+    def anticipate(self, sun_dirs: NDArray) -> None:
+        """Prepare for the suns of a sequence (in their order): the sky weight from a small basis.
+
+        The sky weight ``w = pi * T_sky @ l`` is the largest sparse product of a
+        sun move (every pixel's cached rays). The sky distributions ``l`` of a
+        stretch of ``SKY_BASIS_WINDOW`` consecutive suns span a basis ``U``
+        (bins, r <= ``SKY_BASIS_RANK``, by SVD); with ``T_sky @ U`` kept, a sun's
+        ``w`` is ``(T_sky @ U) @ (U^T l)``, a dense (P, r) @ (r, 3) product. The
+        basis moves on to the next stretch when the sequence leaves it. A sun
+        whose distribution leaves the basis by more than ``tol.sky_basis`` (of
+        its largest value), or that was not anticipated, takes the exact
+        product: results never depend on what was anticipated.
+        """
+        self._anticipated = np.asarray(sun_dirs, dtype=np.float64).reshape(-1, 3)
+        self._sky_basis = None
+        self._sky_basis_products = {}
+
+    def _basis_coefficients(self, dist: NDArray, sun_dir: NDArray) -> NDArray | None:
+        """``U^T l`` when ``l`` (bins, 3) lies in the (possibly moved) basis, else None."""
+        coef = self._fit_basis(dist)
+        if coef is not None or self._anticipated is None or not len(self._anticipated):
+            return coef
+        cos = self._anticipated @ np.asarray(sun_dir, dtype=np.float64)
+        k = int(np.argmax(cos))
+        if cos[k] < np.cos(np.radians(SKY_BASIS_NEAR_DEG)):
+            return None
+        window = self._anticipated[max(0, k - 2):k + SKY_BASIS_WINDOW]
+        stack = np.hstack([self.sky.distribution(s) for s in window])
+        u, sing, _ = np.linalg.svd(stack, full_matrices=False)
+        rank = int(min(SKY_BASIS_RANK, np.sum(sing > sing[0] * SKY_BASIS_CUT)))
+        self._sky_basis = u[:, :rank]
+        self._sky_basis_products = {}
+        return self._fit_basis(dist)
+
+    def _fit_basis(self, dist: NDArray) -> NDArray | None:
+        u = self._sky_basis
+        if u is None:
+            return None
+        coef = u.T @ dist
+        if np.max(np.abs(dist - u @ coef)) > tol.sky_basis * np.max(np.abs(dist)):
+            return None
+        return coef
 
     def _smooth(self, name: str, values: NDArray) -> NDArray:
         """Denoise per-pixel smooth coefficients of a view's surface pixels, (P, C)."""
@@ -119,7 +172,7 @@ class LightModel:
             footprint = np.where(self._surface[name], view.depth, 0.0) * self._pixel_angle[name]
             self._denoise[name] = denoise_operator(view.position, view.normal, footprint,
                                                    wrap_columns=name == "envmap")
-        return np.asarray(self._denoise[name] @ values, dtype=np.float32)
+        return np.asarray(matmul(self._denoise[name], values), dtype=np.float32)
 
     # -------------------------------------------------------------- pieces
 
@@ -140,7 +193,14 @@ class LightModel:
     def _sky_weight(self, t: Transfer, dist: NDArray, sun_dir: NDArray) -> tuple[NDArray, NDArray]:
         """(w per unit Pa, distant-ground term per unit Pd) of a point set, each (P, 3)."""
         sky_up, down = self._split(t)
-        w = np.pi * np.asarray(sky_up @ dist.astype(np.float32), dtype=np.float32)
+        coef = self._basis_coefficients(dist, sun_dir) if self.model == "gi" else None
+        if coef is not None:
+            key = id(t)
+            if key not in self._sky_basis_products:
+                self._sky_basis_products[key] = np.asarray(matmul(sky_up, self._sky_basis.astype(np.float32)))
+            w = np.pi * (self._sky_basis_products[key] @ coef.astype(np.float32))
+        else:
+            w = np.pi * np.asarray(matmul(sky_up, dist.astype(np.float32)), dtype=np.float32)
         if self.model == "thesis":
             return w, np.zeros_like(w)
         # rays that escape below the horizon see distant open ground: rho_g/pi * (Pa + Pd * max(0, l_z))
@@ -171,8 +231,8 @@ class LightModel:
         if self.model == "gi":
             rho = self.prep.node_albedo
             t_nodes = self.prep.transfer["nodes"]
-            bounce_a = node_bounce(t_nodes, rho, src_a, bounces=self.bounces)
-            bounce_d = node_bounce(t_nodes, rho, src_d, bounces=self.bounces)
+            both = node_bounce(t_nodes, rho, np.hstack([src_a, src_d]), bounces=self.bounces)
+            bounce_a, bounce_d = both[:, :3], both[:, 3:]
         else:
             bounce_a = bounce_d = np.zeros_like(src_a)
         self._node_light = (sun_dir.copy(), (src_a, src_d, bounce_a, bounce_d))
@@ -217,8 +277,8 @@ class LightModel:
                 b_a = b_d = None
             else:
                 w, ground = self._sky_weight(t, dist, sun_dir)
-                smooth = self._smooth(name, np.hstack([w, gather_bounce(t, rho, src_a, bounce_a),
-                                                       ground + gather_bounce(t, rho, src_d, bounce_d)]))
+                bounce = gather_bounce(t, rho, np.hstack([src_a, src_d]), np.hstack([bounce_a, bounce_d]))
+                smooth = self._smooth(name, np.hstack([w, bounce[:, :3], ground + bounce[:, 3:]]))
                 w, b_a, b_d = smooth[:, :3], smooth[:, 3:6], smooth[:, 6:]
                 ambient = w + b_a
                 direct = (s * ndl)[:, None] + b_d

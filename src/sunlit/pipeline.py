@@ -219,6 +219,7 @@ class Runner:
         self.estimator = make_estimator(scene, self.prep, model=model, albedo=albedo, caster=self.caster,
                                         options=options)
         self.light = self.estimator.model
+        self.light.anticipate(frame_suns(scene))     # the sequence's suns: the sky weight from a small basis
         self.warnings: list[str] = []
         self.compositor = None
         self.probes = None
@@ -236,6 +237,7 @@ class Runner:
                                         options=options, light=old)
         self.light = self.estimator.model
         if self.light is not old:
+            self.light.anticipate(frame_suns(self.scene))
             self._relighter = None
             if self.compositor is not None:
                 self.place(self.overrides)

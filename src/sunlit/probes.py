@@ -301,10 +301,12 @@ class Probes:
         """Refresh ``S_a``, ``S_d`` from radiance per unit Pa / Pd: sky (upper bins, 3), nodes (K, 3), ground (3,)."""
         t = self.transfer
         n = len(self.grid)
-        s_a = t.sky @ sky_per_ambient + t.hits @ node_per_ambient + t.ground[:, None] * ground_per_ambient[None, :]
-        s_d = t.hits @ node_per_direct + t.ground[:, None] * ground_per_direct[None, :]
-        self.per_ambient = (self.fill @ np.asarray(s_a).reshape(n, 27)).reshape(n, 9, 3)
-        self.per_direct = (self.fill @ np.asarray(s_d).reshape(n, 27)).reshape(n, 9, 3)
+        hits = t.hits @ np.hstack([node_per_ambient, node_per_direct])     # one pass over the matrix for both
+        s_a = t.sky @ sky_per_ambient + hits[:, :3] + t.ground[:, None] * ground_per_ambient[None, :]
+        s_d = hits[:, 3:] + t.ground[:, None] * ground_per_direct[None, :]
+        filled = self.fill @ np.hstack([np.asarray(s_a).reshape(n, 27), np.asarray(s_d).reshape(n, 27)])
+        self.per_ambient = filled[:, :27].reshape(n, 9, 3)
+        self.per_direct = filled[:, 27:].reshape(n, 9, 3)
 
     def coefficients(self, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
         """A frame's probe coefficients ``S_a * Pa + S_d * Pd``, (P, 9, 3)."""

@@ -35,6 +35,7 @@ from .conventions import Camera, pixel_rays, project
 from .geometry import Hits, RayCaster, stratified_cosine_directions
 from .io.meshes import Mesh
 from .lighting import LightModel, LightTerms
+from .linalg import matmul
 from .probes import Probes, sh_basis
 from .transfer import sky_bin_index, upper_bins
 
@@ -362,7 +363,7 @@ class Compositor:
         if up and lit.any():
             origins = self.combined.offset(s.position[lit], s.normal[lit])
             vis[lit] = ~self.combined.occluded(origins, np.broadcast_to(sun_dir, (int(lit.sum()), 3)))
-        self.object_direct = np.stack([self.sample_to_pixel @ (ndl * vis * s.albedo[:, c]) for c in range(3)], 1)
+        self.object_direct = np.asarray(self.sample_to_pixel @ ((ndl * vis)[:, None] * s.albedo))
         # the scene: where the objects take the sun away (s -> s')
         surf_idx = np.flatnonzero(self.surface)
         s_scene = terms.sun_visibility
@@ -380,11 +381,16 @@ class Compositor:
         ndl_bg = np.maximum(self._nrm[shadowed] @ sun_dir, 0.0)
         # contact: light the objects block (sky, ground, bounce) and what they reflect instead
         c = self._contact
-        lost_a = np.pi * (c.sky @ dist + c.nodes @ node_a + c.ground[:, None] * ground_a[None, :])
-        lost_d = np.pi * (c.nodes @ node_d + c.ground[:, None] * ground_d[None, :])
+        # (sparse products of one matrix done once for the Pa and the Pd parts side by side)
+        nodes_ad = matmul(c.nodes, np.hstack([node_a, node_d]))
+        lost_a = np.pi * (c.sky @ dist + nodes_ad[:, :3] + c.ground[:, None] * ground_a[None, :])
+        lost_d = np.pi * (nodes_ad[:, 3:] + c.ground[:, None] * ground_d[None, :])
         wgt, basis = self._contact_weights, self._contact_basis
-        e_a = np.einsum("nk,nkc->nc", basis, (wgt @ self.probes.per_ambient.reshape(-1, 27)).reshape(-1, 9, 3))
-        e_d = np.einsum("nk,nkc->nc", basis, (wgt @ self.probes.per_direct.reshape(-1, 27)).reshape(-1, 9, 3))
+        n_probes = len(self.probes.grid)
+        sh_ad = matmul(wgt, np.hstack([self.probes.per_ambient.reshape(n_probes, 27),
+                                       self.probes.per_direct.reshape(n_probes, 27)]))
+        e_ad = np.matmul(basis[:, None, None, :], sh_ad.reshape(-1, 2, 9, 3))[:, :, 0, :]   # SH dot, Pa and Pd
+        e_a, e_d = e_ad[:, 0], e_ad[:, 1]
         hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
         hit_vis = np.zeros(len(hit_ndl))
         hl = hit_ndl > 0
@@ -392,8 +398,9 @@ class Compositor:
             org = self.combined.offset(c.hit_position[hl], c.hit_normal[hl])
             hit_vis[hl] = ~self.combined.occluded(org, np.broadcast_to(sun_dir, (int(hl.sum()), 3)))
         alb = c.hit_albedo
-        back_a = np.pi * (c.hit_matrix @ (alb / np.pi * e_a))
-        back_d = np.pi * (c.hit_matrix @ (alb / np.pi * (e_d + (hit_ndl * hit_vis)[:, None])))
+        back = np.pi * matmul(c.hit_matrix, np.hstack([alb / np.pi * e_a,
+                                                       alb / np.pi * (e_d + (hit_ndl * hit_vis)[:, None])]))
+        back_a, back_d = back[:, :3], back[:, 3:]
         # per affected pixel: numerator coefficients (ambient', direct') and denominator (ambient, direct)
         affected = np.union1d(shadowed, self.contact_pixels)
         amb = np.zeros((len(affected), 3))

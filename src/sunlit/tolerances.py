@@ -28,6 +28,10 @@ class Tolerances:
         Albedo below which a channel carries no information.
     unit_norm
         Maximum deviation of a direction's length from 1 accepted as unit.
+    sky_basis
+        A sun's sky distribution is taken through the anticipated suns' basis
+        (:meth:`sunlit.lighting.LightModel.anticipate`) only when the part of it
+        outside the basis is below this fraction of its largest value.
     """
 
     ray_offset_m: float = 2e-3
@@ -37,6 +41,7 @@ class Tolerances:
     min_irradiance: float = 1e-9
     min_albedo: float = 1e-4
     unit_norm: float = 1e-3
+    sky_basis: float = 1e-4
 
 
 tol = Tolerances()

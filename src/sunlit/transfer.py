@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from .conventions import equirect_directions
 from .geometry import RayCaster, hemisphere_gather
 from .io.meshes import Mesh
+from .linalg import matmul
 
 SKY_BINS_ROWS = 44          # ~4 degree bins over the whole sphere; even, so a row edge is the horizon
 SKY_BINS_COLS = 2 * SKY_BINS_ROWS   # an equirect grid (SPEC §3, heading 0)
@@ -298,6 +299,13 @@ def gather(caster: RayCaster, points: NDArray, normals: NDArray, nodes: Nodes, n
 # ---------------------------------------------------------------- light transport
 
 
+def _per_source(node_albedo: NDArray, sources: NDArray) -> NDArray[np.float32]:
+    """The (K, 3) albedo repeated for each RGB source side by side in ``sources`` (K, 3 m)."""
+    rho = np.asarray(node_albedo, dtype=np.float32)
+    reps = sources.shape[1] // rho.shape[1]
+    return rho if reps == 1 else np.tile(rho, (1, reps))
+
+
 def node_bounce(node_transfer: Transfer, node_albedo: NDArray, node_source: NDArray, *,
                 bounces: int) -> NDArray[np.float32]:
     """Irradiance per unit of a source that reaches nodes via other surfaces.
@@ -308,25 +316,29 @@ def node_bounce(node_transfer: Transfer, node_albedo: NDArray, node_source: NDAr
 
     Parameters
     ----------
-    node_albedo, node_source : (K, 3) float
+    node_albedo : (K, 3) float
+    node_source : (K, 3 m) float
+        ``m`` sources side by side (RGB each): the hit matrix is read once for
+        all of them (its traversal, not the columns, is the cost).
     bounces : int
         Number of inter-reflections beyond the first (0 = one bounce).
 
     Returns
     -------
-    (K, 3) float32
+    (K, 3 m) float32
         ``B``, the bounce irradiance per unit source.
     """
-    rho = np.asarray(node_albedo, dtype=np.float32)
     src = np.asarray(node_source, dtype=np.float32)
-    b = node_transfer.hits @ (rho * src)
+    rho = _per_source(node_albedo, src)
+    b = matmul(node_transfer.hits, rho * src)
     for _ in range(bounces):
-        b = node_transfer.hits @ (rho * (src + b))
+        b = matmul(node_transfer.hits, rho * (src + b))
     return np.asarray(b, dtype=np.float32)
 
 
 def gather_bounce(point_transfer: Transfer, node_albedo: NDArray, node_source: NDArray,
                   node_bounce_irr: NDArray) -> NDArray[np.float32]:
-    """Bounce irradiance at points: ``hits @ (rho * (S + B))`` (SPEC §2 ``b_a``/``b_d``), (P, 3)."""
-    rho = np.asarray(node_albedo, dtype=np.float32)
-    return np.asarray(point_transfer.hits @ (rho * (node_source + node_bounce_irr)), dtype=np.float32)
+    """Bounce irradiance at points: ``hits @ (rho * (S + B))`` (SPEC §2 ``b_a``/``b_d``), (P, 3 m)
+    for ``m`` sources side by side in ``node_source`` and ``node_bounce_irr`` (K, 3 m)."""
+    rho = _per_source(node_albedo, node_source)
+    return np.asarray(matmul(point_transfer.hits, rho * (node_source + node_bounce_irr)), dtype=np.float32)

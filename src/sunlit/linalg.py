@@ -1,0 +1,65 @@
+"""Sparse matrix products on all cores.
+
+scipy's CSR kernels are single-threaded but release the GIL, so a matrix cut
+into row blocks (balanced by their non-zeros) multiplies on every core from
+a small thread pool: 1.8x on the 2-core machines for the light terms'
+products (the per-sun-move cost of the online stage). Results are the same
+numbers as ``matrix @ x``: each row is summed by the same kernel in the same
+order.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+PARALLEL_MIN_WORK = 2_000_000   # non-zeros x columns below which one thread is faster than handing out
+_CACHED_SPLITS = 32             # matrices whose row blocks are kept (least recently used dropped)
+
+_pool: ThreadPoolExecutor | None = None
+_splits: OrderedDict[int, tuple[sp.csr_matrix, list[tuple[int, int, sp.csr_matrix]]]] = OrderedDict()
+
+
+def _workers() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
+def _blocks(matrix: sp.csr_matrix, n: int) -> list[tuple[int, int, sp.csr_matrix]]:
+    key = id(matrix)
+    hit = _splits.get(key)
+    if hit is not None and hit[0] is matrix:
+        _splits.move_to_end(key)
+        return hit[1]
+    bounds = np.searchsorted(matrix.indptr, np.linspace(0, matrix.nnz, n + 1)[1:-1])
+    edges = [0, *sorted(set(int(b) for b in bounds)), matrix.shape[0]]
+    blocks = [(a, b, matrix[a:b]) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+    _splits[key] = (matrix, blocks)        # the matrix is held, so its id is not reused while cached
+    while len(_splits) > _CACHED_SPLITS:
+        _splits.popitem(last=False)
+    return blocks
+
+
+def matmul(matrix, x: NDArray) -> NDArray:
+    """``matrix @ x`` for a CSR ``matrix`` (M, N) and dense ``x`` (N,) or (N, C), on all cores."""
+    global _pool
+    n = _workers()
+    cols = 1 if x.ndim == 1 else x.shape[1]
+    if n == 1 or not (sp.issparse(matrix) and matrix.format == "csr") or matrix.nnz * cols < PARALLEL_MIN_WORK:
+        return matrix @ x
+    blocks = _blocks(matrix, n)
+    if _pool is None:
+        _pool = ThreadPoolExecutor(max_workers=n, thread_name_prefix="sunlit-matmul")
+    dtype = np.result_type(matrix.dtype, x.dtype)
+    out = np.empty((matrix.shape[0],) + x.shape[1:], dtype)
+
+    def run(block):
+        a, b, m = block
+        out[a:b] = m @ x
+
+    list(_pool.map(run, blocks))
+    return out
