@@ -339,8 +339,9 @@ class Compositor:
                                       placed, pos[near], nrm[near], seed=seed + 1)
         self._pos, self._nrm = pos, nrm
         c = self._contact
-        self._contact_weights = probes.grid.weights(c.hit_position)          # static: the hits do not move
-        self._contact_basis = sh_basis(c.hit_normal)
+        # static (the hits do not move): probe weights times the SH basis at each hit's normal, so a
+        # sun move's irradiance at the hits is one sparse product with the probes' coefficients
+        self._contact_irradiance = _sh_gather(probes.grid.weights(c.hit_position), sh_basis(c.hit_normal))
         self.sun_dir: NDArray | None = None
 
     # ---------------------------------------------------------- per sun position
@@ -385,12 +386,10 @@ class Compositor:
         nodes_ad = matmul(c.nodes, np.hstack([node_a, node_d]))
         lost_a = np.pi * (c.sky @ dist + nodes_ad[:, :3] + c.ground[:, None] * ground_a[None, :])
         lost_d = np.pi * (nodes_ad[:, 3:] + c.ground[:, None] * ground_d[None, :])
-        wgt, basis = self._contact_weights, self._contact_basis
-        n_probes = len(self.probes.grid)
-        sh_ad = matmul(wgt, np.hstack([self.probes.per_ambient.reshape(n_probes, 27),
-                                       self.probes.per_direct.reshape(n_probes, 27)]))
-        e_ad = np.matmul(basis[:, None, None, :], sh_ad.reshape(-1, 2, 9, 3))[:, :, 0, :]   # SH dot, Pa and Pd
-        e_a, e_d = e_ad[:, 0], e_ad[:, 1]
+        n_coef = len(self.probes.grid) * 9
+        e_ad = matmul(self._contact_irradiance, np.hstack([self.probes.per_ambient.reshape(n_coef, 3),
+                                                           self.probes.per_direct.reshape(n_coef, 3)]))
+        e_a, e_d = e_ad[:, :3], e_ad[:, 3:]
         hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
         hit_vis = np.zeros(len(hit_ndl))
         hl = hit_ndl > 0
@@ -476,6 +475,16 @@ class ContactRays:
     hit_position: NDArray[np.float64]
     hit_normal: NDArray[np.float64]
     hit_albedo: NDArray[np.float32]
+
+
+def _sh_gather(weights: sp.csr_matrix, basis: NDArray) -> sp.csr_matrix:
+    """(N, probes * 9): row n holds ``weights[n, p] * basis[n, k]`` at column ``9 p + k``, so that
+    ``M @ coefficients.reshape(probes * 9, C)`` is the interpolated SH irradiance (N, C)."""
+    weights = weights.tocsr()
+    row = np.repeat(np.arange(weights.shape[0]), np.diff(weights.indptr))
+    cols = (weights.indices[:, None] * 9 + np.arange(9)[None, :]).ravel()
+    vals = (weights.data[:, None] * basis[row]).ravel()
+    return sp.csr_matrix((vals, (np.repeat(row, 9), cols)), shape=(weights.shape[0], weights.shape[1] * 9))
 
 
 def _contact_rays(combined: RayCaster, scene: RayCaster, n_scene_faces: int, nodes, placed: PlacedObjects,
