@@ -401,7 +401,7 @@ class Compositor:
                                                        alb / np.pi * (e_d + (hit_ndl * hit_vis)[:, None])]))
         back_a, back_d = back[:, :3], back[:, 3:]
         # per affected pixel: numerator coefficients (ambient', direct') and denominator (ambient, direct)
-        affected = np.union1d(shadowed, self.contact_pixels)
+        affected = _union(shadowed, self.contact_pixels, len(self.surface))
         amb = np.zeros((len(affected), 3))
         dirc = np.zeros((len(affected), 3))
         k = self.surface_index[affected]
@@ -423,7 +423,7 @@ class Compositor:
         self.affected = affected[keep]
         self.num = (amb[keep], dirc[keep])
         self.den = (amb0[keep], dir0[keep])
-        self.touched = np.union1d(self.affected, self.object_pixels)
+        self.touched = _union(self.affected, self.object_pixels, len(self.surface))
         self._ia = np.searchsorted(self.touched, self.affected)
         self._io = np.searchsorted(self.touched, self.object_pixels)
         self.sun_dir = sun_dir
@@ -475,6 +475,14 @@ class ContactRays:
     hit_position: NDArray[np.float64]
     hit_normal: NDArray[np.float64]
     hit_albedo: NDArray[np.float32]
+
+
+def _union(a: NDArray, b: NDArray, size: int) -> NDArray[np.int64]:
+    """Sorted union of two index sets into ``range(size)`` (a mask: faster than ``np.union1d``)."""
+    mask = np.zeros(size, bool)
+    mask[a] = True
+    mask[b] = True
+    return np.flatnonzero(mask)
 
 
 def _sh_gather(weights: sp.csr_matrix, basis: NDArray) -> sp.csr_matrix:
