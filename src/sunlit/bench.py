@@ -338,7 +338,6 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
     from .io.images import read_ldr_codes
     from .pipeline import Runner
     from .scene import load_scene
-    from .solar import sun_direction
 
     width, pano_h = (160, 64) if small else (640, 512)
     n_frames = 8 if small else max(20, 10 * repeats)
@@ -353,8 +352,7 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
         runner = Runner(scene, cache_dir=Path(tmp) / "cache", progress=False)
         setup_s = time.perf_counter() - t
         frames = scene.frames.frames
-        suns = sun_direction([f.time for f in frames], scene.site.latitude, scene.site.longitude,
-                             scene.site.elevation_m)
+        suns = runner.suns
         codes = [read_ldr_codes(f.file) for f in frames]
         on_screen = int((runner.compositor.coverage > 0).sum()) if runner.compositor else 0
         # steady frames: the sun of frame 0 (no move past the tolerance)

@@ -2,10 +2,10 @@
 
 scipy's CSR kernels are single-threaded but release the GIL, so a matrix cut
 into row blocks (balanced by their non-zeros) multiplies on every core from
-a small thread pool: 1.8x on the 2-core machines for the light terms'
-products (the per-sun-move cost of the online stage). Results are the same
-numbers as ``matrix @ x``: each row is summed by the same kernel in the same
-order.
+a small thread pool. On the 2-core machines: 1.8x on a synthetic 12 M
+non-zero product, 1.3x on the camera's sky matrix (21.8 M non-zeros, where
+memory bandwidth is the limit). Results are the same numbers as
+``matrix @ x``: each row is summed by the same kernel in the same order.
 """
 
 from __future__ import annotations

@@ -219,7 +219,8 @@ class Runner:
         self.estimator = make_estimator(scene, self.prep, model=model, albedo=albedo, caster=self.caster,
                                         options=options)
         self.light = self.estimator.model
-        self.light.anticipate(frame_suns(scene))     # the sequence's suns: the sky weight from a small basis
+        self.suns = frame_suns(scene)                 # (N, 3) the sun at each frame
+        self.light.anticipate(self.suns)              # the sky weight from a small basis of their skies
         self.warnings: list[str] = []
         self.compositor = None
         self.probes = None
@@ -237,7 +238,7 @@ class Runner:
                                         options=options, light=old)
         self.light = self.estimator.model
         if self.light is not old:
-            self.light.anticipate(frame_suns(self.scene))
+            self.light.anticipate(self.suns)
             self._relighter = None
             if self.compositor is not None:
                 self.place(self.overrides)
@@ -321,9 +322,10 @@ def sun_path(scene: Scene, time, *, step_minutes: float = 10.0) -> NDArray[np.fl
     return suns[suns[:, 2] > 0]
 
 
-def iter_estimates(scene: Scene, estimator: Estimator) -> Iterator[dict]:
-    """The rows (``estimates.csv`` columns) of every frame, estimated in order; writes nothing."""
-    suns = frame_suns(scene)
+def iter_estimates(scene: Scene, estimator: Estimator, suns: NDArray | None = None) -> Iterator[dict]:
+    """The rows (``estimates.csv`` columns) of every frame, estimated in order; writes nothing.
+    ``suns``: the frames' sun directions when already known (:func:`frame_suns`)."""
+    suns = frame_suns(scene) if suns is None else suns
     for frame, codes, error in iter_frame_codes(scene):
         rec = estimator.process(codes, suns[frame.index], exposure_stops=frame.exposure_stops, error=error)
         yield frame_row(frame, suns[frame.index], rec)
@@ -381,7 +383,7 @@ def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: b
         print(f"warning: {w}", file=sys.stderr)
     est = runner.estimator
     frames = scene.frames.frames
-    suns = frame_suns(scene)
+    suns = runner.suns
     rows: list[dict] = []
     if resume and (out_dir / "estimates.jsonl").is_file():
         rows = _resume_rows(est, out_dir, len(frames))

@@ -312,11 +312,20 @@ class Probes:
         """A frame's probe coefficients ``S_a * Pa + S_d * Pd``, (P, 9, 3)."""
         return self.per_ambient * np.asarray(ambient)[None, None, :] + self.per_direct * np.asarray(direct)[None, None, :]
 
+    def irradiance_operator(self, points: NDArray, normals: NDArray) -> sp.csr_matrix:
+        """(N, P * 9) sparse: the trilinear probe weights of each point times the SH basis at its
+        normal, ``weights[n, p] * Y_k(normal_n)`` at column ``9 p + k``, so that
+        ``operator @ coefficients.reshape(P * 9, C)`` is the interpolated irradiance (N, C)."""
+        w = self.grid.weights(points).tocoo()
+        y = sh_basis(normals)
+        rows = np.repeat(w.row, 9)
+        cols = (w.col[:, None] * 9 + np.arange(9)[None, :]).ravel()
+        vals = (w.data[:, None] * y[w.row]).ravel()
+        return sp.csr_matrix((vals, (rows, cols)), shape=(len(points), len(self.grid) * 9))
+
     def irradiance(self, coefficients: NDArray, points: NDArray, normals: NDArray) -> NDArray[np.float64]:
         """Trilinearly interpolated SH irradiance at points for normals, (N, 3)."""
-        w = self.grid.weights(points)
-        c = (w @ coefficients.reshape(len(self.grid), 27)).reshape(-1, 9, 3)
-        return sh_irradiance(c, normals)
+        return self.irradiance_operator(points, normals) @ coefficients.reshape(len(self.grid) * 9, 3)
 
 
 def default_bounds(objects_bounds: NDArray, *, margin_m: float = 0.5) -> NDArray[np.float64]:

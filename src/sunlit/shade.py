@@ -36,7 +36,7 @@ from .geometry import Hits, RayCaster, stratified_cosine_directions
 from .io.meshes import Mesh
 from .lighting import LightModel, LightTerms
 from .linalg import matmul
-from .probes import Probes, sh_basis
+from .probes import Probes
 from .transfer import sky_bin_index, upper_bins
 
 EDGE_SAMPLES = 4            # per axis: 4x4 samples in edge pixels
@@ -313,11 +313,9 @@ class Compositor:
         n_px = camera.width * camera.height
         self.object_pixels = s.pixels
         local = np.searchsorted(s.pixels, s.pixel)
-        w = probes.grid.weights(s.position).tocoo()                     # (S, P)
-        y = sh_basis(s.normal)                                          # (S, 9)
-        rows = np.repeat(w.row, 9)
-        cols = (w.col[:, None] * 9 + np.arange(9)[None, :]).ravel()
-        base = (w.data[:, None] * y[w.row]).ravel() * (s.weight * self.ao)[rows] / np.pi
+        op = probes.irradiance_operator(s.position, s.normal).tocoo()  # (S, P * 9): weights x SH basis
+        rows, cols = op.row, op.col
+        base = op.data * (s.weight * self.ao)[rows] / np.pi
         self.shade_matrix = []
         for c in range(3):
             vals = base * s.albedo[rows, c]
@@ -339,9 +337,8 @@ class Compositor:
                                       placed, pos[near], nrm[near], seed=seed + 1)
         self._pos, self._nrm = pos, nrm
         c = self._contact
-        # static (the hits do not move): probe weights times the SH basis at each hit's normal, so a
-        # sun move's irradiance at the hits is one sparse product with the probes' coefficients
-        self._contact_irradiance = _sh_gather(probes.grid.weights(c.hit_position), sh_basis(c.hit_normal))
+        # static (the hits do not move): a sun move's irradiance at the hits is one sparse product
+        self._contact_irradiance = probes.irradiance_operator(c.hit_position, c.hit_normal)
         self.sun_dir: NDArray | None = None
 
     # ---------------------------------------------------------- per sun position
@@ -483,16 +480,6 @@ def _union(a: NDArray, b: NDArray, size: int) -> NDArray[np.int64]:
     mask[a] = True
     mask[b] = True
     return np.flatnonzero(mask)
-
-
-def _sh_gather(weights: sp.csr_matrix, basis: NDArray) -> sp.csr_matrix:
-    """(N, probes * 9): row n holds ``weights[n, p] * basis[n, k]`` at column ``9 p + k``, so that
-    ``M @ coefficients.reshape(probes * 9, C)`` is the interpolated SH irradiance (N, C)."""
-    weights = weights.tocsr()
-    row = np.repeat(np.arange(weights.shape[0]), np.diff(weights.indptr))
-    cols = (weights.indices[:, None] * 9 + np.arange(9)[None, :]).ravel()
-    vals = (weights.data[:, None] * basis[row]).ravel()
-    return sp.csr_matrix((vals, (np.repeat(row, 9), cols)), shape=(weights.shape[0], weights.shape[1] * 9))
 
 
 def _contact_rays(combined: RayCaster, scene: RayCaster, n_scene_faces: int, nodes, placed: PlacedObjects,

@@ -25,8 +25,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..estimate import SAMPLE_AMBIENT, SAMPLE_DIRECT, SAMPLE_REJECTED
-from ..pipeline import (FrameReader, Runner, frame_row, frame_suns, iter_estimates, make_estimator, read_estimates,
-                        sun_at, sun_path)
+from ..pipeline import (FrameReader, Runner, frame_row, iter_estimates, make_estimator, read_estimates, sun_at,
+                        sun_path)
 from ..report import EstimatesPlot, draw_samples
 from ..scene import EstimationOptions, Scene
 from ..shade import rotation_degrees, rotation_matrix
@@ -141,7 +141,7 @@ class Viewer:
         self.scene = scene
         self.runner = Runner(scene, cache_dir=cache_dir, progress=progress)
         self.reader = FrameReader(scene)
-        self.suns = frame_suns(scene)
+        self.suns = self.runner.suns
         self.options = scene.estimation
         self.current: dict | None = None
         self.sweep_rows: list[dict] = []
@@ -445,7 +445,7 @@ class Viewer:
     def _start_sweep(self) -> None:
         estimator = make_estimator(self.scene, self.runner.prep, caster=self.runner.caster, options=self.options,
                                    light=self.runner.light)
-        self._sweep = iter_estimates(self.scene, estimator)
+        self._sweep = iter_estimates(self.scene, estimator, self.suns)
         self._sweep_new: list[dict] = []
         self.sweep_bar.value = 0.0
         self.sweep_bar.visible = True
