@@ -147,8 +147,7 @@ class Viewer:
         self.sweep_rows: list[dict] = []
         self._sweep = None
         self._plot: EstimatesPlot | None = None
-        self._plot_rows = -1
-        self._plot_source: list | None = None
+        self._plot_source: list | None = None     # the rows list the plot was drawn from (replaced, never grown)
         self._path_day = None
         self.jobs = _Jobs()
         self.frame_shown = threading.Event()
@@ -502,11 +501,11 @@ class Viewer:
         rows = self.sweep_rows
         if not rows:
             return
-        if self._plot is None or self._plot_rows != len(rows) or self._plot_source is not rows:
+        if self._plot_source is not rows:
             title = f"estimates ({self.options.model} model)" + ("" if self._sweep is None else
                                                                   f", estimating ... {len(rows)}/{len(self.reader)}")
             self._plot = EstimatesPlot(rows, title=title)
-            self._plot_rows, self._plot_source = len(rows), rows
+            self._plot_source = rows
         k = self.current["index"] if self.current is not None else None
         self.plot_image.image = self._plot.image(k)
 
