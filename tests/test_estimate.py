@@ -124,3 +124,22 @@ def test_temporal_filters_smooth_log_ambient_and_ratio(rng):
     assert off(truth_pa, truth_pd)[0] is truth_pa
     with pytest.raises(ValueError, match="filter"):
         TemporalFilter("median")
+
+
+def test_row_median_is_numpy_median_and_the_masked_lower_middle(rng):
+    from sunlit.estimate import _row_median
+
+    for m in (1, 2, 7, 8, 1001):
+        v = rng.normal(size=(3, m))
+        np.testing.assert_array_equal(_row_median(v), np.median(v, axis=1))
+    v = rng.normal(size=(3, 9))
+    v[1, 4] = np.nan
+    np.testing.assert_array_equal(np.isnan(_row_median(v)), [False, True, False])
+    v[1, 4] = 0.5
+    valid = rng.random((3, 9)) > 0.4
+    valid[2] = False
+    got = _row_median(v, valid)
+    for c in range(2):
+        s = np.sort(v[c][valid[c]])
+        assert got[c] == s[(len(s) - 1) // 2]
+    assert got[2] == 0.0

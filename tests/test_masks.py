@@ -34,3 +34,22 @@ def test_difference_rejects_a_red_car_not_a_darker_grey():
     pixels[2] = [0.3, 0.04, 0.03]             # a red car
     np.testing.assert_array_equal(difference_ok(pixels, albedo, predicted, 0.1), [True, True, False])
     np.testing.assert_allclose(chromaticity([[1, 1, 2]]), [[0.25, 0.25, 0.5]])
+
+
+def test_difference_matches_its_definition_on_random_and_degenerate_rows():
+    # the inlined fast form against the definition written out with chromaticity()
+    rng = np.random.default_rng(3)
+    pixels = rng.uniform(0.0, 1.0, (500, 3))
+    albedo = rng.uniform(0.05, 0.9, (500, 3))
+    predicted = pixels / albedo * rng.uniform(0.85, 1.15, (500, 3))
+    pixels[:5] = 0.0                          # black pixels: no chromaticity
+    predicted[5:10, 1] = 0.0                  # a channel predicted dark
+    pixels[10:12, 2] = np.nan
+    q = chromaticity(pixels / albedo)
+    q_hat = chromaticity(predicted)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dev = np.max(np.abs(q - q_hat) / q_hat, axis=-1)
+    expected = np.isfinite(dev) & (dev <= 0.1)
+    got = difference_ok(pixels, albedo, predicted, 0.1)
+    np.testing.assert_array_equal(got, expected)
+    assert 50 < got.sum() < 490 and not got[:12].any()

@@ -33,9 +33,9 @@ HISTORY_FRAMES = 30       # a region's residual history older than this many fra
 HISTORY_RATE = 0.3        # weight of a new frame in a region's history
 MIN_SCALE = 0.01          # floor of the robust residual scale (relative)
 IRLS_ITERATIONS = 8
-IRLS_TOLERANCE = 5e-3
+IRLS_TOLERANCE = 5e-3     # relative change of the solution that ends the iterations
 FIRST_PASS_ITERATIONS = 2 # the first pass only selects samples and starts the second
-CANDIDATE_FACTOR = 1.3    # candidates drawn per wanted sample (some fail saturation or Delta)     # relative change of the solution that ends the iterations
+CANDIDATE_FACTOR = 1.3    # candidates drawn per wanted sample (some fail saturation or Delta)
 
 STATUS_ADVICE = {
     "ok": "",
@@ -116,82 +116,90 @@ class LightEstimate:
     outliers: NDArray[np.int64] = field(default_factory=lambda: np.zeros(3, np.int64))
 
 
-def _wls(cols: list[NDArray], y: NDArray, w: NDArray) -> NDArray:
+def _wls(rows: NDArray, rows_t: NDArray, w: NDArray) -> NDArray:
     """Non-negative weighted least squares in one or two unknowns, per channel.
 
     Parameters
     ----------
-    cols : list of (M, C) float
-    y, w : (M, C) float
+    rows : (C, K+1, M) float
+        Per channel, the K coefficient columns and then the observations ``y``.
+    rows_t : (C, M, K+1) float
+        The same, transposed (contiguous, for the batched product).
+    w : (C, M) float
 
     Returns
     -------
-    (len(cols), C) float64
+    (K, C) float64
+
+    Called by :func:`robust_fit` with floating-point warnings silenced.
     """
-    if len(cols) == 1:
-        a = cols[0]
-        den = np.sum(w * a * a, axis=0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x = np.where(den > 0, np.sum(w * a * y, axis=0) / den, 0.0)
-        return np.maximum(x, 0.0)[None, :]
-    a, d = cols
-    wa, wd = w * a, w * d
-    saa, sad, sdd = np.einsum("mc,mc->c", wa, a), np.einsum("mc,mc->c", wa, d), np.einsum("mc,mc->c", wd, d)
-    sya, syd = np.einsum("mc,mc->c", wa, y), np.einsum("mc,mc->c", wd, y)
-    det = saa * sdd - sad * sad
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xa = (sdd * sya - sad * syd) / det
-        xd = (saa * syd - sad * sya) / det
-    free = (det > 1e-12 * np.maximum(saa * sdd, 1e-300)) & (xa >= 0) & (xd >= 0)
-    if free.all():
-        return np.stack([xa, xd])
-    # the constrained optimum lies on an axis for the channels where the free one is infeasible
-    with np.errstate(divide="ignore", invalid="ignore"):
-        only_a = np.where(saa > 0, np.maximum(sya / saa, 0.0), 0.0)
-        only_d = np.where(sdd > 0, np.maximum(syd / sdd, 0.0), 0.0)
-    cost_a = np.sum(w * (y - only_a * a) ** 2, 0)
-    cost_d = np.sum(w * (y - only_d * d) ** 2, 0)
-    pick_a = cost_a <= cost_d
-    out_a = np.where(free, xa, np.where(pick_a, only_a, 0.0))
-    out_d = np.where(free, xd, np.where(pick_a, 0.0, only_d))
-    return np.stack([np.nan_to_num(out_a), np.nan_to_num(out_d)])
+    k = rows.shape[1] - 1
+    g = np.matmul(rows[:, :k] * w[:, None, :], rows_t)      # (C, K, K+1): sums of w * col_i * [col_j, y]
+    if k == 1:
+        den, num = g[:, 0, 0], g[:, 0, 1]
+        return np.maximum(np.where(den > 0, num / den, 0.0), 0.0)[None, :]
+    # three 2x2 systems: plain floats are ten times faster than numpy on arrays of three
+    out = []
+    for c, ((saa, sad, sya), (_, sdd, syd)) in enumerate(g.tolist()):
+        det = saa * sdd - sad * sad
+        if det > 1e-12 * max(saa * sdd, 1e-300):
+            xa, xd = (sdd * sya - sad * syd) / det, (saa * syd - sad * sya) / det
+            if xa >= 0 and xd >= 0:
+                out.append((xa, xd))
+                continue
+        # the constrained optimum lies on an axis
+        only_a = max(sya / saa, 0.0) if saa > 0 else 0.0
+        only_d = max(syd / sdd, 0.0) if sdd > 0 else 0.0
+        a, d, y = rows[c, 0], rows[c, 1], rows[c, 2]
+        cost_a = float(np.sum(w[c] * (y - only_a * a) ** 2))
+        cost_d = float(np.sum(w[c] * (y - only_d * d) ** 2))
+        out.append((only_a, 0.0) if cost_a <= cost_d else (0.0, only_d))
+    x = np.array(out).T
+    return x if np.isfinite(x).all() else np.nan_to_num(x)
 
 
-def _masked_median(values: NDArray, valid: NDArray) -> NDArray:
-    """Median along axis 0 of ``values`` where ``valid``, per column (the lower middle); 0 for an empty column."""
-    if values.shape[0] == 0:
-        return np.zeros(values.shape[1:])
-    if valid.all():
-        return np.median(values, axis=0)
-    v = np.sort(np.where(valid, values, np.inf), axis=0)
-    n = valid.sum(axis=0)
+def _row_median(values: NDArray, valid: NDArray | None = None) -> NDArray:
+    """Median along the last axis, per row (a channel's samples); where ``valid`` is given and
+    not all true, of the valid ones (the lower middle), 0 for a row without any.
+
+    A sort of contiguous rows: twice as fast as ``np.median`` along axis 0 of (M, C).
+    """
+    m = values.shape[-1]
+    if m == 0:
+        return np.zeros(values.shape[:-1])
+    if valid is None or valid.all():
+        s = np.sort(values, axis=-1)
+        out = 0.5 * (s[..., (m - 1) // 2] + s[..., m // 2])
+        return np.where(np.isnan(s[..., -1]), np.nan, out)     # as np.median: NaN in, NaN out
+    s = np.sort(np.where(valid, values, np.inf), axis=-1)
+    n = valid.sum(axis=-1)
     k = np.maximum((n - 1) // 2, 0)
-    out = np.take_along_axis(v, k[None, :], axis=0)[0]
+    out = np.take_along_axis(s, k[..., None], axis=-1)[..., 0]
     return np.where(n > 0, out, 0.0)
 
 
-def _median_start(y: NDArray, cols: list[NDArray], valid: NDArray) -> NDArray:
+def _median_start(y: NDArray, cols: NDArray, valid: NDArray) -> NDArray:
     """A start for IRLS that half the samples cannot spoil: medians of ratios, per channel.
 
     One unknown: ``median(y / c)``. Two: ``Pa`` from the quarter of samples
     with the least direct share (``d/a``), then ``Pd`` from the quarter with
-    the most, given that ``Pa``.
+    the most, given that ``Pa``. ``y``, ``valid``: (C, M); ``cols``: (K, C, M).
     """
-    if y.shape[0] == 0:
-        return np.zeros((len(cols), y.shape[1]))
+    if y.shape[-1] == 0:
+        return np.zeros((len(cols), y.shape[0]))
     with np.errstate(divide="ignore", invalid="ignore"):
         if len(cols) == 1:
             r = y / cols[0]
-            return np.maximum(_masked_median(r, valid & np.isfinite(r)), 0.0)[None, :]
+            return np.maximum(_row_median(r, valid & np.isfinite(r)), 0.0)[None, :]
         a, d = cols
         share = np.where(valid, d / np.maximum(a, 1e-12), np.nan)
-        lo = np.nanquantile(share, 0.25, axis=0)
-        hi = np.nanquantile(share, 0.75, axis=0)
+        lo = np.nanquantile(share, 0.25, axis=-1)[:, None]
+        hi = np.nanquantile(share, 0.75, axis=-1)[:, None]
         low = valid & (share <= lo)
         high = valid & (share >= hi)
-        pa = _masked_median(y / a, low & np.isfinite(y / a))
-        rd = (y - a * pa) / d
-        pd = np.where(hi > lo, _masked_median(rd, high & np.isfinite(rd)), 0.0)
+        pa = _row_median(y / a, low & np.isfinite(y / a))
+        rd = (y - a * pa[:, None]) / d
+        pd = np.where(hi[:, 0] > lo[:, 0], _row_median(rd, high & np.isfinite(rd)), 0.0)
     return np.stack([np.maximum(pa, 0.0), np.maximum(pd, 0.0)])
 
 
@@ -226,57 +234,85 @@ def robust_fit(y: NDArray, cols: list[NDArray], *, valid: NDArray | None = None,
         Robust scale (1.4826 MAD) of the relative residuals.
     outliers : (C,) int
     """
-    y = np.asarray(y, dtype=np.float64)
-    cols = [np.asarray(c, dtype=np.float64) for c in cols]
-    valid = np.ones(y.shape, bool) if valid is None else np.asarray(valid, bool)
-    unc = [np.asarray(u, np.float64) for u in uncertain] if uncertain is not None else None
-    if not valid.all():
-        y = np.where(valid, y, 0.0)
-        cols = [np.where(valid, c, 0.0) for c in cols]
-        unc = [np.where(valid, u, 0.0) for u in unc] if unc is not None else None
-    level = np.maximum(_masked_median(np.abs(y), valid), 1e-12)
-    noise2 = (np.abs(y) + 0.05 * level) ** 2          # relative errors: noise grows with the signal
-    vw = valid.astype(np.float64)
+    y = np.asarray(y, np.float64).T
+    x_cols = np.stack([np.asarray(c, np.float64).T for c in cols])
+    unc = np.stack([np.asarray(u, np.float64).T for u in uncertain]) if uncertain is not None else None
+    valid = np.ones(y.shape, bool) if valid is None else np.asarray(valid, bool).T
+    return _irls(y, x_cols, unc, valid, robust=robust, start=start, iterations=iterations)
 
-    def weights(x):
+
+@np.errstate(divide="ignore", invalid="ignore")     # guarded where it matters (det, fac, empty classes)
+def _irls(y: NDArray, x_cols: NDArray, unc: NDArray | None, valid: NDArray, *, robust: bool = True,
+          start: NDArray | None = None, iterations: int | None = None) -> tuple[NDArray, NDArray, NDArray]:
+    """:func:`robust_fit` channel-major: ``y``, ``valid`` (C, M); ``x_cols``, ``unc`` (K, C, M).
+
+    Channel-major so that each channel's samples are contiguous for the sorts
+    and the products; the inputs are not modified.
+    """
+    every = bool(valid.all())
+    yt = y if every else np.where(valid, y, 0.0)
+    if not every:
+        x_cols = np.where(valid, x_cols, 0.0)
+        unc = np.where(valid, unc, 0.0) if unc is not None else None
+    mask = None if every else valid
+    level = np.maximum(_row_median(np.abs(yt), mask), 1e-12)[:, None]
+    noise2 = (np.abs(yt) + 0.05 * level) ** 2          # relative errors: noise grows with the signal
+    vw = valid.astype(np.float64)
+    rows = np.concatenate([x_cols, yt[None]]).transpose(1, 0, 2).copy()         # (C, K+1, M)
+    rows_t = rows.transpose(0, 2, 1).copy()
+    plain = vw / noise2
+
+    def combine(x, parts):
+        out = x[0][:, None] * parts[0]
+        for xi, p in zip(x[1:], parts[1:]):
+            out += xi[:, None] * p
+        return out
+
+    floor = 0.05 * level
+
+    def weights(x):                                  # in place: a handful of (C, M) temporaries less
         if unc is None:
-            return vw / noise2
-        bounce = sum(xi[None, :] * u for xi, u in zip(x, unc))
-        return vw / (noise2 + (BOUNCE_UNCERTAINTY * bounce) ** 2)
+            return plain
+        b = combine(x, unc)
+        b *= BOUNCE_UNCERTAINTY
+        np.square(b, out=b)
+        b += noise2
+        return np.divide(vw, b, out=b)
 
     def residual(x):
-        pred = sum(xi[None, :] * c for xi, c in zip(x, cols))
-        return (y - pred) / np.maximum(np.abs(pred), 0.05 * level)
+        pred = combine(x, x_cols)
+        den = np.abs(pred)
+        np.maximum(den, floor, out=den)
+        np.subtract(yt, pred, out=pred)
+        return np.divide(pred, den, out=pred)
 
     if not robust:
-        x = _wls(cols, y, weights(np.zeros((len(cols), y.shape[1]))))
+        x = _wls(rows, rows_t, weights(np.zeros((len(x_cols), yt.shape[0]))))
         r = residual(x)
-        med = _masked_median(r, valid)
-        return x, 1.4826 * _masked_median(np.abs(r - med), valid), np.zeros(y.shape[1], np.int64)
+        med = _row_median(r, mask)
+        return x, 1.4826 * _row_median(np.abs(r - med[:, None]), mask), np.zeros(yt.shape[0], np.int64)
     if start is not None and np.all(np.isfinite(start)) and np.any(np.asarray(start) > 0):
-        s0 = np.asarray(start, np.float64).reshape(len(cols), -1)
-        pred0 = sum(xi[None, :] * c for xi, c in zip(s0, cols))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = y / pred0
-        fac = _masked_median(ratio, valid & np.isfinite(ratio) & (ratio > 0))
+        s0 = np.asarray(start, np.float64).reshape(len(x_cols), -1)
+        ratio = yt / combine(s0, x_cols)
+        fac = _row_median(ratio, valid & np.isfinite(ratio) & (ratio > 0))
         x = s0 * np.where(fac > 0, fac, 1.0)[None, :]
     else:
-        x = _median_start(y, cols, valid)
+        x = _median_start(yt, x_cols, valid)
     tukey = vw
-    scale = np.full(y.shape[1], MIN_SCALE)
+    scale = np.full(yt.shape[0], MIN_SCALE)
     for it in range(iterations or IRLS_ITERATIONS):
         r = residual(x)
         if it < 2:   # the scale settles with the first fits; later steps keep it (and save two medians)
-            med = _masked_median(r, valid)
-            scale = np.maximum(1.4826 * _masked_median(np.abs(r - med), valid), MIN_SCALE)
-        u2 = (r * (1.0 / (TUKEY_C * scale))[None, :]) ** 2
-        tukey = np.where(u2 < 1.0, (1.0 - u2) ** 2, 0.0) * vw
-        x_new = _wls(cols, y, weights(x) * tukey)
+            med = _row_median(r, mask)
+            scale = np.maximum(1.4826 * _row_median(np.abs(r - med[:, None]), mask), MIN_SCALE)
+        u2 = (r * (1.0 / (TUKEY_C * scale))[:, None]) ** 2
+        tukey = np.maximum(1.0 - u2, 0.0) ** 2            # the biweight; the weights hold ``valid``
+        x_new = _wls(rows, rows_t, weights(x) * tukey)
         done = bool(np.all(np.abs(x_new - x) <= IRLS_TOLERANCE * np.abs(x) + 1e-12))
         x = x_new
         if done:
             break
-    return x, scale, np.sum(valid & (tukey <= 0), axis=0)
+    return x, scale, np.sum(valid & (tukey <= 0), axis=1)
 
 
 def solve_light(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direct_coef: NDArray, *,
@@ -314,35 +350,45 @@ def solve_light(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direct_
     valid = (rho > tol.min_albedo) & np.isfinite(p) & np.isfinite(A) & np.isfinite(D)
     with np.errstate(divide="ignore", invalid="ignore"):
         y = np.where(valid, np.pi * p / np.where(valid, rho, 1.0), 0.0)
-    ba, bd = (np.asarray(bounce[0], np.float64), np.asarray(bounce[1], np.float64)) if bounce is not None \
-        else (None, None)
+    coef = np.stack([A.T, D.T])
+    bounce_cm = np.stack([np.asarray(bounce[0], np.float64).T, np.asarray(bounce[1], np.float64).T]) \
+        if bounce is not None else None
+    return _solve_channels(y.T, valid.T, coef, bounce_cm, mode=mode, ratio=ratio, robust=robust, start=start,
+                           iterations=iterations)
+
+
+def _solve_channels(y: NDArray, valid: NDArray, coef: NDArray, bounce: NDArray | None, *, mode: str,
+                    ratio: NDArray | None, robust: bool = True, start: tuple[NDArray, NDArray] | None = None,
+                    iterations: int | None = None) -> LightEstimate:
+    """:func:`solve_light` channel-major: ``y = pi*P/rho`` and ``valid`` (C, M); ``coef`` = the
+    ambient and direct coefficients (2, C, M); ``bounce`` their ``b_a``, ``b_d`` parts (2, C, M)."""
     pa0 = np.asarray(start[0], np.float64) if start is not None else None
     pd0 = np.asarray(start[1], np.float64) if start is not None else None
-    r = np.asarray(ratio, np.float64) if ratio is not None else None
+    r = np.asarray(ratio, np.float64)[:, None] if ratio is not None else None
+    a, d = coef
     if mode == "both":
-        x, scale, nout = robust_fit(y, [A, D], valid=valid, robust=robust, iterations=iterations,
-                                    start=None if pa0 is None else np.stack([pa0, pd0]),
-                                    uncertain=None if ba is None else [ba, bd])
+        x, scale, nout = _irls(y, coef, bounce, valid, robust=robust, iterations=iterations,
+                               start=None if pa0 is None else np.stack([pa0, pd0]))
         pa, pd = x
     elif mode == "no_sun":
-        x, scale, nout = robust_fit(y, [A], valid=valid, robust=robust, iterations=iterations,
-                                    start=None if pa0 is None else pa0[None], uncertain=None if ba is None else [ba])
+        x, scale, nout = _irls(y, coef[:1], None if bounce is None else bounce[:1], valid, robust=robust,
+                               iterations=iterations, start=None if pa0 is None else pa0[None])
         pa, pd = x[0], np.zeros(3)
     elif mode == "ratio_direct":
-        x, scale, nout = robust_fit(y, [A + r * D], valid=valid, robust=robust, iterations=iterations,
-                                    start=None if pa0 is None else pa0[None],
-                                    uncertain=None if ba is None else [ba + r * bd])
+        unc = None if bounce is None else (bounce[0] + r * bounce[1])[None]
+        x, scale, nout = _irls(y, (a + r * d)[None], unc, valid, robust=robust, iterations=iterations,
+                               start=None if pa0 is None else pa0[None])
         pa = x[0]
-        pd = r * pa
+        pd = r[:, 0] * pa
     else:
         safe = np.where(r > 0, r, 1.0)
-        x, scale, nout = robust_fit(y, [A / safe + D], valid=valid, robust=robust, iterations=iterations,
-                                    start=None if pd0 is None else pd0[None],
-                                    uncertain=None if ba is None else [ba / safe + bd])
+        unc = None if bounce is None else (bounce[0] / safe + bounce[1])[None]
+        x, scale, nout = _irls(y, (a / safe + d)[None], unc, valid, robust=robust, iterations=iterations,
+                               start=None if pd0 is None else pd0[None])
         pd = x[0]
-        pa = np.where(r > 0, pd / safe, 0.0)
+        pa = np.where(r[:, 0] > 0, pd / safe[:, 0], 0.0)
     return LightEstimate(np.asarray(pa, np.float64), np.asarray(pd, np.float64), np.asarray(scale, np.float64),
-                         valid.sum(axis=0).astype(np.int64), np.asarray(nout, np.int64))
+                         valid.sum(axis=1).astype(np.int64), np.asarray(nout, np.int64))
 
 
 def estimate_light(pixels: NDArray, albedo: NDArray, ambient_weight: NDArray, sun_visibility: NDArray,
@@ -470,7 +516,7 @@ class _Table:
     instead of the whole pool's.
     """
 
-    def __init__(self, est: "Estimator", idx: NDArray):
+    def __init__(self, est: "Estimator", idx: NDArray, linear: NDArray):
         rows = est.packed[idx]                   # one gather of every per-sample array
         self.albedo = rows[:, 0:3]
         self.ambient_coef = rows[:, 3:6]
@@ -480,6 +526,22 @@ class _Table:
         self.direct_bounce = rows[:, 12:15] if bounce else None
         self.lit = rows[:, 15] > 0.5
         self.region_of_pool = rows[:, 16].astype(np.int64)
+        # the solver's inputs channel-major, (C, M) blocks of one array that a fit slices once:
+        # ambient and direct coefficients, their bounce parts, y = pi*P/rho, valid
+        cm = np.empty((18, len(idx)))
+        cm[0:12] = rows[:, 3:15].T
+        albedo, lin = rows[:, 0:3].T, np.asarray(linear, np.float64).T
+        valid = (albedo > tol.min_albedo) & np.isfinite(lin) & np.isfinite(cm[0:3]) & np.isfinite(cm[3:6])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cm[12:15] = np.where(valid, np.pi * lin / np.where(valid, albedo, 1.0), 0.0)
+        cm[15:18] = valid
+        self.channels = cm
+
+    def solver_inputs(self, sel: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray | None]:
+        """``y``, ``valid`` (C, M), the coefficients and their bounce parts (2, C, M) of samples ``sel``."""
+        b = self.channels[:, sel]
+        bounce = b[6:12].reshape(2, 3, -1) if self.ambient_bounce is not None else None
+        return b[12:15], b[15:18] > 0.5, b[0:6].reshape(2, 3, -1), bounce
 
     def predict(self, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
         return _predict(self, idx, ambient, direct)
@@ -552,9 +614,14 @@ class Estimator:
         self.albedo = surf_albedo[self.pool].astype(np.float64)
         self.pixel_albedo = albedo[self.surface][self.pool].astype(np.float64)
         self.patch_offsets = (np.arange(-1, 2)[:, None] * w + np.arange(-1, 2)[None, :]).ravel()
+        # a patch as 27 flat indices (9 pixels x 3 channels) and its channel means as one product
+        # (a reduction over the middle axis of (M, 9, 3) costs 15x more)
+        self._patch_channels = (self.patch_offsets[:, None] * 3 + np.arange(3)[None, :]).ravel()
+        self._patch_mean = np.tile(np.eye(3), (9, 1)) / 9.0
         levels = np.arange(256, dtype=np.float32) / np.float32(255.0)
-        self._lut = transfer.decode(levels).astype(np.float64)
-        self._in_range = (levels >= options.saturation[0]) & (levels <= options.saturation[1])
+        in_range = (levels >= options.saturation[0]) & (levels <= options.saturation[1])
+        self._lut_in_range = np.where(in_range, transfer.decode(levels).astype(np.float64), np.nan)
+        self._ones3 = np.ones(3)
         self.rng = np.random.default_rng(seed)
         self.state = EstimatorState(ratio=np.asarray(initial_ratio, np.float64))
         self.filter = TemporalFilter(options.filter, options.filter_strength)
@@ -615,16 +682,29 @@ class Estimator:
     def accepted(self, codes_flat: NDArray, idx: NDArray, exposure_scale: float,
                  reference: tuple[NDArray, NDArray] | None = None) -> tuple[NDArray, dict, NDArray]:
         """Acceptance at pool samples ``idx``: ``delta & kappa`` (and ``Delta`` against
-        ``reference = (Pa, Pd)`` when given); the rejection counts; the linear pixels."""
-        codes = codes_flat[self.pixel_index[idx][:, None] + self.patch_offsets[None, :]]   # (M, 9, 3)
+        ``reference = (Pa, Pd)`` when given); the rejection counts; the linear pixels (NaN where
+        ``delta`` fails)."""
+        ok, counts, linear, _ = self._accept(codes_flat, idx, exposure_scale, reference)
+        return ok, counts, linear
+
+    def _accept(self, codes_flat: NDArray, idx: NDArray, exposure_scale: float,
+                reference: tuple[NDArray, NDArray] | None = None) -> tuple[NDArray, dict, NDArray, NDArray]:
+        """:meth:`accepted`, and the code values of the samples' own pixels, (M, 3).
+
+        The linear pixels are NaN where ``delta`` fails (a saturated code has no known value).
+        """
+        codes = np.take(codes_flat.reshape(-1),
+                        self.pixel_index[idx][:, None] * 3 + self._patch_channels[None, :])   # (M, 27)
         probe = codes.reshape(-1)[:256] * 255.0
         if np.all(np.abs(probe - np.rint(probe)) < 1e-3):     # 8-bit codes (checked on a few): tables
             q = (codes * 255.0 + 0.5).astype(np.intp)
-            linear = self._lut[q].mean(axis=1) / exposure_scale
-            delta = self._in_range[q].all(axis=(1, 2))
+            # a code outside the saturation range decodes to NaN, and NaN stays in its channel's mean
+            linear = np.take(self._lut_in_range, q) @ self._patch_mean / exposure_scale
+            delta = np.isfinite(linear @ self._ones3)
         else:
-            linear = self.transfer.decode(codes).astype(np.float64).mean(axis=1) / exposure_scale
-            delta = np.all(saturation_ok(codes, self.opts.saturation), axis=1)
+            linear = self.transfer.decode(codes).astype(np.float64) @ self._patch_mean / exposure_scale
+            delta = saturation_ok(codes, self.opts.saturation)
+            linear[~delta] = np.nan
         kappa = self.kappa[idx]
         ok = delta & kappa
         counts = {"rejected_saturation": int((~delta).sum()), "rejected_penumbra": int((delta & ~kappa).sum())}
@@ -632,7 +712,7 @@ class Estimator:
             diff = self.difference(linear, idx, *reference)
             counts["rejected_difference"] = int((ok & ~diff).sum())
             ok &= diff
-        return ok, counts, linear
+        return ok, counts, linear, codes[:, 12:15]
 
     def difference(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray,
                    table=None) -> NDArray[np.bool_]:
@@ -662,15 +742,13 @@ class Estimator:
             return "ratio_ambient", "no-shadow-samples"
         return None, "too-few-samples"
 
-    def _solve(self, linear: NDArray, sel: NDArray, mode: str,
-               start: tuple[NDArray, NDArray] | None = None, iterations: int = IRLS_ITERATIONS,
-               table=None) -> LightEstimate:
-        t = table or self
+    def _solve(self, table: _Table, sel: NDArray, mode: str, start: tuple[NDArray, NDArray] | None = None,
+               iterations: int = IRLS_ITERATIONS) -> LightEstimate:
         if start is None and self.state.ambient is not None:
             start = (self.state.ambient, self.state.direct)
-        bounce = (t.ambient_bounce[sel], t.direct_bounce[sel]) if t.ambient_bounce is not None else None
-        return solve_light(linear, t.albedo[sel], t.ambient_coef[sel], t.direct_coef[sel],
-                           mode=mode, ratio=self.state.ratio, start=start, bounce=bounce, iterations=iterations)
+        y, valid, coef, bounce = table.solver_inputs(sel)
+        return _solve_channels(y, valid, coef, bounce, mode=mode, ratio=self.state.ratio, start=start,
+                               iterations=iterations)
 
     def _delta_pass(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray,
                     table=None) -> tuple[NDArray[np.bool_], list[str]]:
@@ -697,16 +775,19 @@ class Estimator:
         t = table or self
         pred = t.predict(sel, est.ambient, est.direct)
         with np.errstate(divide="ignore", invalid="ignore"):
-            rel = np.nanmean(np.where(pred > 0, (linear - pred) / pred, np.nan), axis=1)
+            rel = (linear - pred) / pred
+            rel = rel.mean(axis=1) if (pred > 0).all() else np.nanmean(np.where(pred > 0, rel, np.nan), axis=1)
         region = t.region_of_pool[sel]
         good = np.isfinite(rel)
         order = np.lexsort((rel[good], region[good]))
         reg_sorted, rel_sorted = region[good][order], rel[good][order]
         lit_sorted = t.lit[sel][good][order]
-        uniq, start, count = np.unique(reg_sorted, return_index=True, return_counts=True)
+        start = np.flatnonzero(np.r_[True, reg_sorted[1:] != reg_sorted[:-1]])   # the runs of one region
+        uniq, count = reg_sorted[start], np.diff(start, append=len(reg_sorted))
         enough = count >= 3
         med = rel_sorted[start[enough] + (count[enough] - 1) // 2]
-        lit_share = np.add.reduceat(lit_sorted.astype(float), start)[enough] / count[enough] if len(start) else np.zeros(0)
+        lit_share = (np.add.reduceat(lit_sorted.astype(float), start)[enough] / count[enough] if len(start)
+                     else np.zeros(0))
         return uniq[enough], med, lit_share > 0.5
 
     def _inconsistent_regions(self, linear: NDArray, sel: NDArray, est: LightEstimate,
@@ -736,8 +817,8 @@ class Estimator:
             v = values[mask]
             if len(v) < 4:
                 return np.zeros(len(values), bool)
-            centre = np.median(v)
-            spread = 1.4826 * np.median(np.abs(v - centre))
+            centre = float(_row_median(v))
+            spread = 1.4826 * float(_row_median(np.abs(v - centre)))
             hit = np.zeros(len(values), bool)
             hit[mask] = np.abs(v - centre) > max(rd, 3.0 * spread)
             return hit
@@ -756,7 +837,9 @@ class Estimator:
         known = fresh[steady] & np.isfinite(old)
         self.region_hist[r] = np.where(known, (1 - HISTORY_RATE) * old + HISTORY_RATE * med[steady], med[steady])
         self.region_hist_frame[r] = self.state.frames_seen
-        return np.isin((table or self).region_of_pool[sel], regions[inconsistent | changed])
+        drop = np.zeros(len(self.region_hist), bool)
+        drop[regions[inconsistent | changed]] = True
+        return drop[(table or self).region_of_pool[sel]]
 
     def process(self, codes: NDArray | None, sun_dir: NDArray, *, exposure_stops: float | None = None,
                 error: str | None = None) -> dict[str, Any]:
@@ -790,12 +873,12 @@ class Estimator:
         n_cand = int(CANDIDATE_FACTOR * want) if len(self.candidates) else 0
         idx = self.candidates[self.rng.integers(0, len(self.candidates), size=n_cand)] if n_cand \
             else np.zeros(0, np.int64)
-        ok, counts, linear = self.accepted(codes_flat, idx, scale)
+        ok, counts, linear, centre = self._accept(codes_flat, idx, scale)
         rec.update(counts)
         marks = _SampleMarks(idx)
         # candidates are drawn off the penumbra: report how much of the usable view kappa takes out
         rec["penumbra_pixels"] = int(len(self.pool) - len(self.candidates))
-        if len(idx) and np.mean(np.any(codes_flat[self.pixel_index[idx]] > opts.saturation[1], axis=1)) > 0.9:
+        if len(idx) and np.mean(np.any(centre > opts.saturation[1], axis=1)) > 0.9:
             rec["status"] = "over-exposed"
             marks.rejected(np.arange(len(idx)))
             return self._finish(rec, scale, marks=marks)
@@ -833,8 +916,8 @@ class Estimator:
         if not need:
             return self._finish(rec, scale, marks=marks)
         # pass 1: Delta against the last estimate (per class, unless it has gone stale), robust fit
-        table = _Table(self, idx[derive])
         lin = linear[derive]
+        table = _Table(self, idx[derive], lin)
         sel = np.arange(len(derive))            # indices into the table
         if have:
             keep, bypassed = self._delta_pass(lin, sel, self.state.ambient, self.state.direct, table)
@@ -842,7 +925,7 @@ class Estimator:
             if mode1 == mode:
                 sel = sel[keep]
             rec["difference_bypassed"] = ",".join(bypassed)
-        first = self._solve(lin[sel], sel, mode, iterations=FIRST_PASS_ITERATIONS, table=table)
+        first = self._solve(table, sel, mode, iterations=FIRST_PASS_ITERATIONS)
         # pass 2: Delta against this frame's own first fit, and without the image regions that
         # disagree with it; one refit
         keep = self.difference(lin[sel], sel, first.ambient, first.direct, table)
@@ -856,7 +939,7 @@ class Estimator:
             if mode3 == mode:
                 sel = sel[~bad]
                 rec["rejected_region"] = int(bad.sum())
-        est = self._solve(lin[sel], sel, mode, start=(first.ambient, first.direct), table=table)
+        est = self._solve(table, sel, mode, start=(first.ambient, first.direct))
         lit_final = table.lit[sel]
         marks.rejected(derive)
         marks.used(derive[sel], lit_final)
