@@ -229,7 +229,8 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
             t = time.perf_counter()
             ok, _, linear = est.accepted(codes.reshape(-1, 3), all_idx, 1.0)
             sel = all_idx[ok]
-            solve_light(linear[ok], est.albedo[sel], est.ambient_coef[sel], est.direct_coef[sel], robust=False)
+            coef = est.coefficients(sel)
+            solve_light(linear[ok], est.albedo[sel], coef[:, 0:3], coef[:, 3:6], robust=False)
             base.append(time.perf_counter() - t)
         # sun-move updates: camera sun visibility, kappa and the transfer terms b_a, b_d
         moves = []

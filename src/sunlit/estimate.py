@@ -517,20 +517,16 @@ class _Table:
     """
 
     def __init__(self, est: "Estimator", idx: NDArray, linear: NDArray):
-        rows = est.packed[idx]                   # one gather of every per-sample array
-        self.albedo = rows[:, 0:3]
-        self.ambient_coef = rows[:, 3:6]
-        self.direct_coef = rows[:, 6:9]
-        bounce = est.ambient_bounce is not None
-        self.ambient_bounce = rows[:, 9:12] if bounce else None
-        self.direct_bounce = rows[:, 12:15] if bounce else None
-        self.lit = rows[:, 15] > 0.5
-        self.region_of_pool = rows[:, 16].astype(np.int64)
+        self.coef = est.coefficients(idx)        # (M, 12): ambient, direct, their bounce parts
+        self.albedo = est.albedo[idx]
+        self.bounce = est.terms.ambient_bounce is not None
+        self.lit = est.lit[idx]
+        self.region_of_pool = est.region_of_pool[idx]
         # the solver's inputs channel-major, (C, M) blocks of one array that a fit slices once:
         # ambient and direct coefficients, their bounce parts, y = pi*P/rho, valid
         cm = np.empty((18, len(idx)))
-        cm[0:12] = rows[:, 3:15].T
-        albedo, lin = rows[:, 0:3].T, np.asarray(linear, np.float64).T
+        cm[0:12] = self.coef.T
+        albedo, lin = self.albedo.T, np.asarray(linear, np.float64).T
         valid = (albedo > tol.min_albedo) & np.isfinite(lin) & np.isfinite(cm[0:3]) & np.isfinite(cm[3:6])
         with np.errstate(divide="ignore", invalid="ignore"):
             cm[12:15] = np.where(valid, np.pi * lin / np.where(valid, albedo, 1.0), 0.0)
@@ -540,17 +536,21 @@ class _Table:
     def solver_inputs(self, sel: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray | None]:
         """``y``, ``valid`` (C, M), the coefficients and their bounce parts (2, C, M) of samples ``sel``."""
         b = self.channels[:, sel]
-        bounce = b[6:12].reshape(2, 3, -1) if self.ambient_bounce is not None else None
+        bounce = b[6:12].reshape(2, 3, -1) if self.bounce else None
         return b[12:15], b[15:18] > 0.5, b[0:6].reshape(2, 3, -1), bounce
 
-    def predict(self, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
-        return _predict(self, idx, ambient, direct)
+    def rows(self, sel: NDArray) -> tuple[NDArray, NDArray]:
+        """Albedo (M, 3) and coefficient rows (M, 12) of samples ``sel`` of the table."""
+        return self.albedo[sel], self.coef[sel]
+
+    def predict(self, sel: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
+        return _predict(*self.rows(sel), ambient, direct)
 
 
-def _predict(t, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
-    """Predicted linear pixels ``rho/pi * (ambient_coef*Pa + direct_coef*Pd)`` of samples ``idx``
-    of an estimator's pool or of a gathered table, (M, 3)."""
-    return t.albedo[idx] / np.pi * (t.ambient_coef[idx] * ambient + t.direct_coef[idx] * direct)
+def _predict(albedo: NDArray, coef: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
+    """Predicted linear pixels ``rho/pi * (ambient_coef*Pa + direct_coef*Pd)``, (M, 3), from
+    albedo (M, 3) and coefficient rows (M, 12) (:meth:`Estimator.coefficients`)."""
+    return albedo / np.pi * (coef[:, 0:3] * ambient + coef[:, 3:6] * direct)
 
 
 def _patch_albedo(albedo: NDArray, normal: NDArray, diffuse_mask: NDArray | None
@@ -627,7 +627,6 @@ class Estimator:
         self.filter = TemporalFilter(options.filter, options.filter_strength)
         self.terms_sun: NDArray | None = None
         self.terms = None
-        self.packed: NDArray | None = None
         self.kappa: NDArray[np.bool_] | None = None
         block = max(4, int(round(min(h, w) / REGIONS_ACROSS)))
         rows, cols = np.divmod(self.pixel_index, w)
@@ -650,34 +649,26 @@ class Estimator:
         shadow[self.surface] = terms.sun_visibility < 0.5
         kappa = penumbra_ok(shadow, self.opts.penumbra_px, self.surface)
         self.kappa = kappa.ravel()[self.pixel_index]
-        # every per-sample array in one (pool, 17) table, filled in place (a fresh one per sun move
-        # cost more than the gathers); the coefficient arrays are its columns
-        if self.packed is None or len(self.packed) != len(self.pool):
-            self.packed = np.zeros((len(self.pool), 17))
-            self.packed[:, 0:3] = self.albedo
-            self.packed[:, 16] = self.region_of_pool
-        packed = self.packed
-        packed[:, 3:6] = terms.ambient[self.pool]
-        packed[:, 6:9] = terms.direct[self.pool]
-        bounce = terms.ambient_bounce is not None
-        if bounce:
-            packed[:, 9:12] = terms.ambient_bounce[self.pool]
-            packed[:, 12:15] = terms.direct_bounce[self.pool]
         self.lit = terms.sun_visibility[self.pool] > 0.5
-        packed[:, 15] = self.lit
-        self.ambient_coef, self.direct_coef = packed[:, 3:6], packed[:, 6:9]
-        self.ambient_bounce = packed[:, 9:12] if bounce else None
-        self.direct_bounce = packed[:, 12:15] if bounce else None
         self.candidates = np.flatnonzero(self.kappa)   # off the penumbra: the only samples worth drawing
-        self.terms = terms                             # the compositor's shadow ratio reads them
+        self.terms = terms           # its table holds the coefficients; the compositor's shadow ratio reads them
         self.terms_sun = sun_dir
         return True
 
     # ---------------------------------------------------------- per frame
 
+    def coefficients(self, idx: NDArray) -> NDArray[np.float32]:
+        """Coefficient rows of pool samples ``idx``, (M, 12): ambient, direct, and their bounce
+        parts (:attr:`LightTerms.table`; one gather, nothing copied on a sun move)."""
+        return self.terms.table[self.pool[idx]]
+
+    def rows(self, idx: NDArray) -> tuple[NDArray, NDArray]:
+        """Albedo (M, 3) and coefficient rows (M, 12) of pool samples ``idx``."""
+        return self.albedo[idx], self.coefficients(idx)
+
     def predict(self, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
         """Predicted linear pixels of pool samples ``idx`` for ``Pa``, ``Pd``, (M, 3)."""
-        return _predict(self, idx, ambient, direct)
+        return _predict(*self.rows(idx), ambient, direct)
 
     def accepted(self, codes_flat: NDArray, idx: NDArray, exposure_scale: float,
                  reference: tuple[NDArray, NDArray] | None = None) -> tuple[NDArray, dict, NDArray]:
@@ -717,9 +708,9 @@ class Estimator:
     def difference(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray,
                    table=None) -> NDArray[np.bool_]:
         """``Delta`` at pool samples: chromaticity of ``P/rho`` against the prediction of (Pa, Pd)."""
-        t = table or self
-        pred = t.ambient_coef[idx] * ambient + t.direct_coef[idx] * direct
-        return difference_ok(linear, t.albedo[idx], pred, self.opts.difference_deviation)
+        albedo, coef = (table or self).rows(idx)
+        pred = coef[:, 0:3] * ambient + coef[:, 3:6] * direct
+        return difference_ok(linear, albedo, pred, self.opts.difference_deviation)
 
     def _deviation(self, linear: NDArray, idx: NDArray) -> float:
         pred = self.predict(idx, self.state.ambient, self.state.direct)
@@ -984,7 +975,8 @@ class Estimator:
         if not ok.any():
             return np.nan, np.nan, 0
         sel = all_idx[ok]
-        irr = self.ambient_coef[sel] * np.asarray(ambient) + self.direct_coef[sel] * np.asarray(direct)
+        coef = self.coefficients(sel)
+        irr = coef[:, 0:3] * np.asarray(ambient) + coef[:, 3:6] * np.asarray(direct)
         pred = self.pixel_albedo[sel] / np.pi * irr          # each pixel with its own albedo
         pred_codes = self.transfer.encode(pred) * 255.0
         obs = codes.reshape(-1, 3)[self.pixel_index[all_idx[ok]]] * 255.0

@@ -61,6 +61,11 @@ class LightTerms:
     ambient_bounce, direct_bounce : (P, 3) float32 or None
         The ``b_a``, ``b_d`` parts of ``ambient`` and ``direct`` (light from other
         surfaces): the least certain part of the model.
+    table : (P, 12) float32 or None
+        When made by :meth:`LightModel.terms`: ``ambient``, ``direct``,
+        ``ambient_bounce``, ``direct_bounce`` side by side (zeros for a model
+        without bounce), the four arrays being views of it; a set of points'
+        coefficients is one gather of its rows.
     """
 
     ambient: NDArray[np.float32]
@@ -69,6 +74,7 @@ class LightTerms:
     sun_dir: NDArray[np.float64]
     ambient_bounce: NDArray[np.float32] | None = None
     direct_bounce: NDArray[np.float32] | None = None
+    table: NDArray[np.float32] | None = None
 
     def irradiance(self, ambient: NDArray, direct: NDArray) -> NDArray[np.float32]:
         """``ambient * Pa + direct * Pd`` per point, (P, 3)."""
@@ -110,6 +116,7 @@ class LightModel:
         self.ground_albedo = np.median(pool, axis=0).astype(np.float32) if len(pool) else np.full(3, 0.2, np.float32)
         self._views = {"camera": prep.camera, "envmap": prep.envmap}
         self._surface = {k: np.isfinite(v.depth) for k, v in self._views.items()}
+        self._points: dict = {}                    # view -> its surface pixels' (position, normal), float64
         self._pixel_angle = pixel_angle or {}
         self._denoise: dict = {}
         self._sky_split: dict = {}
@@ -263,27 +270,29 @@ class LightModel:
         for name in views:
             view = self._views[name]
             surf = self._surface[name]
-            pos, nrm = view.position[surf], view.normal[surf]
+            if name not in self._points:
+                self._points[name] = (view.position[surf].astype(np.float64), view.normal[surf].astype(np.float64))
+            pos, nrm = self._points[name]
             if sun_dir[2] > 0:
                 s = sun_visibility(self.caster, pos, nrm, sun_dir)
             else:
                 s = np.zeros(len(pos), np.float32)
-            ndl = np.maximum(nrm @ sun_dir, 0.0).astype(np.float32)
+            sun_term = s * np.maximum(nrm @ sun_dir, 0.0).astype(np.float32)
             t = self.prep.transfer[name]
+            table = np.zeros((len(pos), 12), np.float32)
+            ambient, direct, b_a, b_d = table[:, 0:3], table[:, 3:6], table[:, 6:9], table[:, 9:12]
             if self.model == "thesis":
-                c = np.nan_to_num(view.sky_visibility[surf], nan=0.0)
-                ambient = np.repeat(c[:, None], 3, axis=1).astype(np.float32)
-                direct = np.repeat((s * ndl)[:, None], 3, axis=1).astype(np.float32)
-                b_a = b_d = None
-            else:
-                w, ground = self._sky_weight(t, dist, sun_dir)
-                bounce = gather_bounce(t, rho, np.hstack([src_a, src_d]), np.hstack([bounce_a, bounce_d]))
-                smooth = self._smooth(name, np.hstack([w, bounce[:, :3], ground + bounce[:, 3:]]))
-                w, b_a, b_d = smooth[:, :3], smooth[:, 3:6], smooth[:, 6:]
-                ambient = w + b_a
-                direct = (s * ndl)[:, None] + b_d
-            out[name] = LightTerms(ambient.astype(np.float32), direct.astype(np.float32), s.astype(np.float32),
-                                   sun_dir, b_a, b_d)
+                ambient[:] = np.nan_to_num(view.sky_visibility[surf], nan=0.0)[:, None]
+                direct[:] = sun_term[:, None]
+                out[name] = LightTerms(ambient, direct, s, sun_dir, None, None, table)
+                continue
+            w, ground = self._sky_weight(t, dist, sun_dir)
+            bounce = gather_bounce(t, rho, np.hstack([src_a, src_d]), np.hstack([bounce_a, bounce_d]))
+            smooth = self._smooth(name, np.hstack([w, bounce[:, :3], ground + bounce[:, 3:]]))
+            b_a[:], b_d[:] = smooth[:, 3:6], smooth[:, 6:]
+            np.add(smooth[:, :3], b_a, out=ambient)
+            np.add(sun_term[:, None], b_d, out=direct)
+            out[name] = LightTerms(ambient, direct, s, sun_dir, b_a, b_d, table)
         return out
 
     def capture_sky_irradiance(self) -> NDArray[np.float64]:

@@ -337,8 +337,16 @@ class Compositor:
                                       placed, pos[near], nrm[near], seed=seed + 1)
         self._pos, self._nrm = pos, nrm
         c = self._contact
-        # static (the hits do not move): a sun move's irradiance at the hits is one sparse product
-        self._contact_irradiance = probes.irradiance_operator(c.hit_position, c.hit_normal)
+        # static (the hits do not move): the light the objects send back to each contact pixel is, per
+        # channel, hit matrix x hit albedo x the probes' SH irradiance at the hits, folded into one
+        # (contact pixels, probe coefficients) matrix: a sun move multiplies it by the probe sets
+        # instead of evaluating the irradiance at every hit (~5 per pixel)
+        irr = probes.irradiance_operator(c.hit_position, c.hit_normal)
+        self._contact_back = [(c.hit_matrix @ sp.diags(c.hit_albedo[:, k].astype(np.float64)) @ irr)
+                              .tocsr().astype(np.float32) for k in range(3)]   # float32: 1/3 less to read
+        # the surface pixels' offsets from the objects' centre, for the shadow candidates of a sun move
+        self._rel = np.nan_to_num(pos - placed.centre, nan=1e30)
+        self._rel2 = np.einsum("ij,ij->i", self._rel, self._rel)
         self.sun_dir: NDArray | None = None
 
     # ---------------------------------------------------------- per sun position
@@ -367,10 +375,9 @@ class Compositor:
         s_scene = terms.sun_visibility
         cand = surf_idx[s_scene > 0.5] if up else np.zeros(0, np.int64)
         if len(cand):   # only points whose ray to the sun passes the objects' bounding sphere can lose it
-            rel = self._pos[cand] - self.placed.centre
-            along = rel @ sun_dir
-            off_axis = np.linalg.norm(rel - along[:, None] * sun_dir[None, :], axis=1)
-            cand = cand[(off_axis <= self.placed.radius) & (along <= self.placed.radius)]
+            along = self._rel[cand] @ sun_dir
+            r = self.placed.radius
+            cand = cand[(self._rel2[cand] - along * along <= r * r) & (along <= r)]
         shade = np.zeros(0, bool)
         if len(cand):
             org = self.objects_caster.offset(self._pos[cand], self._nrm[cand])
@@ -384,19 +391,21 @@ class Compositor:
         lost_a = np.pi * (c.sky @ dist + nodes_ad[:, :3] + c.ground[:, None] * ground_a[None, :])
         lost_d = np.pi * (nodes_ad[:, 3:] + c.ground[:, None] * ground_d[None, :])
         n_coef = len(self.probes.grid) * 9
-        e_ad = matmul(self._contact_irradiance, np.hstack([self.probes.per_ambient.reshape(n_coef, 3),
-                                                           self.probes.per_direct.reshape(n_coef, 3)]))
-        e_a, e_d = e_ad[:, :3], e_ad[:, 3:]
+        per_a = self.probes.per_ambient.reshape(n_coef, 3)
+        per_d = self.probes.per_direct.reshape(n_coef, 3)
+        back_a = np.empty((len(self.contact_pixels), 3))
+        back_d = np.empty((len(self.contact_pixels), 3))
+        for k in range(3):
+            back = matmul(self._contact_back[k], np.stack([per_a[:, k], per_d[:, k]], axis=1).astype(np.float32))
+            back_a[:, k], back_d[:, k] = back[:, 0], back[:, 1]
+        # and the sun on the hits the sun reaches
         hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
         hit_vis = np.zeros(len(hit_ndl))
         hl = hit_ndl > 0
         if up and hl.any():
             org = self.combined.offset(c.hit_position[hl], c.hit_normal[hl])
             hit_vis[hl] = ~self.combined.occluded(org, np.broadcast_to(sun_dir, (int(hl.sum()), 3)))
-        alb = c.hit_albedo
-        back = np.pi * matmul(c.hit_matrix, np.hstack([alb / np.pi * e_a,
-                                                       alb / np.pi * (e_d + (hit_ndl * hit_vis)[:, None])]))
-        back_a, back_d = back[:, :3], back[:, 3:]
+        back_d += c.hit_matrix @ (c.hit_albedo * (hit_ndl * hit_vis)[:, None])
         # per affected pixel: numerator coefficients (ambient', direct') and denominator (ambient, direct)
         affected = _union(shadowed, self.contact_pixels, len(self.surface))
         amb = np.zeros((len(affected), 3))
