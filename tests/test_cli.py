@@ -54,3 +54,17 @@ def test_bench_prepare_smoke(tmp_path):
 
     record = json.loads(out.read_text())
     assert record["prepare_median_s"] > 0 and record["ray_casting"]["all_cores"]["rays_per_s"] > 0
+
+
+def test_bench_estimate_and_run_smoke(tmp_path):
+    # the two per-frame benchmarks on tiny scenes: the harness runs and records every figure
+    # (including the sun moves that build a new sky basis); nothing about speed is asserted
+    import json
+
+    est, run = tmp_path / "estimate.json", tmp_path / "run.json"
+    assert main(["bench", "estimate", "--small", "--repeats", "1", "--out", str(est)]) == 0
+    assert main(["bench", "run", "--small", "--repeats", "1", "--no-path-tracer", "--out", str(run)]) == 0
+    e, r = json.loads(est.read_text()), json.loads(run.read_text())
+    assert e["frames"]["derivation"] > 0 and e["medians"]["derivation_ms"] > 0
+    assert r["frames"]["sun_move"] >= 3 and r["frames"]["sun_move_new_basis"] >= 2
+    assert r["medians"]["sun_move_new_basis_ms"] > 0 and r["sun_move_mean_over_a_basis_ms"] > 0

@@ -124,3 +124,27 @@ def test_object_outside_the_probes_or_inside_a_wall_is_a_warning_not_a_crash(bun
     err = capsys.readouterr().err
     assert "outside the probe region" in err and "intersects the scene geometry" in err
     assert len(rows) == 2 and probe_video(tmp_path / "out" / "composite.mp4").frame_count == 2
+
+
+def test_contact_light_per_albedo_equals_the_per_channel_fold(courtyard, cache, monkeypatch):
+    # the statue has one albedo, so its contact light takes the per-albedo fold; an object of many
+    # materials takes the per-channel one: both must give the same background ratios
+    import sunlit.shade as shade
+
+    scene = load_scene(courtyard)
+    runner = Runner(scene, cache_dir=cache, progress=False)
+    sun = runner.suns[3]
+    runner.estimator.update_sun(sun, force=True)
+    comp = runner.compositor
+    assert all(isinstance(key, np.ndarray) for key, _ in comp._contact_back)
+    comp.update_sun(sun, runner.estimator.terms)
+    grouped = (comp.affected.copy(), comp.num[0].copy(), comp.num[1].copy())
+    monkeypatch.setattr(shade, "CONTACT_ALBEDO_GROUPS", 0)
+    runner.place(runner.overrides)
+    comp = runner.compositor
+    assert [key for key, _ in comp._contact_back] == [0, 1, 2]
+    comp.update_sun(sun, runner.estimator.terms)
+    np.testing.assert_array_equal(comp.affected, grouped[0])
+    for got, want in zip(comp.num, grouped[1:]):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    assert np.abs(grouped[1] - comp.den[0]).max() > 0.01      # the contact light does change pixels

@@ -368,12 +368,19 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
             (derive if rec["updated"] != "none" else test_only).append(time.perf_counter() - t)
         steady = test_only + derive
         # sun-move frames: the sequence itself (the sun moves ~0.8 degrees between its frames)
-        moves = []
-        for k in range(1, min(len(frames), 1 + max(3, repeats * 2))):
+        moves, rebases = [], []
+        n_moves = max(3, repeats * 2)
+        for k in range(1, min(len(frames), 1 + n_moves)):
             t = time.perf_counter()
             rec, _ = runner.process(frames[k], codes[k], suns[k], reconstruction=False)
             moves.append(time.perf_counter() - t)
             assert rec["sun_update"]
+        # the sun move that starts a new sky basis (once per SKY_BASIS_WINDOW anticipated suns)
+        for k in range(1 + n_moves, min(len(frames), 1 + n_moves + max(2, repeats))):
+            runner.light.anticipate(suns)          # forgets the basis: the next move builds one
+            t = time.perf_counter()
+            rec, _ = runner.process(frames[k], codes[k], suns[k], reconstruction=False)
+            rebases.append(time.perf_counter() - t)
         # re-lighting the panorama for display
         rl = runner.relighter
         rl.update_sun(suns[0])
@@ -386,7 +393,10 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
             relight.append(time.perf_counter() - t)
     med = {k: (statistics.median(v) * 1e3 if v else float("nan"))
            for k, v in (("steady_ms", steady), ("test_only_ms", test_only), ("derivation_ms", derive),
-                        ("sun_move_ms", moves), ("relight_ms", relight))}
+                        ("sun_move_ms", moves), ("sun_move_new_basis_ms", rebases), ("relight_ms", relight))}
+    from .lighting import SKY_BASIS_WINDOW
+
+    per_move = ((SKY_BASIS_WINDOW - 1) * med["sun_move_ms"] + med["sun_move_new_basis_ms"]) / SKY_BASIS_WINDOW
     pt = path_tracer_seconds(cam.width, cam.height) if path_tracer else None
     print(f"sunlit run per frame at {cam.width}x{cam.height}, object on {on_screen} pixels "
           "(decoding/encoding excluded), medians:")
@@ -396,6 +406,8 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
           f"re-derivation: {med['derivation_ms']:.2f} ms ({len(derive)})")
     print(f"  sun-move frames (visibility, b_a, b_d, probe sets, shadows): {med['sun_move_ms']:7.1f} ms "
           f"({len(moves)} frames; target <= 300 ms)")
+    print(f"    about one sun move in {SKY_BASIS_WINDOW} also builds a new sky basis: {med['sun_move_new_basis_ms']:.1f} ms "
+          f"({len(rebases)} frames); spread over a sequence {per_move:.1f} ms per sun move")
     print(f"  re-lighting the {2 * pano_h}x{pano_h} panorama: {med['relight_ms']:7.2f} ms (target <= 8 ms)")
     print(f"  set-up (prepare cache, probes, object pixels, occlusion; once): {setup_s:.1f} s")
     if pt and "seconds" in pt:
@@ -405,7 +417,8 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
         print(f"  path tracer comparison skipped: {pt['skipped']}")
     result = {"benchmark": "run", "size": [cam.width, cam.height], "panorama": [2 * pano_h, pano_h],
               "object_pixels": on_screen, "medians": med, "frames": {"test_only": len(test_only),
-              "derivation": len(derive), "sun_move": len(moves)}, "setup_s": setup_s, "path_tracer": pt,
+              "derivation": len(derive), "sun_move": len(moves), "sun_move_new_basis": len(rebases)},
+              "sun_move_mean_over_a_basis_ms": per_move, "setup_s": setup_s, "path_tracer": pt,
               "machine": platform.platform(), "cpus": __import__("os").cpu_count()}
     if out is not None:
         from .io.atomic import write_text

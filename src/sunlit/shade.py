@@ -43,6 +43,7 @@ EDGE_SAMPLES = 4            # per axis: 4x4 samples in edge pixels
 AO_RAYS = 64
 CONTACT_RAYS = 64
 CONTACT_REACH = 1.5         # contact occlusion is cast for points within this many object radii
+CONTACT_ALBEDO_GROUPS = 3   # objects with at most this many albedos fold their contact light per albedo
 PRUNE_EFFECT = 1e-3         # background pixels the objects change by less than this keep their input values
 
 
@@ -341,9 +342,17 @@ class Compositor:
         # channel, hit matrix x hit albedo x the probes' SH irradiance at the hits, folded into one
         # (contact pixels, probe coefficients) matrix: a sun move multiplies it by the probe sets
         # instead of evaluating the irradiance at every hit (~5 per pixel)
+        # Objects of a few materials: one matrix per albedo, all six columns in one pass; otherwise one
+        # per channel with the albedo inside (float32: a third less to read)
         irr = probes.irradiance_operator(c.hit_position, c.hit_normal)
-        self._contact_back = [(c.hit_matrix @ sp.diags(c.hit_albedo[:, k].astype(np.float64)) @ irr)
-                              .tocsr().astype(np.float32) for k in range(3)]   # float32: 1/3 less to read
+        albedos, group = np.unique(c.hit_albedo, axis=0, return_inverse=True)
+        group = group.ravel()
+        if len(albedos) <= CONTACT_ALBEDO_GROUPS:
+            self._contact_back = [(np.tile(a.astype(np.float64), 2), (c.hit_matrix[:, group == g] @ irr[group == g])
+                                   .tocsr().astype(np.float32)) for g, a in enumerate(albedos)]
+        else:
+            self._contact_back = [(k, (c.hit_matrix @ sp.diags(c.hit_albedo[:, k].astype(np.float64)) @ irr)
+                                   .tocsr().astype(np.float32)) for k in range(3)]
         # the surface pixels' offsets from the objects' centre, for the shadow candidates of a sun move
         self._rel = np.nan_to_num(pos - placed.centre, nan=1e30)
         self._rel2 = np.einsum("ij,ij->i", self._rel, self._rel)
@@ -393,11 +402,14 @@ class Compositor:
         n_coef = len(self.probes.grid) * 9
         per_a = self.probes.per_ambient.reshape(n_coef, 3)
         per_d = self.probes.per_direct.reshape(n_coef, 3)
-        back_a = np.empty((len(self.contact_pixels), 3))
-        back_d = np.empty((len(self.contact_pixels), 3))
-        for k in range(3):
-            back = matmul(self._contact_back[k], np.stack([per_a[:, k], per_d[:, k]], axis=1).astype(np.float32))
-            back_a[:, k], back_d[:, k] = back[:, 0], back[:, 1]
+        back = np.zeros((len(self.contact_pixels), 6))
+        for key, m in self._contact_back:
+            if isinstance(key, np.ndarray):       # one albedo: (Pa, Pd) parts of all channels at once
+                back += matmul(m, np.hstack([per_a, per_d]).astype(np.float32)) * key
+            else:                                 # channel ``key``
+                back[:, [key, 3 + key]] = matmul(m, np.stack([per_a[:, key], per_d[:, key]], axis=1)
+                                                 .astype(np.float32))
+        back_a, back_d = back[:, :3], back[:, 3:]
         # and the sun on the hits the sun reaches
         hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
         hit_vis = np.zeros(len(hit_ndl))
