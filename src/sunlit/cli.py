@@ -241,6 +241,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from .linalg import single_threaded_blas
+
+    single_threaded_blas()
     try:
         return int(args.func(args) or 0)
     except InputError as exc:

@@ -25,6 +25,24 @@ _pool: ThreadPoolExecutor | None = None
 _splits: OrderedDict[int, tuple[sp.csr_matrix, list[tuple[int, int, sp.csr_matrix]]]] = OrderedDict()
 
 
+def single_threaded_blas() -> None:
+    """Run numpy's BLAS on one thread for the rest of the process (what sunlit's command line does).
+
+    sunlit's dense products are small ((N, 3) by (3,), a few thousand by a few
+    dozen); OpenBLAS's idle threads busy-wait after each of them and take the
+    cores from the ray caster and from :func:`matmul`'s threads. Measured on the
+    2-core machines: sun-move frames 15-20 % and derivation frames ~15 % faster
+    with one BLAS thread (the parallel parts are Embree's and :func:`matmul`'s).
+    A user's own ``OPENBLAS_NUM_THREADS`` is left as it is.
+    """
+    if "OPENBLAS_NUM_THREADS" in os.environ:
+        return
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"      # BLAS libraries loaded later (scipy's) read it
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")  # the ones already loaded (numpy's)
+
+
 def _workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
