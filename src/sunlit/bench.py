@@ -406,8 +406,9 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
           f"re-derivation: {med['derivation_ms']:.2f} ms ({len(derive)})")
     print(f"  sun-move frames (visibility, b_a, b_d, probe sets, shadows): {med['sun_move_ms']:7.1f} ms "
           f"({len(moves)} frames; target <= 300 ms)")
-    print(f"    about one sun move in {SKY_BASIS_WINDOW} also builds a new sky basis: {med['sun_move_new_basis_ms']:.1f} ms "
-          f"({len(rebases)} frames); spread over a sequence {per_move:.1f} ms per sun move")
+    print(f"    about one sun move in {SKY_BASIS_WINDOW} also builds a new sky basis: "
+          f"{med['sun_move_new_basis_ms']:.1f} ms ({len(rebases)} frames); spread over a sequence "
+          f"{per_move:.1f} ms per sun move")
     print(f"  re-lighting the {2 * pano_h}x{pano_h} panorama: {med['relight_ms']:7.2f} ms (target <= 8 ms)")
     print(f"  set-up (prepare cache, probes, object pixels, occlusion; once): {setup_s:.1f} s")
     if pt and "seconds" in pt:

@@ -338,18 +338,19 @@ class Compositor:
                                       placed, pos[near], nrm[near], seed=seed + 1)
         self._pos, self._nrm = pos, nrm
         c = self._contact
-        # static (the hits do not move): the light the objects send back to each contact pixel is, per
-        # channel, hit matrix x hit albedo x the probes' SH irradiance at the hits, folded into one
-        # (contact pixels, probe coefficients) matrix: a sun move multiplies it by the probe sets
-        # instead of evaluating the irradiance at every hit (~5 per pixel)
-        # Objects of a few materials: one matrix per albedo, all six columns in one pass; otherwise one
-        # per channel with the albedo inside (float32: a third less to read)
+        # static (the hits do not move): the light the objects send back to each contact pixel is hit
+        # matrix x hit albedo x the probes' SH irradiance at the hits, folded into (contact pixels, probe
+        # coefficients) matrices that a sun move multiplies by the probe sets, instead of evaluating the
+        # irradiance at every hit (~5 per pixel). Objects of a few albedos: one matrix per albedo (key:
+        # the albedo for the Pa and the Pd columns), all six columns in one pass; otherwise one per
+        # channel (key: the channel) with the albedo inside. float32: a third less to read.
         irr = probes.irradiance_operator(c.hit_position, c.hit_normal)
         albedos, group = np.unique(c.hit_albedo, axis=0, return_inverse=True)
         group = group.ravel()
         if len(albedos) <= CONTACT_ALBEDO_GROUPS:
-            self._contact_back = [(np.tile(a.astype(np.float64), 2), (c.hit_matrix[:, group == g] @ irr[group == g])
-                                   .tocsr().astype(np.float32)) for g, a in enumerate(albedos)]
+            self._contact_back = [(np.tile(a.astype(np.float64), 2),
+                                   (c.hit_matrix[:, group == g] @ irr[group == g]).tocsr().astype(np.float32))
+                                  for g, a in enumerate(albedos)]
         else:
             self._contact_back = [(k, (c.hit_matrix @ sp.diags(c.hit_albedo[:, k].astype(np.float64)) @ irr)
                                    .tocsr().astype(np.float32)) for k in range(3)]
