@@ -136,13 +136,13 @@ def test_contact_light_per_albedo_equals_the_per_channel_fold(courtyard, cache, 
     sun = runner.suns[3]
     runner.estimator.update_sun(sun, force=True)
     comp = runner.compositor
-    assert all(isinstance(key, np.ndarray) for key, _ in comp._contact_back)
+    assert [len(columns) for columns, _, _ in comp._contact_back] == [6]       # one albedo, one fold
     comp.update_sun(sun, runner.estimator.terms)
     grouped = (comp.affected.copy(), comp.num[0].copy(), comp.num[1].copy())
     monkeypatch.setattr(shade, "CONTACT_ALBEDO_GROUPS", 0)
     runner.place(runner.overrides)
     comp = runner.compositor
-    assert [key for key, _ in comp._contact_back] == [0, 1, 2]
+    assert [list(columns) for columns, _, _ in comp._contact_back] == [[0, 3], [1, 4], [2, 5]]
     comp.update_sun(sun, runner.estimator.terms)
     np.testing.assert_array_equal(comp.affected, grouped[0])
     for got, want in zip(comp.num, grouped[1:]):

@@ -347,14 +347,21 @@ def solve_light(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direct_
     rho = np.asarray(albedo, dtype=np.float64)
     A = np.asarray(ambient_coef, dtype=np.float64)
     D = np.asarray(direct_coef, dtype=np.float64)
-    valid = (rho > tol.min_albedo) & np.isfinite(p) & np.isfinite(A) & np.isfinite(D)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        y = np.where(valid, np.pi * p / np.where(valid, rho, 1.0), 0.0)
+    y, valid = _observations(p, rho, A, D)
     coef = np.stack([A.T, D.T])
     bounce_cm = np.stack([np.asarray(bounce[0], np.float64).T, np.asarray(bounce[1], np.float64).T]) \
         if bounce is not None else None
     return _solve_channels(y.T, valid.T, coef, bounce_cm, mode=mode, ratio=ratio, robust=robust, start=start,
                            iterations=iterations)
+
+
+def _observations(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direct_coef: NDArray
+                  ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """``y = pi*P/rho`` (0 where unusable) and where a sample carries information in a channel
+    (albedo above ``tol.min_albedo``, everything finite); any layout, element by element."""
+    valid = (albedo > tol.min_albedo) & np.isfinite(pixels) & np.isfinite(ambient_coef) & np.isfinite(direct_coef)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(valid, np.pi * pixels / np.where(valid, albedo, 1.0), 0.0), valid
 
 
 def _solve_channels(y: NDArray, valid: NDArray, coef: NDArray, bounce: NDArray | None, *, mode: str,
@@ -526,11 +533,7 @@ class _Table:
         # ambient and direct coefficients, their bounce parts, y = pi*P/rho, valid
         cm = np.empty((18, len(idx)))
         cm[0:12] = self.coef.T
-        albedo, lin = self.albedo.T, np.asarray(linear, np.float64).T
-        valid = (albedo > tol.min_albedo) & np.isfinite(lin) & np.isfinite(cm[0:3]) & np.isfinite(cm[3:6])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cm[12:15] = np.where(valid, np.pi * lin / np.where(valid, albedo, 1.0), 0.0)
-        cm[15:18] = valid
+        cm[12:15], cm[15:18] = _observations(np.asarray(linear, np.float64).T, self.albedo.T, cm[0:3], cm[3:6])
         self.channels = cm
 
     def solver_inputs(self, sel: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray | None]:
@@ -547,10 +550,16 @@ class _Table:
         return _predict(*self.rows(sel), ambient, direct)
 
 
+def _irradiance(coef: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
+    """``ambient_coef*Pa + direct_coef*Pd``, (M, 3), from coefficient rows (M, 12)
+    (:meth:`Estimator.coefficients`)."""
+    return coef[:, 0:3] * np.asarray(ambient) + coef[:, 3:6] * np.asarray(direct)
+
+
 def _predict(albedo: NDArray, coef: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
     """Predicted linear pixels ``rho/pi * (ambient_coef*Pa + direct_coef*Pd)``, (M, 3), from
-    albedo (M, 3) and coefficient rows (M, 12) (:meth:`Estimator.coefficients`)."""
-    return albedo / np.pi * (coef[:, 0:3] * ambient + coef[:, 3:6] * direct)
+    albedo (M, 3) and coefficient rows (M, 12)."""
+    return albedo / np.pi * _irradiance(coef, ambient, direct)
 
 
 def _patch_albedo(albedo: NDArray, normal: NDArray, diffuse_mask: NDArray | None
@@ -613,10 +622,10 @@ class Estimator:
         self.pixel_index = np.flatnonzero(self.surface)[self.pool]   # flat image indices
         self.albedo = surf_albedo[self.pool].astype(np.float64)
         self.pixel_albedo = albedo[self.surface][self.pool].astype(np.float64)
-        self.patch_offsets = (np.arange(-1, 2)[:, None] * w + np.arange(-1, 2)[None, :]).ravel()
         # a patch as 27 flat indices (9 pixels x 3 channels) and its channel means as one product
         # (a reduction over the middle axis of (M, 9, 3) costs 15x more)
-        self._patch_channels = (self.patch_offsets[:, None] * 3 + np.arange(3)[None, :]).ravel()
+        offsets = (np.arange(-1, 2)[:, None] * w + np.arange(-1, 2)[None, :]).ravel()
+        self._patch_channels = (offsets[:, None] * 3 + np.arange(3)[None, :]).ravel()
         self._patch_mean = np.tile(np.eye(3), (9, 1)) / 9.0
         levels = np.arange(256, dtype=np.float32) / np.float32(255.0)
         in_range = (levels >= options.saturation[0]) & (levels <= options.saturation[1])
@@ -709,8 +718,7 @@ class Estimator:
                    table=None) -> NDArray[np.bool_]:
         """``Delta`` at pool samples: chromaticity of ``P/rho`` against the prediction of (Pa, Pd)."""
         albedo, coef = (table or self).rows(idx)
-        pred = coef[:, 0:3] * ambient + coef[:, 3:6] * direct
-        return difference_ok(linear, albedo, pred, self.opts.difference_deviation)
+        return difference_ok(linear, albedo, _irradiance(coef, ambient, direct), self.opts.difference_deviation)
 
     def _deviation(self, linear: NDArray, idx: NDArray) -> float:
         pred = self.predict(idx, self.state.ambient, self.state.direct)
@@ -975,9 +983,7 @@ class Estimator:
         if not ok.any():
             return np.nan, np.nan, 0
         sel = all_idx[ok]
-        coef = self.coefficients(sel)
-        irr = coef[:, 0:3] * np.asarray(ambient) + coef[:, 3:6] * np.asarray(direct)
-        pred = self.pixel_albedo[sel] / np.pi * irr          # each pixel with its own albedo
+        pred = _predict(self.pixel_albedo[sel], self.coefficients(sel), ambient, direct)   # each pixel's own albedo
         pred_codes = self.transfer.encode(pred) * 255.0
         obs = codes.reshape(-1, 3)[self.pixel_index[all_idx[ok]]] * 255.0
         err = (pred_codes - obs).ravel()

@@ -341,18 +341,20 @@ class Compositor:
         # static (the hits do not move): the light the objects send back to each contact pixel is hit
         # matrix x hit albedo x the probes' SH irradiance at the hits, folded into (contact pixels, probe
         # coefficients) matrices that a sun move multiplies by the probe sets, instead of evaluating the
-        # irradiance at every hit (~5 per pixel). Objects of a few albedos: one matrix per albedo (key:
-        # the albedo for the Pa and the Pd columns), all six columns in one pass; otherwise one per
-        # channel (key: the channel) with the albedo inside. float32: a third less to read.
+        # irradiance at every hit (~5 per pixel). Each fold is (columns of the six Pa, Pd outputs it
+        # gives, their scale, matrix): objects of a few albedos get one per albedo, all six columns in
+        # one pass scaled by the albedo; others one per channel (its Pa and Pd columns) with the albedo
+        # inside. float32: a third less to read.
         irr = probes.irradiance_operator(c.hit_position, c.hit_normal)
         albedos, group = np.unique(c.hit_albedo, axis=0, return_inverse=True)
         group = group.ravel()
         if len(albedos) <= CONTACT_ALBEDO_GROUPS:
-            self._contact_back = [(np.tile(a.astype(np.float64), 2),
+            self._contact_back = [(np.arange(6), np.tile(a.astype(np.float64), 2),
                                    (c.hit_matrix[:, group == g] @ irr[group == g]).tocsr().astype(np.float32))
                                   for g, a in enumerate(albedos)]
         else:
-            self._contact_back = [(k, (c.hit_matrix @ sp.diags(c.hit_albedo[:, k].astype(np.float64)) @ irr)
+            self._contact_back = [(np.array([k, 3 + k]), np.ones(2),
+                                   (c.hit_matrix @ sp.diags(c.hit_albedo[:, k].astype(np.float64)) @ irr)
                                    .tocsr().astype(np.float32)) for k in range(3)]
         # the surface pixels' offsets from the objects' centre, for the shadow candidates of a sun move
         self._rel = np.nan_to_num(pos - placed.centre, nan=1e30)
@@ -403,13 +405,10 @@ class Compositor:
         n_coef = len(self.probes.grid) * 9
         per_a = self.probes.per_ambient.reshape(n_coef, 3)
         per_d = self.probes.per_direct.reshape(n_coef, 3)
+        probe_sets = np.hstack([per_a, per_d]).astype(np.float32)
         back = np.zeros((len(self.contact_pixels), 6))
-        for key, m in self._contact_back:
-            if isinstance(key, np.ndarray):       # one albedo: (Pa, Pd) parts of all channels at once
-                back += matmul(m, np.hstack([per_a, per_d]).astype(np.float32)) * key
-            else:                                 # channel ``key``
-                back[:, [key, 3 + key]] = matmul(m, np.stack([per_a[:, key], per_d[:, key]], axis=1)
-                                                 .astype(np.float32))
+        for columns, scale, m in self._contact_back:
+            back[:, columns] += matmul(m, probe_sets[:, columns]) * scale
         back_a, back_d = back[:, :3], back[:, 3:]
         # and the sun on the hits the sun reaches
         hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
