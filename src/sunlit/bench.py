@@ -198,10 +198,12 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
         t0 = scene.frames.frames[0].time
         sun = sun_direction([t0], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
         est = make_estimator(scene, prep)
+        opts = est.opts
         est.update_sun(sun, force=True)
-        # a frame from the model itself: known light, known exposure
+        # a frame from the model itself: known light, exposed so that ~2 % of the surface saturates
+        # (at 2.5x this exposure two thirds would)
         srgb = Transfer("srgb")
-        pa, pd = np.array([0.1, 0.12, 0.16]), np.array([1.0, 0.96, 0.88])
+        pa, pd = np.array([0.04, 0.048, 0.064]), np.array([0.4, 0.384, 0.352])
         surface = np.isfinite(prep.camera.depth)
         h, w = surface.shape
         irr = est.model.terms(sun)["camera"].irradiance(pa, pd)
@@ -211,17 +213,23 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
         codes = codes.astype(np.float32)
         # warm up, then frames where the sun has not moved past the tolerance
         est.process(codes, sun)
-        test_only, derive = [], []
+        test_only, derive, used = [], [], []
         for k in range(n_frames):
             t = time.perf_counter()
             rec = est.process(codes, sun)
             (derive if rec["updated"] != "none" else test_only).append(time.perf_counter() - t)
-        # frames that must re-derive: the exposure jumps every frame (unknown to sunlit)
+        # frames that must re-derive: the exposure (of the linear light) jumps by a fifth every frame,
+        # unknown to sunlit, and stays below saturation, so that each derivation has its 2000 samples;
+        # each frame is made just before it is timed, as a decoder's output would be
         for k in range(n_frames):
-            c = (np.rint(np.clip(codes * (1.3 if k % 2 else 0.8), 0, 1) * 255.0) / 255.0).astype(np.float32)
+            c = (np.rint(srgb.encode(lin * (0.95 if k % 2 else 0.8)) * 255.0) / 255.0).astype(np.float32)
             t = time.perf_counter()
             rec = est.process(c, sun)
-            (derive if rec["updated"] != "none" else test_only).append(time.perf_counter() - t)
+            if rec["updated"] != "none":
+                derive.append(time.perf_counter() - t)
+                used.append(rec["samples_lit"] + rec["samples_shadow"])
+            else:
+                test_only.append(time.perf_counter() - t)
         # baseline: plain least squares over every accepted pixel of the frame
         base = []
         all_idx = np.arange(len(est.pool))
@@ -246,11 +254,16 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
     print(f"estimate per frame at {config['width']}x{config['height']} (decoding excluded), median over frames:")
     print(f"  test passes, no derivation : {med['test_only_ms']:7.2f} ms  ({len(test_only)} frames)")
     print(f"  test fails, derivation     : {med['derivation_ms']:7.2f} ms  ({len(derive)} frames; target <= 5 ms)")
+    if used:
+        print(f"    samples in a derivation: {opts.derivation_samples} drawn, median {statistics.median(used):.0f} "
+              f"used after Delta and the region pass")
     print(f"  baseline: plain LSQ over all accepted pixels: {med['baseline_full_lsq_ms']:7.2f} ms")
     print(f"sun-move update (sun visibility, kappa, b_a, b_d): {med['sun_move_ms']:7.1f} ms "
           f"({len(moves)} updates; target <= 500 ms)")
     result = {"benchmark": "estimate", "config": config, "medians": med, "frames": {"test_only": len(test_only),
-              "derivation": len(derive)}, "machine": platform.platform(), "cpus": __import__("os").cpu_count()}
+              "derivation": len(derive)}, "derivation_samples": opts.derivation_samples,
+              "derivation_samples_used_median": statistics.median(used) if used else None,
+              "machine": platform.platform(), "cpus": __import__("os").cpu_count()}
     if out is not None:
         from .io.atomic import write_text
 

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .masks import difference_ok, penumbra_ok, saturation_ok
+from .masks import chromaticity_matches, difference_ok, observed_chromaticity, penumbra_ok, saturation_ok
 from .tolerances import tol
 
 TUKEY_C = 4.685
@@ -116,61 +116,61 @@ class LightEstimate:
     outliers: NDArray[np.int64] = field(default_factory=lambda: np.zeros(3, np.int64))
 
 
-def _wls(rows: NDArray, rows_t: NDArray, w: NDArray) -> NDArray:
-    """Non-negative weighted least squares in one or two unknowns, per channel.
+def _wls(g: NDArray, k: int) -> NDArray:
+    """Non-negative weighted least squares in one or two unknowns, per channel, from the
+    weighted sums of the column products.
 
     Parameters
     ----------
-    rows : (C, K+1, M) float
-        Per channel, the K coefficient columns and then the observations ``y``.
-    rows_t : (C, M, K+1) float
-        The same, transposed (contiguous, for the batched product).
-    w : (C, M) float
+    g : (C, P) float
+        Per channel, ``sum(w*a*a), sum(w*a*y)`` (one unknown) or ``sum(w*a*a), sum(w*a*d),
+        sum(w*d*d), sum(w*a*y), sum(w*d*y), sum(w*y*y)`` (two).
 
     Returns
     -------
-    (K, C) float64
-
-    Called by :func:`robust_fit` with floating-point warnings silenced.
+    (k, C) float64
     """
-    k = rows.shape[1] - 1
-    g = np.matmul(rows[:, :k] * w[:, None, :], rows_t)      # (C, K, K+1): sums of w * col_i * [col_j, y]
     if k == 1:
-        den, num = g[:, 0, 0], g[:, 0, 1]
+        den, num = g[:, 0], g[:, 1]
         return np.maximum(np.where(den > 0, num / den, 0.0), 0.0)[None, :]
     # three 2x2 systems: plain floats are ten times faster than numpy on arrays of three
     out = []
-    for c, ((saa, sad, sya), (_, sdd, syd)) in enumerate(g.tolist()):
+    for saa, sad, sdd, sya, syd, syy in g.tolist():
         det = saa * sdd - sad * sad
         if det > 1e-12 * max(saa * sdd, 1e-300):
             xa, xd = (sdd * sya - sad * syd) / det, (saa * syd - sad * sya) / det
             if xa >= 0 and xd >= 0:
                 out.append((xa, xd))
                 continue
-        # the constrained optimum lies on an axis
+        # the constrained optimum lies on an axis: the one of the smaller weighted cost
         only_a = max(sya / saa, 0.0) if saa > 0 else 0.0
         only_d = max(syd / sdd, 0.0) if sdd > 0 else 0.0
-        a, d, y = rows[c, 0], rows[c, 1], rows[c, 2]
-        cost_a = float(np.sum(w[c] * (y - only_a * a) ** 2))
-        cost_d = float(np.sum(w[c] * (y - only_d * d) ** 2))
+        cost_a = syy - 2.0 * only_a * sya + only_a * only_a * saa
+        cost_d = syy - 2.0 * only_d * syd + only_d * only_d * sdd
         out.append((only_a, 0.0) if cost_a <= cost_d else (0.0, only_d))
     x = np.array(out).T
     return x if np.isfinite(x).all() else np.nan_to_num(x)
 
 
-def _row_median(values: NDArray, valid: NDArray | None = None) -> NDArray:
+def _row_median(values: NDArray, valid: NDArray | None = None, *, finite: bool = False) -> NDArray:
     """Median along the last axis, per row (a channel's samples); where ``valid`` is given and
     not all true, of the valid ones (the lower middle), 0 for a row without any.
 
-    A sort of contiguous rows: twice as fast as ``np.median`` along axis 0 of (M, C).
+    ``finite=True``: the caller knows there is no NaN (NaN in, NaN out otherwise, as
+    ``np.median``). Long rows by a partition (twice as fast as a sort, which short ones take).
     """
     m = values.shape[-1]
     if m == 0:
         return np.zeros(values.shape[:-1])
     if valid is None or valid.all():
-        s = np.sort(values, axis=-1)
-        out = 0.5 * (s[..., (m - 1) // 2] + s[..., m // 2])
-        return np.where(np.isnan(s[..., -1]), np.nan, out)     # as np.median: NaN in, NaN out
+        h = m // 2
+        if m < 512:
+            p = np.sort(values, axis=-1)
+            out = 0.5 * (p[..., (m - 1) // 2] + p[..., h])
+            return out if finite else np.where(np.isnan(p[..., -1]), np.nan, out)
+        p = np.partition(values, h, axis=-1)
+        out = p[..., h] if m % 2 else 0.5 * (p[..., :h].max(axis=-1) + p[..., h])
+        return out if finite else np.where(np.isnan(values).any(axis=-1), np.nan, out)
     s = np.sort(np.where(valid, values, np.inf), axis=-1)
     n = valid.sum(axis=-1)
     k = np.maximum((n - 1) // 2, 0)
@@ -243,11 +243,15 @@ def robust_fit(y: NDArray, cols: list[NDArray], *, valid: NDArray | None = None,
 
 @np.errstate(divide="ignore", invalid="ignore")     # guarded where it matters (det, fac, empty classes)
 def _irls(y: NDArray, x_cols: NDArray, unc: NDArray | None, valid: NDArray, *, robust: bool = True,
-          start: NDArray | None = None, iterations: int | None = None) -> tuple[NDArray, NDArray, NDArray]:
+          start: NDArray | None = None, iterations: int | None = None, rescale: bool = True
+          ) -> tuple[NDArray, NDArray, NDArray]:
     """:func:`robust_fit` channel-major: ``y``, ``valid`` (C, M); ``x_cols``, ``unc`` (K, C, M).
+    ``rescale=False`` starts at ``start`` as it is (a fit of the same frame: no exposure change).
 
-    Channel-major so that each channel's samples are contiguous for the sorts
-    and the products; the inputs are not modified.
+    Channel-major so that each channel's samples are contiguous for the medians
+    and the products. The products of the normal equations are formed once, so
+    a step's weighted sums are one batched product with its weights, and one
+    more gives its prediction and the bounce part of it. The inputs are not modified.
     """
     every = bool(valid.all())
     yt = y if every else np.where(valid, y, 0.0)
@@ -255,64 +259,90 @@ def _irls(y: NDArray, x_cols: NDArray, unc: NDArray | None, valid: NDArray, *, r
         x_cols = np.where(valid, x_cols, 0.0)
         unc = np.where(valid, unc, 0.0) if unc is not None else None
     mask = None if every else valid
-    level = np.maximum(_row_median(np.abs(yt), mask), 1e-12)[:, None]
-    noise2 = (np.abs(yt) + 0.05 * level) ** 2          # relative errors: noise grows with the signal
-    vw = valid.astype(np.float64)
-    rows = np.concatenate([x_cols, yt[None]]).transpose(1, 0, 2).copy()         # (C, K+1, M)
-    rows_t = rows.transpose(0, 2, 1).copy()
-    plain = vw / noise2
-
-    def combine(x, parts):
-        out = x[0][:, None] * parts[0]
-        for xi, p in zip(x[1:], parts[1:]):
-            out += xi[:, None] * p
-        return out
-
+    k, (c, m) = len(x_cols), yt.shape
+    noise2 = np.abs(yt)
+    level = np.maximum(_row_median(noise2, mask, finite=True), 1e-12)[:, None]
+    noise2 += 0.05 * level
+    np.square(noise2, out=noise2)                      # relative errors: noise grows with the signal
+    vw = None if every else valid.astype(np.float64)
+    plain = np.divide(1.0 if vw is None else vw, noise2)
     floor = 0.05 * level
+    # the columns (C, K, M) and after them the bounce parts times their uncertainty
+    nb = k if unc is not None else 0
+    cols = np.empty((c, k + nb, m))
+    cols[:, :k] = x_cols.transpose(1, 0, 2)
+    if nb:
+        np.multiply(unc.transpose(1, 0, 2), BOUNCE_UNCERTAINTY, out=cols[:, k:])
+    # a*a (a*d, d*d), a*y (d*y), y*y: what the weighted sums of :func:`_wls` are of
+    pairs = [(0, 0), (0, 1), (1, 1)] if k == 2 else [(0, 0)]
+    prods = np.empty((c, len(pairs) + k + 1, m))
+    for n, (i, j) in enumerate(pairs):
+        np.multiply(cols[:, i], cols[:, j], out=prods[:, n])
+    for i in range(k):
+        np.multiply(cols[:, i], yt, out=prods[:, len(pairs) + i])
+    np.square(yt, out=prods[:, -1])
+    xm = np.zeros((c, 2 if nb else 1, k + nb))
 
-    def weights(x):                                  # in place: a handful of (C, M) temporaries less
-        if unc is None:
-            return plain
-        b = combine(x, unc)
-        b *= BOUNCE_UNCERTAINTY
-        np.square(b, out=b)
-        b += noise2
-        return np.divide(vw, b, out=b)
+    def predict(x):                                  # (C, 1 or 2, M): the prediction and its bounce part
+        xm[:, 0, :k] = x.T
+        if nb:
+            xm[:, 1, k:] = x.T
+        return np.matmul(xm, cols)
 
-    def residual(x):
-        pred = combine(x, x_cols)
+    def residual(pb):                                # relative to the prediction (floored)
+        pred = pb[:, 0]
         den = np.abs(pred)
         np.maximum(den, floor, out=den)
-        np.subtract(yt, pred, out=pred)
-        return np.divide(pred, den, out=pred)
+        r = np.subtract(yt, pred)
+        return np.divide(r, den, out=r)
+
+    def fit(pb, tukey):                              # the weights, in tukey's array: biweight / variance
+        if not nb:
+            w = np.multiply(plain, tukey, out=tukey)
+        else:
+            var = pb[:, 1]
+            np.square(var, out=var)
+            var += noise2
+            w = np.divide(tukey, var, out=tukey)
+            if vw is not None:
+                w *= vw
+        return _wls(np.matmul(prods, w[:, :, None])[:, :, 0], k)
+
+    def scale_of(r):                                 # 1.4826 MAD (the residuals are finite)
+        med = _row_median(r, mask, finite=True)
+        return 1.4826 * _row_median(np.abs(r - med[:, None]), mask, finite=True)
 
     if not robust:
-        x = _wls(rows, rows_t, weights(np.zeros((len(x_cols), yt.shape[0]))))
-        r = residual(x)
-        med = _row_median(r, mask)
-        return x, 1.4826 * _row_median(np.abs(r - med[:, None]), mask), np.zeros(yt.shape[0], np.int64)
+        x = fit(predict(np.zeros((k, c))), np.ones((c, m)))
+        return x, scale_of(residual(predict(x))), np.zeros(c, np.int64)
     if start is not None and np.all(np.isfinite(start)) and np.any(np.asarray(start) > 0):
-        s0 = np.asarray(start, np.float64).reshape(len(x_cols), -1)
-        ratio = yt / combine(s0, x_cols)
-        fac = _row_median(ratio, valid & np.isfinite(ratio) & (ratio > 0))
-        x = s0 * np.where(fac > 0, fac, 1.0)[None, :]
+        x = np.asarray(start, np.float64).reshape(k, -1)
+        if rescale:
+            ratio = yt / predict(x)[:, 0]
+            fac = _row_median(ratio, valid & np.isfinite(ratio) & (ratio > 0))
+            x = x * np.where(fac > 0, fac, 1.0)[None, :]
     else:
         x = _median_start(yt, x_cols, valid)
-    tukey = vw
-    scale = np.full(yt.shape[0], MIN_SCALE)
+    scale = np.full(c, MIN_SCALE)
+    rejected = np.zeros((c, m), bool)
     for it in range(iterations or IRLS_ITERATIONS):
-        r = residual(x)
+        pb = predict(x)
+        r = residual(pb)
         if it < 2:   # the scale settles with the first fits; later steps keep it (and save two medians)
-            med = _row_median(r, mask)
-            scale = np.maximum(1.4826 * _row_median(np.abs(r - med[:, None]), mask), MIN_SCALE)
-        u2 = (r * (1.0 / (TUKEY_C * scale))[:, None]) ** 2
-        tukey = np.maximum(1.0 - u2, 0.0) ** 2            # the biweight; the weights hold ``valid``
-        x_new = _wls(rows, rows_t, weights(x) * tukey)
-        done = bool(np.all(np.abs(x_new - x) <= IRLS_TOLERANCE * np.abs(x) + 1e-12))
+            scale = np.maximum(scale_of(r), MIN_SCALE)
+        t = np.multiply(r, (1.0 / (TUKEY_C * scale))[:, None], out=r)      # Tukey's biweight, in place
+        np.square(t, out=t)
+        np.subtract(1.0, t, out=t)
+        np.maximum(t, 0.0, out=t)
+        np.square(t, out=t)
+        rejected = np.less_equal(t, 0.0, out=rejected)
+        x_new = fit(pb, t)
+        done = all(abs(a - b) <= IRLS_TOLERANCE * abs(b) + 1e-12
+                   for ra, rb in zip(x_new.tolist(), x.tolist()) for a, b in zip(ra, rb))
         x = x_new
         if done:
             break
-    return x, scale, np.sum(valid & (tukey <= 0), axis=1)
+    return x, scale, np.sum(valid & rejected, axis=1)
 
 
 def solve_light(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direct_coef: NDArray, *,
@@ -366,31 +396,33 @@ def _observations(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direc
 
 def _solve_channels(y: NDArray, valid: NDArray, coef: NDArray, bounce: NDArray | None, *, mode: str,
                     ratio: NDArray | None, robust: bool = True, start: tuple[NDArray, NDArray] | None = None,
-                    iterations: int | None = None) -> LightEstimate:
+                    iterations: int | None = None, rescale: bool = True) -> LightEstimate:
     """:func:`solve_light` channel-major: ``y = pi*P/rho`` and ``valid`` (C, M); ``coef`` = the
-    ambient and direct coefficients (2, C, M); ``bounce`` their ``b_a``, ``b_d`` parts (2, C, M)."""
+    ambient and direct coefficients (2, C, M); ``bounce`` their ``b_a``, ``b_d`` parts (2, C, M);
+    ``rescale``: see :func:`_irls`."""
+    fit = dict(robust=robust, iterations=iterations, rescale=rescale)
     pa0 = np.asarray(start[0], np.float64) if start is not None else None
     pd0 = np.asarray(start[1], np.float64) if start is not None else None
     r = np.asarray(ratio, np.float64)[:, None] if ratio is not None else None
     a, d = coef
     if mode == "both":
-        x, scale, nout = _irls(y, coef, bounce, valid, robust=robust, iterations=iterations,
+        x, scale, nout = _irls(y, coef, bounce, valid, **fit,
                                start=None if pa0 is None else np.stack([pa0, pd0]))
         pa, pd = x
     elif mode == "no_sun":
-        x, scale, nout = _irls(y, coef[:1], None if bounce is None else bounce[:1], valid, robust=robust,
-                               iterations=iterations, start=None if pa0 is None else pa0[None])
+        x, scale, nout = _irls(y, coef[:1], None if bounce is None else bounce[:1], valid, **fit,
+                               start=None if pa0 is None else pa0[None])
         pa, pd = x[0], np.zeros(3)
     elif mode == "ratio_direct":
         unc = None if bounce is None else (bounce[0] + r * bounce[1])[None]
-        x, scale, nout = _irls(y, (a + r * d)[None], unc, valid, robust=robust, iterations=iterations,
+        x, scale, nout = _irls(y, (a + r * d)[None], unc, valid, **fit,
                                start=None if pa0 is None else pa0[None])
         pa = x[0]
         pd = r[:, 0] * pa
     else:
         safe = np.where(r > 0, r, 1.0)
         unc = None if bounce is None else (bounce[0] / safe + bounce[1])[None]
-        x, scale, nout = _irls(y, (a / safe + d)[None], unc, valid, robust=robust, iterations=iterations,
+        x, scale, nout = _irls(y, (a / safe + d)[None], unc, valid, **fit,
                                start=None if pd0 is None else pd0[None])
         pd = x[0]
         pa = np.where(r[:, 0] > 0, pd / safe[:, 0], 0.0)
@@ -524,8 +556,9 @@ class _Table:
     """
 
     def __init__(self, est: "Estimator", idx: NDArray, linear: NDArray):
+        self.max_difference = est.opts.difference_deviation
         self.coef = est.coefficients(idx)        # (M, 12): ambient, direct, their bounce parts
-        self.albedo = est.albedo[idx]
+        self.albedo = np.take(est.albedo, idx, axis=0)   # rows by np.take: 3x faster than est.albedo[idx]
         self.bounce = est.terms.ambient_bounce is not None
         self.lit = est.lit[idx]
         self.region_of_pool = est.region_of_pool[idx]
@@ -535,6 +568,7 @@ class _Table:
         cm[0:12] = self.coef.T
         cm[12:15], cm[15:18] = _observations(np.asarray(linear, np.float64).T, self.albedo.T, cm[0:3], cm[3:6])
         self.channels = cm
+        self.chromaticity = observed_chromaticity(linear, self.albedo)   # what each Delta compares
 
     def solver_inputs(self, sel: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray | None]:
         """``y``, ``valid`` (C, M), the coefficients and their bounce parts (2, C, M) of samples ``sel``."""
@@ -544,10 +578,16 @@ class _Table:
 
     def rows(self, sel: NDArray) -> tuple[NDArray, NDArray]:
         """Albedo (M, 3) and coefficient rows (M, 12) of samples ``sel`` of the table."""
-        return self.albedo[sel], self.coef[sel]
+        return np.take(self.albedo, sel, axis=0), np.take(self.coef, sel, axis=0)
 
     def predict(self, sel: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
         return _predict(*self.rows(sel), ambient, direct)
+
+    def difference(self, sel: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.bool_]:
+        """``Delta`` at samples ``sel`` of the table against the prediction of (Pa, Pd)."""
+        q, total = self.chromaticity
+        return chromaticity_matches(q[sel], total[sel], _irradiance(np.take(self.coef, sel, axis=0), ambient, direct),
+                                    self.max_difference)
 
 
 def _irradiance(coef: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
@@ -639,8 +679,9 @@ class Estimator:
         self.kappa: NDArray[np.bool_] | None = None
         block = max(4, int(round(min(h, w) / REGIONS_ACROSS)))
         rows, cols = np.divmod(self.pixel_index, w)
-        self.region_of_pool = (rows // block) * (-(-w // block)) + cols // block
         n_regions = (-(-h // block)) * (-(-w // block))
+        self.region_of_pool = ((rows // block) * (-(-w // block)) + cols // block).astype(
+            np.uint16 if n_regions <= 2 ** 16 else np.int64)
         self.region_hist = np.full(n_regions, np.nan)
         self.region_hist_frame = np.full(n_regions, -10 ** 9, dtype=np.int64)
 
@@ -669,11 +710,11 @@ class Estimator:
     def coefficients(self, idx: NDArray) -> NDArray[np.float32]:
         """Coefficient rows of pool samples ``idx``, (M, 12): ambient, direct, and their bounce
         parts (:attr:`LightTerms.table`; one gather, nothing copied on a sun move)."""
-        return self.terms.table[self.pool[idx]]
+        return np.take(self.terms.table, self.pool[idx], axis=0)
 
     def rows(self, idx: NDArray) -> tuple[NDArray, NDArray]:
         """Albedo (M, 3) and coefficient rows (M, 12) of pool samples ``idx``."""
-        return self.albedo[idx], self.coefficients(idx)
+        return np.take(self.albedo, idx, axis=0), self.coefficients(idx)
 
     def predict(self, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
         """Predicted linear pixels of pool samples ``idx`` for ``Pa``, ``Pd``, (M, 3)."""
@@ -693,8 +734,7 @@ class Estimator:
 
         The linear pixels are NaN where ``delta`` fails (a saturated code has no known value).
         """
-        codes = np.take(codes_flat.reshape(-1),
-                        self.pixel_index[idx][:, None] * 3 + self._patch_channels[None, :])   # (M, 27)
+        codes = codes_flat.reshape(-1)[(self.pixel_index[idx] * 3)[:, None] + self._patch_channels]   # (M, 27)
         probe = codes.reshape(-1)[:256] * 255.0
         if np.all(np.abs(probe - np.rint(probe)) < 1e-3):     # 8-bit codes (checked on a few): tables
             q = (codes * 255.0 + 0.5).astype(np.intp)
@@ -714,10 +754,29 @@ class Estimator:
             ok &= diff
         return ok, counts, linear, codes[:, 12:15]
 
-    def difference(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray,
-                   table=None) -> NDArray[np.bool_]:
+    def _accept_drawn(self, codes_flat: NDArray, idx: NDArray, exposure_scale: float, want: int
+                      ) -> tuple[NDArray, dict, NDArray, NDArray]:
+        """:meth:`_accept` of the drawn candidates ``idx`` in order, as far as it takes to accept
+        ``want`` of them (or all): reading the frame's patches is most of the acceptance's time,
+        and most frames accept nearly every candidate. Returns the arrays of the candidates looked at."""
+        n = min(want, len(idx))
+        parts = [self._accept(codes_flat, idx[:n], exposure_scale)]
+        got = int(parts[0][0].sum())
+        while got < want and n < len(idx):
+            rate = max(got / n, 0.05)          # the next batch from the acceptance rate so far
+            m = min(len(idx), n + int((want - got) / rate * 1.2) + 32)
+            parts.append(self._accept(codes_flat, idx[n:m], exposure_scale))
+            got += int(parts[-1][0].sum())
+            n = m
+        if len(parts) == 1:
+            return parts[0]
+        ok, counts, linear, centre = zip(*parts)
+        return (np.concatenate(ok), {k: sum(c[k] for c in counts) for k in counts[0]}, np.concatenate(linear),
+                np.concatenate(centre))
+
+    def difference(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.bool_]:
         """``Delta`` at pool samples: chromaticity of ``P/rho`` against the prediction of (Pa, Pd)."""
-        albedo, coef = (table or self).rows(idx)
+        albedo, coef = self.rows(idx)
         return difference_ok(linear, albedo, _irradiance(coef, ambient, direct), self.opts.difference_deviation)
 
     def _deviation(self, linear: NDArray, idx: NDArray) -> float:
@@ -743,23 +802,26 @@ class Estimator:
 
     def _solve(self, table: _Table, sel: NDArray, mode: str, start: tuple[NDArray, NDArray] | None = None,
                iterations: int = IRLS_ITERATIONS) -> LightEstimate:
+        """A robust fit of samples ``sel`` of the table, from ``start`` (this frame's first pass,
+        taken as it is) or else the last estimate (rescaled to this frame's exposure)."""
+        rescale = start is None
         if start is None and self.state.ambient is not None:
             start = (self.state.ambient, self.state.direct)
         y, valid, coef, bounce = table.solver_inputs(sel)
         return _solve_channels(y, valid, coef, bounce, mode=mode, ratio=self.state.ratio, start=start,
-                               iterations=iterations)
+                               iterations=iterations, rescale=rescale)
 
-    def _delta_pass(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray,
-                    table=None) -> tuple[NDArray[np.bool_], list[str]]:
+    def _delta_pass(self, table: _Table, sel: NDArray, ambient: NDArray, direct: NDArray
+                    ) -> tuple[NDArray[np.bool_], list[str]]:
         """``Delta`` against (Pa, Pd) per class, except where it rejects most of a class.
 
         Delta is there for people and cars, a minority: when it rejects most
         of a class, the reference no longer fits this frame's light (a cloud,
         a change of colour) and the robust solver decides for that class instead.
         """
-        diff = self.difference(linear, idx, ambient, direct, table)
-        lit = (table or self).lit[idx]
-        keep = np.ones(len(idx), bool)
+        diff = table.difference(sel, ambient, direct)
+        lit = table.lit[sel]
+        keep = np.ones(len(sel), bool)
         bypassed = []
         for name, cls in (("lit", lit), ("shadow", ~lit)):
             rejected = cls & ~diff
@@ -778,11 +840,17 @@ class Estimator:
             rel = rel.mean(axis=1) if (pred > 0).all() else np.nanmean(np.where(pred > 0, rel, np.nan), axis=1)
         region = t.region_of_pool[sel]
         good = np.isfinite(rel)
-        order = np.lexsort((rel[good], region[good]))
-        reg_sorted, rel_sorted = region[good][order], rel[good][order]
+        # by region, and by rel within one (the order of equal rel does not matter): a value sort
+        # and a stable radix sort of the 16-bit region ids, four times faster than np.lexsort
+        rel, region = rel[good], region[good]
+        order = np.argsort(rel)
+        order = order[np.argsort(region[order], kind="stable")]
+        reg_sorted, rel_sorted = region[order], rel[order]
+        if not len(reg_sorted):
+            return reg_sorted, rel_sorted, np.zeros(0, bool)
         lit_sorted = t.lit[sel][good][order]
-        start = np.flatnonzero(np.r_[True, reg_sorted[1:] != reg_sorted[:-1]])   # the runs of one region
-        uniq, count = reg_sorted[start], np.diff(start, append=len(reg_sorted))
+        start = np.concatenate(([0], np.flatnonzero(reg_sorted[1:] != reg_sorted[:-1]) + 1))  # one region's run
+        uniq, count = reg_sorted[start], np.diff(np.concatenate((start, [len(reg_sorted)])))
         enough = count >= 3
         med = rel_sorted[start[enough] + (count[enough] - 1) // 2]
         lit_share = (np.add.reduceat(lit_sorted.astype(float), start)[enough] / count[enough] if len(start)
@@ -872,7 +940,8 @@ class Estimator:
         n_cand = int(CANDIDATE_FACTOR * want) if len(self.candidates) else 0
         idx = self.candidates[self.rng.integers(0, len(self.candidates), size=n_cand)] if n_cand \
             else np.zeros(0, np.int64)
-        ok, counts, linear, centre = self._accept(codes_flat, idx, scale)
+        ok, counts, linear, centre = self._accept_drawn(codes_flat, idx, scale, want)
+        idx = idx[:len(ok)]
         rec.update(counts)
         marks = _SampleMarks(idx)
         # candidates are drawn off the penumbra: report how much of the usable view kappa takes out
@@ -919,7 +988,7 @@ class Estimator:
         table = _Table(self, idx[derive], lin)
         sel = np.arange(len(derive))            # indices into the table
         if have:
-            keep, bypassed = self._delta_pass(lin, sel, self.state.ambient, self.state.direct, table)
+            keep, bypassed = self._delta_pass(table, sel, self.state.ambient, self.state.direct)
             mode1, _ = self._mode(table.lit[keep], below)
             if mode1 == mode:
                 sel = sel[keep]
@@ -927,7 +996,7 @@ class Estimator:
         first = self._solve(table, sel, mode, iterations=FIRST_PASS_ITERATIONS)
         # pass 2: Delta against this frame's own first fit, and without the image regions that
         # disagree with it; one refit
-        keep = self.difference(lin[sel], sel, first.ambient, first.direct, table)
+        keep = table.difference(sel, first.ambient, first.direct)
         rec["rejected_difference"] = int((~keep).sum())
         mode2, status2 = self._mode(table.lit[sel[keep]], below)
         if mode2 is not None:

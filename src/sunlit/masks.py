@@ -67,14 +67,26 @@ def difference_ok(pixels: NDArray, albedo: NDArray, predicted_irradiance: NDArra
     predicted_irradiance : (M, 3) float
         ``ambient*Pa + direct*Pd`` of the last estimate; ``q^`` its chromaticity.
     """
+    return chromaticity_matches(*observed_chromaticity(pixels, albedo), predicted_irradiance, max_deviation)
+
+
+def observed_chromaticity(pixels: NDArray, albedo: NDArray) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The ``q`` of :func:`difference_ok`, (M, 3), and the sum of ``P/rho`` it was divided by, (M,):
+    what a set of samples compares against each prediction."""
     v = np.asarray(pixels, np.float64)
-    p = np.asarray(predicted_irradiance, np.float64)
-    ones = np.ones(3)
     with np.errstate(divide="ignore", invalid="ignore"):
         v = v / np.asarray(albedo)
         # chromaticity() inline: sums as products and a max over three columns (3x faster per frame)
-        total, total_hat = v @ ones, p @ ones
-        q = v / total[..., None]
+        total = v @ np.ones(3)
+        return v / total[..., None], total
+
+
+def chromaticity_matches(q: NDArray, total: NDArray, predicted_irradiance: NDArray,
+                         max_deviation: float) -> NDArray[np.bool_]:
+    """:func:`difference_ok` from :func:`observed_chromaticity`."""
+    p = np.asarray(predicted_irradiance, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        total_hat = p @ np.ones(3)
         q_hat = p / total_hat[..., None]
         dev = np.abs(q - q_hat) / q_hat
         dev = np.maximum(np.maximum(dev[..., 0], dev[..., 1]), dev[..., 2])
