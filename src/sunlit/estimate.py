@@ -16,6 +16,8 @@ reweighted least-squares. Communications in Statistics 6(9).
 
 from __future__ import annotations
 
+import math
+import sys
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -116,40 +118,48 @@ class LightEstimate:
     outliers: NDArray[np.int64] = field(default_factory=lambda: np.zeros(3, np.int64))
 
 
-def _wls(g: NDArray, k: int) -> NDArray:
+def _wls(g: list, k: int) -> list[tuple[float, ...]]:
     """Non-negative weighted least squares in one or two unknowns, per channel, from the
     weighted sums of the column products.
 
     Parameters
     ----------
-    g : (C, P) float
+    g : (C, P, 1) nested list
         Per channel, ``sum(w*a*a), sum(w*a*y)`` (one unknown) or ``sum(w*a*a), sum(w*a*d),
         sum(w*d*d), sum(w*a*y), sum(w*d*y), sum(w*y*y)`` (two).
 
     Returns
     -------
-    (k, C) float64
+    (C, k) nested list of floats: the solution per channel (NaN as 0, as ``np.nan_to_num``).
+
+    Plain floats: ten times faster than numpy on arrays of three.
     """
-    if k == 1:
-        den, num = g[:, 0], g[:, 1]
-        return np.maximum(np.where(den > 0, num / den, 0.0), 0.0)[None, :]
-    # three 2x2 systems: plain floats are ten times faster than numpy on arrays of three
     out = []
-    for saa, sad, sdd, sya, syd, syy in g.tolist():
+    if k == 1:
+        for (saa,), (sya,), _ in g:
+            out.append((_finite(max(sya / saa, 0.0)) if saa > 0 else 0.0,))
+        return out
+    for (saa,), (sad,), (sdd,), (sya,), (syd,), (syy,) in g:
         det = saa * sdd - sad * sad
         if det > 1e-12 * max(saa * sdd, 1e-300):
             xa, xd = (sdd * sya - sad * syd) / det, (saa * syd - sad * sya) / det
             if xa >= 0 and xd >= 0:
-                out.append((xa, xd))
+                out.append((_finite(xa), _finite(xd)))
                 continue
         # the constrained optimum lies on an axis: the one of the smaller weighted cost
         only_a = max(sya / saa, 0.0) if saa > 0 else 0.0
         only_d = max(syd / sdd, 0.0) if sdd > 0 else 0.0
         cost_a = syy - 2.0 * only_a * sya + only_a * only_a * saa
         cost_d = syy - 2.0 * only_d * syd + only_d * only_d * sdd
-        out.append((only_a, 0.0) if cost_a <= cost_d else (0.0, only_d))
-    x = np.array(out).T
-    return x if np.isfinite(x).all() else np.nan_to_num(x)
+        out.append((_finite(only_a), 0.0) if cost_a <= cost_d else (0.0, _finite(only_d)))
+    return out
+
+
+def _finite(v: float) -> float:
+    """``np.nan_to_num`` of one float."""
+    if math.isfinite(v):
+        return v
+    return 0.0 if math.isnan(v) else math.copysign(sys.float_info.max, v)
 
 
 def _row_median(values: NDArray, valid: NDArray | None = None, *, finite: bool = False) -> NDArray:
@@ -169,7 +179,7 @@ def _row_median(values: NDArray, valid: NDArray | None = None, *, finite: bool =
             out = 0.5 * (p[..., (m - 1) // 2] + p[..., h])
             return out if finite else np.where(np.isnan(p[..., -1]), np.nan, out)
         p = np.partition(values, h, axis=-1)
-        out = p[..., h] if m % 2 else 0.5 * (p[..., :h].max(axis=-1) + p[..., h])
+        out = p[..., h] if m % 2 else 0.5 * (np.maximum.reduce(p[..., :h], axis=-1) + p[..., h])
         return out if finite else np.where(np.isnan(values).any(axis=-1), np.nan, out)
     s = np.sort(np.where(valid, values, np.inf), axis=-1)
     n = valid.sum(axis=-1)
@@ -241,12 +251,34 @@ def robust_fit(y: NDArray, cols: list[NDArray], *, valid: NDArray | None = None,
     return _irls(y, x_cols, unc, valid, robust=robust, start=start, iterations=iterations)
 
 
+def _design(y: NDArray, x_cols: NDArray, unc: NDArray | None) -> NDArray[np.float64]:
+    """What the IRLS steps multiply, (C, K [+ K] + P, M), from ``y`` (C, M) and the columns and
+    their bounce parts (K, C, M), each 0 where a sample is not valid: per channel the columns,
+    the bounce parts times their uncertainty, then the products that the weighted sums of
+    :func:`_wls` are of (a*a, a*d, d*d, a*y, d*y, y*y; or a*a, a*y, y*y)."""
+    k, (c, m) = len(x_cols), y.shape
+    nb = k if unc is not None else 0
+    pairs = [(0, 0), (0, 1), (1, 1)] if k == 2 else [(0, 0)]
+    out = np.empty((c, k + nb + len(pairs) + k + 1, m))
+    out[:, :k] = x_cols.transpose(1, 0, 2)
+    if nb:
+        np.multiply(unc.transpose(1, 0, 2), BOUNCE_UNCERTAINTY, out=out[:, k:k + nb])
+    cols, prods = out[:, :k], out[:, k + nb:]
+    for n, (i, j) in enumerate(pairs):
+        np.multiply(cols[:, i], cols[:, j], out=prods[:, n])
+    for i in range(k):
+        np.multiply(cols[:, i], y, out=prods[:, len(pairs) + i])
+    np.square(y, out=prods[:, -1])
+    return out
+
+
 @np.errstate(divide="ignore", invalid="ignore")     # guarded where it matters (det, fac, empty classes)
 def _irls(y: NDArray, x_cols: NDArray, unc: NDArray | None, valid: NDArray, *, robust: bool = True,
-          start: NDArray | None = None, iterations: int | None = None, rescale: bool = True
-          ) -> tuple[NDArray, NDArray, NDArray]:
+          start: NDArray | None = None, iterations: int | None = None, rescale: bool = True,
+          design: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray]:
     """:func:`robust_fit` channel-major: ``y``, ``valid`` (C, M); ``x_cols``, ``unc`` (K, C, M).
-    ``rescale=False`` starts at ``start`` as it is (a fit of the same frame: no exposure change).
+    ``rescale=False`` starts at ``start`` as it is (a fit of the same frame: no exposure change);
+    ``design``: :func:`_design` of these inputs, when the caller has it.
 
     Channel-major so that each channel's samples are contiguous for the medians
     and the products. The products of the normal equations are formed once, so
@@ -267,26 +299,16 @@ def _irls(y: NDArray, x_cols: NDArray, unc: NDArray | None, valid: NDArray, *, r
     vw = None if every else valid.astype(np.float64)
     plain = np.divide(1.0 if vw is None else vw, noise2)
     floor = 0.05 * level
-    # the columns (C, K, M) and after them the bounce parts times their uncertainty
     nb = k if unc is not None else 0
-    cols = np.empty((c, k + nb, m))
-    cols[:, :k] = x_cols.transpose(1, 0, 2)
-    if nb:
-        np.multiply(unc.transpose(1, 0, 2), BOUNCE_UNCERTAINTY, out=cols[:, k:])
-    # a*a (a*d, d*d), a*y (d*y), y*y: what the weighted sums of :func:`_wls` are of
-    pairs = [(0, 0), (0, 1), (1, 1)] if k == 2 else [(0, 0)]
-    prods = np.empty((c, len(pairs) + k + 1, m))
-    for n, (i, j) in enumerate(pairs):
-        np.multiply(cols[:, i], cols[:, j], out=prods[:, n])
-    for i in range(k):
-        np.multiply(cols[:, i], yt, out=prods[:, len(pairs) + i])
-    np.square(yt, out=prods[:, -1])
+    if design is None:
+        design = _design(yt, x_cols, unc)
+    cols, prods = design[:, :k + nb], design[:, k + nb:]
     xm = np.zeros((c, 2 if nb else 1, k + nb))
 
     def predict(x):                                  # (C, 1 or 2, M): the prediction and its bounce part
-        xm[:, 0, :k] = x.T
+        xm[:, 0, :k] = x                             # x: (C, K), a channel's unknowns per row
         if nb:
-            xm[:, 1, k:] = x.T
+            xm[:, 1, k:] = x
         return np.matmul(xm, cols)
 
     def residual(pb):                                # relative to the prediction (floored)
@@ -306,43 +328,44 @@ def _irls(y: NDArray, x_cols: NDArray, unc: NDArray | None, valid: NDArray, *, r
             w = np.divide(tukey, var, out=tukey)
             if vw is not None:
                 w *= vw
-        return _wls(np.matmul(prods, w[:, :, None])[:, :, 0], k)
+        return _wls(np.matmul(prods, w[:, :, None]).tolist(), k)
 
     def scale_of(r):                                 # 1.4826 MAD (the residuals are finite)
         med = _row_median(r, mask, finite=True)
         return 1.4826 * _row_median(np.abs(r - med[:, None]), mask, finite=True)
 
     if not robust:
-        x = fit(predict(np.zeros((k, c))), np.ones((c, m)))
-        return x, scale_of(residual(predict(x))), np.zeros(c, np.int64)
-    if start is not None and np.all(np.isfinite(start)) and np.any(np.asarray(start) > 0):
+        x = fit(predict(np.zeros((c, k))), np.ones((c, m)))
+        return np.array(x).T, scale_of(residual(predict(x))), np.zeros(c, np.int64)
+    s0 = [] if start is None else np.asarray(start, np.float64).ravel().tolist()
+    if all(map(math.isfinite, s0)) and any(v > 0 for v in s0):     # plain floats: six of them
         x = np.asarray(start, np.float64).reshape(k, -1)
         if rescale:
-            ratio = yt / predict(x)[:, 0]
+            ratio = yt / predict(x.T)[:, 0]
             fac = _row_median(ratio, valid & np.isfinite(ratio) & (ratio > 0))
             x = x * np.where(fac > 0, fac, 1.0)[None, :]
     else:
         x = _median_start(yt, x_cols, valid)
-    scale = np.full(c, MIN_SCALE)
-    rejected = np.zeros((c, m), bool)
+    x = x.T.tolist()
+    w = None
     for it in range(iterations or IRLS_ITERATIONS):
         pb = predict(x)
         r = residual(pb)
         if it < 2:   # the scale settles with the first fits; later steps keep it (and save two medians)
             scale = np.maximum(scale_of(r), MIN_SCALE)
-        t = np.multiply(r, (1.0 / (TUKEY_C * scale))[:, None], out=r)      # Tukey's biweight, in place
-        np.square(t, out=t)
-        np.subtract(1.0, t, out=t)
-        np.maximum(t, 0.0, out=t)
-        np.square(t, out=t)
-        rejected = np.less_equal(t, 0.0, out=rejected)
-        x_new = fit(pb, t)
+            inv = (1.0 / (TUKEY_C * scale))[:, None]
+        w = np.multiply(r, inv, out=r)               # Tukey's biweight, in place
+        np.square(w, out=w)
+        np.subtract(1.0, w, out=w)
+        np.maximum(w, 0.0, out=w)
+        np.square(w, out=w)
+        x_new = fit(pb, w)                           # w: the weights now, 0 where the biweight is
         done = all(abs(a - b) <= IRLS_TOLERANCE * abs(b) + 1e-12
-                   for ra, rb in zip(x_new.tolist(), x.tolist()) for a, b in zip(ra, rb))
+                   for ra, rb in zip(x_new, x) for a, b in zip(ra, rb))
         x = x_new
         if done:
             break
-    return x, scale, np.sum(valid & rejected, axis=1)
+    return np.array(x).T, scale, np.sum(valid & (w <= 0), axis=1)
 
 
 def solve_light(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direct_coef: NDArray, *,
@@ -396,17 +419,18 @@ def _observations(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direc
 
 def _solve_channels(y: NDArray, valid: NDArray, coef: NDArray, bounce: NDArray | None, *, mode: str,
                     ratio: NDArray | None, robust: bool = True, start: tuple[NDArray, NDArray] | None = None,
-                    iterations: int | None = None, rescale: bool = True) -> LightEstimate:
+                    iterations: int | None = None, rescale: bool = True,
+                    design: NDArray | None = None) -> LightEstimate:
     """:func:`solve_light` channel-major: ``y = pi*P/rho`` and ``valid`` (C, M); ``coef`` = the
     ambient and direct coefficients (2, C, M); ``bounce`` their ``b_a``, ``b_d`` parts (2, C, M);
-    ``rescale``: see :func:`_irls`."""
+    ``rescale``: see :func:`_irls`; ``design``: :func:`_design` of mode ``both``, when known."""
     fit = dict(robust=robust, iterations=iterations, rescale=rescale)
     pa0 = np.asarray(start[0], np.float64) if start is not None else None
     pd0 = np.asarray(start[1], np.float64) if start is not None else None
     r = np.asarray(ratio, np.float64)[:, None] if ratio is not None else None
     a, d = coef
     if mode == "both":
-        x, scale, nout = _irls(y, coef, bounce, valid, **fit,
+        x, scale, nout = _irls(y, coef, bounce, valid, **fit, design=design,
                                start=None if pa0 is None else np.stack([pa0, pd0]))
         pa, pd = x
     elif mode == "no_sun":
@@ -569,12 +593,22 @@ class _Table:
         cm[12:15], cm[15:18] = _observations(np.asarray(linear, np.float64).T, self.albedo.T, cm[0:3], cm[3:6])
         self.channels = cm
         self.chromaticity = observed_chromaticity(linear, self.albedo)   # what each Delta compares
+        # the two-unknown solver's products, once for all samples (each fit takes its own)
+        valid = cm[15:18] > 0.5
+        coef, bounce = cm[0:6].reshape(2, 3, -1), cm[6:12].reshape(2, 3, -1) if self.bounce else None
+        if not valid.all():
+            coef = np.where(valid, coef, 0.0)
+            bounce = np.where(valid, bounce, 0.0) if bounce is not None else None
+        self.design = _design(cm[12:15], coef, bounce)           # y is 0 where not valid already
 
-    def solver_inputs(self, sel: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray | None]:
-        """``y``, ``valid`` (C, M), the coefficients and their bounce parts (2, C, M) of samples ``sel``."""
-        b = self.channels[:, sel]
+    def solver_inputs(self, sel: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray | None, NDArray]:
+        """``y``, ``valid`` (C, M), the coefficients and their bounce parts (2, C, M) of samples
+        ``sel``, and their :func:`_design` for two unknowns."""
+        every = len(sel) == self.channels.shape[1]            # sel is an arange of the table
+        b = self.channels if every else self.channels[:, sel]
         bounce = b[6:12].reshape(2, 3, -1) if self.bounce else None
-        return b[12:15], b[15:18] > 0.5, b[0:6].reshape(2, 3, -1), bounce
+        design = self.design if every else self.design[:, :, sel]
+        return b[12:15], b[15:18] > 0.5, b[0:6].reshape(2, 3, -1), bounce, design
 
     def rows(self, sel: NDArray) -> tuple[NDArray, NDArray]:
         """Albedo (M, 3) and coefficient rows (M, 12) of samples ``sel`` of the table."""
@@ -600,6 +634,14 @@ def _predict(albedo: NDArray, coef: NDArray, ambient: NDArray, direct: NDArray) 
     """Predicted linear pixels ``rho/pi * (ambient_coef*Pa + direct_coef*Pd)``, (M, 3), from
     albedo (M, 3) and coefficient rows (M, 12)."""
     return albedo / np.pi * _irradiance(coef, ambient, direct)
+
+
+def _deviation(linear: NDArray, pred: NDArray) -> float:
+    """The test statistic: mean absolute relative deviation of pixels from their prediction."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.abs(linear - pred) / pred
+    rel = rel[np.isfinite(rel)]
+    return float(np.mean(rel)) if len(rel) else np.nan
 
 
 def _patch_albedo(albedo: NDArray, normal: NDArray, diffuse_mask: NDArray | None
@@ -691,8 +733,8 @@ class Estimator:
         """Refresh the light terms and ``kappa`` when the sun moved more than the tolerance."""
         sun_dir = np.asarray(sun_dir, np.float64)
         if not force and self.terms_sun is not None:
-            angle = np.degrees(np.arccos(np.clip(sun_dir @ self.terms_sun, -1.0, 1.0)))
-            if angle <= self.opts.sun_tolerance_deg:
+            cos = sum(a * b for a, b in zip(sun_dir.tolist(), self.terms_sun.tolist()))   # plain floats
+            if math.degrees(math.acos(min(max(cos, -1.0), 1.0))) <= self.opts.sun_tolerance_deg:
                 return False
         terms = self.model.terms(sun_dir, views=("camera",))["camera"]
         shadow = np.zeros(self.shape, bool)
@@ -779,16 +821,10 @@ class Estimator:
         albedo, coef = self.rows(idx)
         return difference_ok(linear, albedo, _irradiance(coef, ambient, direct), self.opts.difference_deviation)
 
-    def _deviation(self, linear: NDArray, idx: NDArray) -> float:
-        pred = self.predict(idx, self.state.ambient, self.state.direct)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            rel = np.abs(linear - pred) / pred
-        rel = rel[np.isfinite(rel)]
-        return float(np.mean(rel)) if len(rel) else np.nan
-
     def _mode(self, lit: NDArray[np.bool_], below: bool) -> tuple[str | None, str]:
         """Which unknowns the samples can carry: (solve mode or None, status)."""
-        n_lit, n_sh = int(lit.sum()), int((~lit).sum())
+        n_lit = int(np.count_nonzero(lit))
+        n_sh = len(lit) - n_lit
         m = self.opts.accept_min
         if below:
             return ("no_sun" if n_lit + n_sh >= m else None), "sun-below-horizon"
@@ -807,9 +843,9 @@ class Estimator:
         rescale = start is None
         if start is None and self.state.ambient is not None:
             start = (self.state.ambient, self.state.direct)
-        y, valid, coef, bounce = table.solver_inputs(sel)
+        y, valid, coef, bounce, design = table.solver_inputs(sel)
         return _solve_channels(y, valid, coef, bounce, mode=mode, ratio=self.state.ratio, start=start,
-                               iterations=iterations, rescale=rescale)
+                               iterations=iterations, rescale=rescale, design=design)
 
     def _delta_pass(self, table: _Table, sel: NDArray, ambient: NDArray, direct: NDArray
                     ) -> tuple[NDArray[np.bool_], list[str]]:
@@ -831,34 +867,35 @@ class Estimator:
                 keep &= ~rejected
         return keep, bypassed
 
-    def _region_medians(self, linear: NDArray, sel: NDArray, est: LightEstimate, table=None):
+    def _region_medians(self, linear: NDArray, sel: NDArray, est: LightEstimate, table: _Table):
         """Per image region with >= 3 samples: (region ids, median relative residual, lit majority)."""
-        t = table or self
-        pred = t.predict(sel, est.ambient, est.direct)
+        pred = table.predict(sel, est.ambient, est.direct)
         with np.errstate(divide="ignore", invalid="ignore"):
             rel = (linear - pred) / pred
-            rel = rel.mean(axis=1) if (pred > 0).all() else np.nanmean(np.where(pred > 0, rel, np.nan), axis=1)
-        region = t.region_of_pool[sel]
+            rel = (np.add.reduce(rel, axis=1) / 3.0 if (pred > 0).all()       # the mean, without its wrapper
+                   else np.nanmean(np.where(pred > 0, rel, np.nan), axis=1))
+        region, lit = table.region_of_pool[sel], table.lit[sel]
         good = np.isfinite(rel)
+        if not good.all():
+            rel, region, lit = rel[good], region[good], lit[good]
         # by region, and by rel within one (the order of equal rel does not matter): a value sort
         # and a stable radix sort of the 16-bit region ids, four times faster than np.lexsort
-        rel, region = rel[good], region[good]
         order = np.argsort(rel)
         order = order[np.argsort(region[order], kind="stable")]
         reg_sorted, rel_sorted = region[order], rel[order]
         if not len(reg_sorted):
             return reg_sorted, rel_sorted, np.zeros(0, bool)
-        lit_sorted = t.lit[sel][good][order]
         start = np.concatenate(([0], np.flatnonzero(reg_sorted[1:] != reg_sorted[:-1]) + 1))  # one region's run
-        uniq, count = reg_sorted[start], np.diff(np.concatenate((start, [len(reg_sorted)])))
+        count = np.diff(np.concatenate((start, [len(reg_sorted)])))
         enough = count >= 3
-        med = rel_sorted[start[enough] + (count[enough] - 1) // 2]
-        lit_share = (np.add.reduceat(lit_sorted.astype(float), start)[enough] / count[enough] if len(start)
-                     else np.zeros(0))
-        return uniq[enough], med, lit_share > 0.5
+        lit_count = np.add.reduceat(lit[order].astype(float), start)[enough]    # over each whole run
+        start, count = start[enough], count[enough]
+        uniq, med = reg_sorted[start], rel_sorted[start + (count - 1) // 2]
+        lit_share = lit_count / count
+        return uniq, med, lit_share > 0.5
 
     def _inconsistent_regions(self, linear: NDArray, sel: NDArray, est: LightEstimate,
-                              table=None) -> NDArray[np.bool_]:
+                              table: _Table) -> NDArray[np.bool_]:
         """Samples in image regions that disagree with the fit, or changed against their own history.
 
         A car, a person and the light they block or reflect spoil whole
@@ -884,8 +921,8 @@ class Estimator:
             v = values[mask]
             if len(v) < 4:
                 return np.zeros(len(values), bool)
-            centre = float(_row_median(v))
-            spread = 1.4826 * float(_row_median(np.abs(v - centre)))
+            centre = float(_row_median(v, finite=True))     # the regions' medians are finite
+            spread = 1.4826 * float(_row_median(np.abs(v - centre), finite=True))
             hit = np.zeros(len(values), bool)
             hit[mask] = np.abs(v - centre) > max(rd, 3.0 * spread)
             return hit
@@ -906,7 +943,7 @@ class Estimator:
         self.region_hist_frame[r] = self.state.frames_seen
         drop = np.zeros(len(self.region_hist), bool)
         drop[regions[inconsistent | changed]] = True
-        return drop[(table or self).region_of_pool[sel]]
+        return drop[table.region_of_pool[sel]]
 
     def process(self, codes: NDArray | None, sun_dir: NDArray, *, exposure_stops: float | None = None,
                 error: str | None = None) -> dict[str, Any]:
@@ -946,7 +983,8 @@ class Estimator:
         marks = _SampleMarks(idx)
         # candidates are drawn off the penumbra: report how much of the usable view kappa takes out
         rec["penumbra_pixels"] = int(len(self.pool) - len(self.candidates))
-        if len(idx) and np.mean(np.any(centre > opts.saturation[1], axis=1)) > 0.9:
+        # an accepted sample's centre is not saturated: only a frame accepting < 10 % can be over-exposed
+        if len(idx) and ok.mean() < 0.1 and np.mean(np.any(centre > opts.saturation[1], axis=1)) > 0.9:
             rec["status"] = "over-exposed"
             marks.rejected(np.arange(len(idx)))
             return self._finish(rec, scale, marks=marks)
@@ -962,14 +1000,19 @@ class Estimator:
         marks.rejected(np.flatnonzero(~ok[:last + 1]) if last >= 0 else np.flatnonzero(~ok))
         need = not have
         if have and len(test):
-            t = test[self.difference(linear[test], idx[test], self.state.ambient, self.state.direct)]
-            marks.rejected(test)
-            marks.used(t, self.lit[idx[t]])
-            need |= len(t) < len(test) // 2      # the last estimate no longer explains the frame's colours
+            albedo_t, coef_t = self.rows(idx[test])            # the test samples' rows, read once
+            lin_t = linear[test]
+            irr_t = _irradiance(coef_t, self.state.ambient, self.state.direct)
+            keep_t = difference_ok(lin_t, albedo_t, irr_t, opts.difference_deviation)
+            t = test[keep_t]
             lit_t = self.lit[idx[t]]
+            marks.rejected(test)
+            marks.used(t, lit_t)
+            need |= len(t) < len(test) // 2      # the last estimate no longer explains the frame's colours
+            pred_t = albedo_t[keep_t] / np.pi * irr_t[keep_t]
             for name, cls in (("lit", lit_t), ("shadow", ~lit_t)):
                 if cls.sum() >= max(3, opts.accept_min // 4):
-                    dev = self._deviation(linear[t[cls]], idx[t[cls]])
+                    dev = _deviation(lin_t[keep_t][cls], pred_t[cls])
                     rec[f"test_deviation_{name}"] = dev
                     need |= bool(dev > opts.deviation)
         lit_d = self.lit[idx[derive]]
