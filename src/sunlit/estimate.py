@@ -800,8 +800,11 @@ class Estimator:
                       ) -> tuple[NDArray, dict, NDArray, NDArray]:
         """:meth:`_accept` of the drawn candidates ``idx`` in order, as far as it takes to accept
         ``want`` of them (or all): reading the frame's patches is most of the acceptance's time,
-        and most frames accept nearly every candidate. Returns the arrays of the candidates looked at."""
-        n = min(want, len(idx))
+        and most frames accept nearly every candidate. Returns the arrays of the candidates looked at.
+
+        The first batch has a few spare (a batch is ~20 array operations); later ones are sized
+        by the acceptance rate so far."""
+        n = min(int(want * 1.04) + 16, len(idx))
         parts = [self._accept(codes_flat, idx[:n], exposure_scale)]
         got = int(parts[0][0].sum())
         while got < want and n < len(idx):
