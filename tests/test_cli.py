@@ -66,5 +66,7 @@ def test_bench_estimate_and_run_smoke(tmp_path):
     assert main(["bench", "run", "--small", "--repeats", "1", "--no-path-tracer", "--out", str(run)]) == 0
     e, r = json.loads(est.read_text()), json.loads(run.read_text())
     assert e["frames"]["derivation"] > 0 and e["medians"]["derivation_ms"] > 0
+    # the derivation frames are what the target names: each solves over (nearly) all its samples
+    assert e["derivation_samples_used_median"] >= 0.9 * e["derivation_samples"]
     assert r["frames"]["sun_move"] >= 3 and r["frames"]["sun_move_new_basis"] >= 2
     assert r["medians"]["sun_move_new_basis_ms"] > 0 and r["sun_move_mean_over_a_basis_ms"] > 0
