@@ -213,44 +213,6 @@ def _median_start(y: NDArray, cols: NDArray, valid: NDArray) -> NDArray:
     return np.stack([np.maximum(pa, 0.0), np.maximum(pd, 0.0)])
 
 
-def robust_fit(y: NDArray, cols: list[NDArray], *, valid: NDArray | None = None, robust: bool = True,
-               start: NDArray | None = None, uncertain: list[NDArray] | None = None,
-               iterations: int | None = None) -> tuple[NDArray, NDArray, NDArray]:
-    """IRLS with Tukey's biweight on relative residuals; non-negative; every channel at once.
-
-    Parameters
-    ----------
-    y : (M, C) float
-        ``pi * P / rho`` (irradiance seen by the samples).
-    cols : list of (M, C) float
-        Coefficients of the unknowns.
-    valid : (M, C) bool, optional
-        Samples that carry information in a channel (albedo > 0).
-    start : (len(cols), C) float, optional
-        A prior solution (the last frame's); it is rescaled by the median
-        ratio of ``y`` to its prediction (exposure changes) and used to start
-        the iterations. Without it, medians of ratios (:func:`_median_start`).
-    uncertain : list of (M, C) float, optional
-        The part of each column that the model knows least well (the bounce
-        terms). A sample's variance is that of its pixel plus
-        ``BOUNCE_UNCERTAINTY^2`` times that of its predicted bounce light, so a
-        shadowed wall lit mostly by the sunny ground in front of it weighs less
-        on ``Pa`` than open shadowed ground does.
-
-    Returns
-    -------
-    x : (len(cols), C) float64
-    scale : (C,) float64
-        Robust scale (1.4826 MAD) of the relative residuals.
-    outliers : (C,) int
-    """
-    y = np.asarray(y, np.float64).T
-    x_cols = np.stack([np.asarray(c, np.float64).T for c in cols])
-    unc = np.stack([np.asarray(u, np.float64).T for u in uncertain]) if uncertain is not None else None
-    valid = np.ones(y.shape, bool) if valid is None else np.asarray(valid, bool).T
-    return _irls(y, x_cols, unc, valid, robust=robust, start=start, iterations=iterations)
-
-
 def _design(y: NDArray, x_cols: NDArray, unc: NDArray | None) -> NDArray[np.float64]:
     """What the IRLS steps multiply, (C, K [+ K] + P, M), from ``y`` (C, M) and the columns and
     their bounce parts (K, C, M), each 0 where a sample is not valid: per channel the columns,
@@ -276,9 +238,37 @@ def _design(y: NDArray, x_cols: NDArray, unc: NDArray | None) -> NDArray[np.floa
 def _irls(y: NDArray, x_cols: NDArray, unc: NDArray | None, valid: NDArray, *, robust: bool = True,
           start: NDArray | None = None, iterations: int | None = None, rescale: bool = True,
           design: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray]:
-    """:func:`robust_fit` channel-major: ``y``, ``valid`` (C, M); ``x_cols``, ``unc`` (K, C, M).
-    ``rescale=False`` starts at ``start`` as it is (a fit of the same frame: no exposure change);
-    ``design``: :func:`_design` of these inputs, when the caller has it.
+    """IRLS with Tukey's biweight on relative residuals; non-negative; every channel at once.
+
+    Parameters
+    ----------
+    y : (C, M) float
+        ``pi * P / rho`` (irradiance seen by the samples).
+    x_cols : (K, C, M) float
+        Coefficients of the K unknowns.
+    unc : (K, C, M) float or None
+        The part of each column that the model knows least well (the bounce
+        terms). A sample's variance is that of its pixel plus
+        ``BOUNCE_UNCERTAINTY^2`` times that of its predicted bounce light, so a
+        shadowed wall lit mostly by the sunny ground in front of it weighs less
+        on ``Pa`` than open shadowed ground does.
+    valid : (C, M) bool
+        Samples that carry information in a channel (albedo > 0).
+    start : (K, C) float, optional
+        A prior solution (the last frame's); it is rescaled by the median
+        ratio of ``y`` to its prediction (exposure changes) and used to start
+        the iterations. Without it, medians of ratios (:func:`_median_start`).
+    rescale : bool
+        False: start at ``start`` as it is (a fit of the same frame: no exposure change).
+    design : optional
+        :func:`_design` of these inputs, when the caller has it.
+
+    Returns
+    -------
+    x : (K, C) float64
+    scale : (C,) float64
+        Robust scale (1.4826 MAD) of the relative residuals.
+    outliers : (C,) int
 
     Channel-major so that each channel's samples are contiguous for the medians
     and the products. The products of the normal equations are formed once, so
@@ -347,7 +337,6 @@ def _irls(y: NDArray, x_cols: NDArray, unc: NDArray | None, valid: NDArray, *, r
     else:
         x = _median_start(yt, x_cols, valid)
     x = x.T.tolist()
-    w = None
     for it in range(iterations or IRLS_ITERATIONS):
         pb = predict(x)
         r = residual(pb)
@@ -386,7 +375,7 @@ def solve_light(pixels: NDArray, albedo: NDArray, ambient_coef: NDArray, direct_
     start : ((3,), (3,)) float, optional
         A prior (Pa, Pd) to start the robust iterations from.
     bounce : ((M, 3), (M, 3)) float, optional
-        The ``b_a``, ``b_d`` parts of the coefficients (see :func:`robust_fit`).
+        The ``b_a``, ``b_d`` parts of the coefficients (see :func:`_irls`).
     iterations : int, optional
         At most this many IRLS steps (default ``IRLS_ITERATIONS``).
 
@@ -757,10 +746,6 @@ class Estimator:
     def rows(self, idx: NDArray) -> tuple[NDArray, NDArray]:
         """Albedo (M, 3) and coefficient rows (M, 12) of pool samples ``idx``."""
         return np.take(self.albedo, idx, axis=0), self.coefficients(idx)
-
-    def predict(self, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
-        """Predicted linear pixels of pool samples ``idx`` for ``Pa``, ``Pd``, (M, 3)."""
-        return _predict(*self.rows(idx), ambient, direct)
 
     def accepted(self, codes_flat: NDArray, idx: NDArray, exposure_scale: float,
                  reference: tuple[NDArray, NDArray] | None = None) -> tuple[NDArray, dict, NDArray]:

@@ -76,7 +76,7 @@ def observed_chromaticity(pixels: NDArray, albedo: NDArray) -> tuple[NDArray[np.
     v = np.asarray(pixels, np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         v = v / np.asarray(albedo)
-        # chromaticity() inline: sums as products and a max over three columns (3x faster per frame)
+        # chromaticity() inline, the sums as products (with chromaticity_matches: 3x faster per frame)
         total = v @ np.ones(3)
         return v / total[..., None], total
 
