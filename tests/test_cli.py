@@ -33,7 +33,7 @@ def test_prepare_cli_writes_the_outputs_and_reuses_its_cache(bundle_copy, tmp_pa
     args = [sys.executable, "-m", "sunlit", "prepare", str(bundle_copy), "--cache", str(cache), "--quiet"]
     first = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr
-    assert "sun irradiance at capture (estimated)" in first.stdout
+    assert "sun irradiance at capture (measured from" in first.stdout
     assert (cache / "prepare.json").is_file() and (cache / "maps" / "camera_albedo.exr").is_file()
     second = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0 and "cache is current" in second.stdout

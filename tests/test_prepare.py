@@ -37,13 +37,18 @@ def test_recovered_panorama_albedo_within_5_percent(prepared):
 def test_estimated_sun_irradiance_within_5_percent(prepared):
     scene, prep, cache = prepared
     truth = np.array(json.loads((scene.root / "truth.json").read_text())["envmap_sun_irradiance"])
-    assert prep.sun_irradiance_source == "estimated"
+    assert prep.sun_irradiance_source in ("regions", "pairs")
     rel = np.abs(prep.sun_irradiance - truth) / truth
-    print(f"sun irradiance: estimated {np.round(prep.sun_irradiance, 4).tolist()}, truth {truth.tolist()}, "
-          f"relative error {np.round(rel, 4).tolist()} from {prep.info['sun_pairs']['pairs']} pairs")
+    methods = prep.info["sun_measurement"]["sun_irradiance_methods"]
+    print(f"sun irradiance: measured {np.round(prep.sun_irradiance, 4).tolist()} by {prep.sun_irradiance_source}, "
+          f"truth {truth.tolist()}, relative error {np.round(rel, 4).tolist()}; "
+          + "; ".join(f"{k}: {np.round(v['value'], 4).tolist()} from {v[k]}" for k, v in methods.items()
+                      if "value" in v))
     assert np.all(rel <= 0.05)
     record = json.loads((cache / "prepare.json").read_text())
     np.testing.assert_allclose(record["sun_irradiance"], prep.sun_irradiance)
+    assert record["sun_irradiance_method"] == prep.sun_irradiance_source
+    assert len(record["sun_irradiance_spread"]) == 3 and all(0 <= x < 0.5 for x in record["sun_irradiance_spread"])
 
 
 def test_camera_albedo_from_the_panorama(prepared):

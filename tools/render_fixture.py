@@ -146,6 +146,26 @@ def clip_sun(pano: np.ndarray, sun_dir: np.ndarray) -> np.ndarray:
     return out
 
 
+def render_panorama(mi, parts, tex, sky_bmp, sun_dir, sun_irr, position, height: int, spp: int, out: Path,
+                    work: Path) -> None:
+    """The capture at ``position``: ``envmap.exr`` (sun clipped as a capture clips it),
+    ``envmap_diffuse.png`` and the true albedo ``truth/envmap_albedo.exr`` (0 on sky and windows)."""
+    sensor = mitsuba_setup.panorama_sensor(position, height, 32)
+    pano = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sun_dir, sun_irr, sensor, workdir=work),
+                                spp)[..., :3]
+    write_exr(out / "envmap.exr", clip_sun(pano, sun_dir))
+    aov = {"type": "aov", "aovs": "alb:albedo"}
+    albedo = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sun_dir, None, sensor, integrator=aov,
+                                                  workdir=work), 64)[..., :3]
+    window = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sun_dir, None, sensor, integrator=aov,
+                                                  override=window_override, workdir=work), 64)[..., 0]
+    pano_diffuse = window < 1e-6
+    albedo[~pano_diffuse] = 0.0
+    (out / "truth").mkdir(exist_ok=True)
+    write_exr(out / "truth" / "envmap_albedo.exr", albedo)
+    write_png(out / "envmap_diffuse.png", pano_diffuse.astype(np.float32))
+
+
 # exposure in stops per frame: changes of up to one stop from frame to frame, within +-1 stop
 EXPOSURE_STEPS = [0.0, 0.5, 0.5, -1.0, 0.0, -0.5, 1.0, 0.25, -0.75, 0.5]
 
@@ -218,19 +238,8 @@ def main(argv=None) -> int:
     cap_sun = sun_direction([CAPTURED_AT], lat, lon, elev)[0]
     cap_sky = sky_bitmap(sky, cap_sun)
     ph = args.pano_height
-    sensor = mitsuba_setup.panorama_sensor(ENVMAP_POSITION, ph, 32)
-    pano = mitsuba_setup.render(mi, build_scene(mi, parts, tex, cap_sky, cap_sun, SUN_IRRADIANCE, sensor, workdir=work),
-                                args.pano_spp)[..., :3]
-    write_exr(out / "envmap.exr", clip_sun(pano, cap_sun))
-    aov = {"type": "aov", "aovs": "alb:albedo"}
-    albedo = mitsuba_setup.render(mi, build_scene(mi, parts, tex, cap_sky, cap_sun, None, sensor, integrator=aov,
-                                                  workdir=work), 64)[..., :3]
-    window = mitsuba_setup.render(mi, build_scene(mi, parts, tex, cap_sky, cap_sun, None, sensor, integrator=aov,
-                                                  override=window_override, workdir=work), 64)[..., 0]
-    pano_diffuse = window < 1e-6
-    albedo[~pano_diffuse] = 0.0
-    write_exr(out / "truth" / "envmap_albedo.exr", albedo)
-    write_png(out / "envmap_diffuse.png", pano_diffuse.astype(np.float32))
+    render_panorama(mi, parts, tex, cap_sky, cap_sun, SUN_IRRADIANCE, ENVMAP_POSITION, ph, args.pano_spp, out,
+                    work)
     print(f"panorama {2 * ph}x{ph} done in {_time.time() - t0:.0f} s", flush=True)
 
     # ---- camera frames

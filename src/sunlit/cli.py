@@ -26,14 +26,24 @@ def bundled_scene() -> Path:
                      "(run from a checkout of the sunlit repository)")
 
 
+def _sun_method_line(prep) -> str:
+    """How the capture's sun was had, with the measurement's support and spread."""
+    src = prep.sun_irradiance_source
+    part = prep.info.get("sun_measurement", {}).get("sun_irradiance_methods", {}).get(src)
+    if not part:
+        return src
+    unit = "regions" if src == "regions" else "shadow-edge pairs"
+    spread = max(part["spread"])
+    return f"measured from {part[src]} {unit}, spread {spread:.1%}"
+
+
 def _print_prepare_summary(scene, prep, cache_dir: Path, reused: bool) -> None:
     import json
 
     record = json.loads((cache_dir / "prepare.json").read_text())
-    src = prep.sun_irradiance_source
     print(f"{'cache is current: reused' if reused else 'prepared'} {scene.root}")
-    print(f"  sun irradiance at capture ({src}): " + ", ".join(f"{x:.4g}" for x in prep.sun_irradiance)
-          + (f"  [{prep.info.get('sun_pairs', {}).get('pairs', 0)} shadow-edge pairs]" if src == "estimated" else ""))
+    print(f"  sun irradiance at capture ({_sun_method_line(prep)}): "
+          + ", ".join(f"{x:.4g}" for x in prep.sun_irradiance))
     total = record.get("seconds", {}).get("total")
     if total is not None:
         print(f"  offline stage took {total:.1f} s ({prep.info.get('rays_cast', 0) / 1e6:.1f} M rays)")

@@ -27,16 +27,19 @@ from numpy.typing import NDArray
 
 from . import __version__
 from .conventions import camera_rays, direction_to_equirect, equirect_directions, equirect_solid_angle
+from .capture_sun import SunMeasurement, SunNotMeasured, footprint_sun_fraction, measure_sun_irradiance, pure_classes
 from .geometry import RayCaster, cast_view, denoise_operator, sun_visibility, visible_from
 from .progress import Steps
 from .scene import Scene
 from .solar import sun_direction
 from .tolerances import tol
+from .validate import InputError
 from .transfer import (SKY_BINS_COLS, SKY_BINS_ROWS, NodeLayout, Nodes, Transfer, build_nodes, gather,
                        sky_bin_index, upper_bins)
 
 CACHE_FORMAT = 2
 MAP_NAMES = ("albedo", "normal", "position", "sky_visibility", "sun_visibility")
+MIN_SUN_COS = 0.3      # n.l below which a lit pixel says too little about the sun (SPEC §5.4)
 
 
 @dataclass
@@ -89,8 +92,10 @@ class Prepared:
     sky_bins_seen: NDArray[np.bool_]          # (bins,) measured (not filled in)
     sun_dir_capture: NDArray[np.float64]      # (3,)
     sun_irradiance: NDArray[np.float64]       # (3,) panorama units
-    sun_irradiance_source: str                # "given" or "estimated"
+    sun_irradiance_source: str                # how: "given", "regions", "pairs" or "sun-below-horizon"
     info: dict[str, Any] = field(default_factory=dict)
+    # panorama pixels the sun's measurement used, lit and shadowed (for the report; not cached)
+    sun_pixels: tuple[NDArray[np.bool_], NDArray[np.bool_]] | None = None
 
 
 # ---------------------------------------------------------------- panorama clean-up
@@ -203,92 +208,6 @@ def sky_bin_radiance(radiance: NDArray[np.float32], sky: NDArray[np.bool_], *,
             grid[r] = grid[r - 1] if r > 0 else fallback
         seen[r] = True
     return grid.reshape(-1, 3).astype(np.float32), measured
-
-
-# ---------------------------------------------------------------- sun irradiance
-
-
-def estimate_sun_irradiance(radiance: NDArray, usable: NDArray[np.bool_], sun_vis: NDArray,
-                            n_dot_l: NDArray, sky_irr: NDArray, normal: NDArray, position: NDArray,
-                            depth: NDArray, view_cos: NDArray, *, margin_px: int = 3,
-                            min_n_dot_l: float = 0.3, min_view_cos: float = 0.25,
-                            max_gap_m: float = 0.5) -> tuple[NDArray[np.float64], dict[str, Any]]:
-    """Sun irradiance from pixel pairs straddling the computed shadow edges (SPEC §5.4).
-
-    ``E_sun = median[ E_sky(x_s) * (L_lit/L_shadow - 1) / (n . l) ]`` over pairs
-    of a shadowed and a lit pixel on the same plane, each ``margin_px`` off the
-    edge (out of the penumbra), ``n . l > min_n_dot_l``, unclipped, seen at
-    no more grazing an angle than ``min_view_cos`` (a grazing pixel's
-    footprint straddles the edge) and at most ``max_gap_m`` apart (so both
-    see the same sky). Radiance is averaged over a 3x3 patch of the same
-    class on each side.
-
-    Parameters
-    ----------
-    radiance : (H, W, 3) float
-    usable : (H, W) bool
-        Diffuse, unclipped surface pixels.
-    sun_vis, n_dot_l, depth : (H, W) float
-    sky_irr : (H, W, 3) float
-        Irradiance from everything but the sun (sky and surroundings).
-    normal, position : (H, W, 3) float
-
-    Returns
-    -------
-    e_sun : (3,) float64, NaN when no pair was found
-    info : dict with the pair count and the spread (MAD / median)
-    """
-    import cv2
-    from scipy.ndimage import distance_transform_edt
-
-    facing = usable & (n_dot_l > min_n_dot_l) & (view_cos > min_view_cos)
-    lit = facing & (sun_vis >= 0.5)
-    shadow = facing & (sun_vis < 0.5)
-    lit_any = np.nan_to_num(sun_vis, nan=0.0) >= 0.5
-    shadow_any = (np.nan_to_num(sun_vis, nan=1.0) < 0.5)
-    d_lit, idx = distance_transform_edt(~lit_any, return_indices=True)
-    d_shadow = distance_transform_edt(~shadow_any)
-    h, w = sun_vis.shape
-    cand = shadow & (d_lit >= margin_px) & (d_lit <= margin_px + 3)
-    rs, cs = np.nonzero(cand)
-    qr, qc = idx[0][rs, cs], idx[1][rs, cs]
-    vr, vc = (qr - rs).astype(np.float64), (qc - cs).astype(np.float64)
-    norm = np.maximum(np.hypot(vr, vc), 1e-9)
-    lr = np.rint(qr + vr / norm * margin_px).astype(np.int64)
-    lc = np.rint(qc + vc / norm * margin_px).astype(np.int64)
-    inside = (lr >= 0) & (lr < h) & (lc >= 0) & (lc < w)
-    rs, cs, lr, lc = rs[inside], cs[inside], lr[inside], lc[inside]
-    ok = lit[lr, lc] & (d_shadow[lr, lc] >= margin_px)
-    ns, nl = normal[rs, cs], normal[lr, lc]
-    ok &= np.einsum("ij,ij->i", ns, nl) > 0.995
-    step = position[lr, lc] - position[rs, cs]
-    ok &= np.abs(np.einsum("ij,ij->i", ns, step)) < 0.01 * depth[rs, cs] + tol.visible_abs_m
-    ok &= np.linalg.norm(step, axis=1) < max_gap_m
-    rs, cs, lr, lc = rs[ok], cs[ok], lr[ok], lc[ok]
-    info: dict[str, Any] = {"pairs": int(len(rs)), "margin_px": margin_px}
-    if len(rs) == 0:
-        return np.full(3, np.nan), info
-
-    def patch_mean(mask):
-        m = mask.astype(np.float32)
-        num = cv2.boxFilter(np.nan_to_num(radiance).astype(np.float32) * m[..., None], -1, (3, 3),
-                            normalize=False, borderType=cv2.BORDER_CONSTANT)
-        den = cv2.boxFilter(m, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        return num / np.maximum(den, 1.0)[..., None]
-
-    l_lit = patch_mean(lit)[lr, lc].astype(np.float64)
-    l_sh = patch_mean(shadow)[rs, cs].astype(np.float64)
-    e_sky = sky_irr[rs, cs].astype(np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        per_pair = e_sky * (l_lit / l_sh - 1.0) / n_dot_l[lr, lc][:, None]
-    good = np.all(np.isfinite(per_pair) & (l_sh > 0), axis=1)
-    per_pair = per_pair[good]
-    info["pairs"] = int(len(per_pair))
-    if len(per_pair) == 0:
-        return np.full(3, np.nan), info
-    e_sun = np.median(per_pair, axis=0)
-    info["spread"] = (np.median(np.abs(per_pair - e_sun), axis=0) / np.maximum(np.abs(e_sun), 1e-12)).tolist()
-    return e_sun, info
 
 
 # ---------------------------------------------------------------- albedo
@@ -452,6 +371,9 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         cam_s = np.full(cam_surface.shape, np.nan, np.float32)
         cam_s[cam_surface] = sun_visibility(caster, cam_p, cam_n, sun_dir)
         node_s = sun_visibility(caster, nodes.position, nodes.normal, sun_dir)
+        # lit over each pixel's footprint and the sun's disc, not only at its centre
+        env_sun_fraction, env_one_surface = footprint_sun_fraction(caster, env.position, env.heading_deg, env_s,
+                                                                   env_nrm, sun_dir)
 
     with steps.step("sun and sky of the capture"):
         sky = ~env_surface
@@ -479,9 +401,15 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         node_ndl = np.maximum(nodes.normal @ sun_dir, 0.0)
         given = env.sun_irradiance
         e_sun = np.asarray(given, dtype=np.float64) if given is not None else np.zeros(3)
+        measure = given is None and sun_dir[2] > 0
+        if given is not None:
+            sun = SunMeasurement(e_sun, "given", np.full(3, np.nan))
+        elif not measure:
+            sun = SunMeasurement(e_sun, "sun-below-horizon", np.zeros(3))
+        pure_lit, pure_shadow = pure_classes(env_sun_fraction, env_one_surface,
+                                             usable & (np.nan_to_num(env_ndl) > MIN_SUN_COS))
         node_albedo = np.full((len(nodes), 3), 0.3, dtype=np.float32)
         node_h = e_env_nodes + e_sun * (node_s * node_ndl)[:, None]
-        sun_info: dict[str, Any] = {}
         albedo_pix = np.full(env_p.shape, np.nan)
         env_footprint = np.where(env_surface, env_depth, 0.0) * (np.pi / env.height)
         # Monte Carlo maps are smoothed along each surface by one linear operator, made once
@@ -489,14 +417,18 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         for _ in range(max(2, opts.bounces)):
             l_nodes = np.where(measured[:, None], np.nan_to_num(node_meas), node_albedo * node_h / np.pi)
             e_sky_pix = env_smooth @ (e_env_pix + np.pi * np.asarray(t_env.hits @ l_nodes))
-            if given is None:
+            if measure:
                 e_sky_map = np.full(env_pos.shape, np.nan, np.float64)
                 e_sky_map[env_surface] = e_sky_pix
-                est, sun_info = estimate_sun_irradiance(
-                    radiance, usable, env_s, env_ndl, e_sky_map, env_nrm, env_pos, env_depth, env_view_cos)
-                if np.all(np.isfinite(est)):
-                    e_sun = np.maximum(est, 0.0)
-            h_pix = e_sky_pix + e_sun * (env_s[env_surface] * env_ndl[env_surface])[:, None]
+                try:
+                    sun = measure_sun_irradiance(radiance, env_sun_fraction, pure_lit, pure_shadow, env_ndl,
+                                                 e_sky_map, env_pos, env_nrm, env_depth, env_view_cos)
+                except SunNotMeasured as err:
+                    raise InputError(scene.file, "envmap.sun_irradiance",
+                                     f"{err}; measure it and give [envmap] sun_irradiance "
+                                     "(RGB, the panorama's units)") from None
+                e_sun = sun.irradiance
+            h_pix = e_sky_pix + e_sun * (env_sun_fraction[env_surface] * env_ndl[env_surface])[:, None]
             with np.errstate(divide="ignore", invalid="ignore"):
                 albedo_pix = np.pi * radiance[env_surface] / h_pix
             albedo_pix[h_pix <= tol.min_irradiance] = np.nan
@@ -507,8 +439,6 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
             node_albedo = _fill_node_albedo(nodes, np.nan_to_num(node_alb_meas, nan=0.3), measured)
             node_h = (e_env_nodes + np.pi * np.asarray(t_nodes.hits @ l_nodes)
                       + e_sun * (node_s * node_ndl)[:, None])
-        if given is None and not np.all(np.isfinite(e_sun)):
-            e_sun = np.zeros(3)
 
     env_albedo = np.full(env_pos.shape, np.nan, np.float32)
     env_albedo[env_surface] = albedo_pix
@@ -536,13 +466,16 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         "nodes": len(nodes), "node_spacing_m": layout.spacing_m, "node_near_m": layout.near_m,
         "nodes_measured": int(measured.sum()),
         "sun_pixels_replaced": int(replaced.sum()), "clipped_pixels": int(clipped.sum()),
-        "sun_pairs": sun_info,
+        "sun_measurement": sun.record(),
         "camera_albedo_from_panorama": float(found.sum() / max(1, cam_surface.sum())),
         "rays_cast": int(caster.rays_cast),
         "lost_ray_fraction": {k: float(t.lost.mean()) if len(t.lost) else 0.0 for k, t in transfers.items()},
     }
-    return Prepared(env_maps, cam_maps, nodes, node_albedo, measured, node_s.astype(np.float32), transfers,
-                    bins, bins_seen, sun_dir, e_sun, "given" if given is not None else "estimated", info)
+    prep = Prepared(env_maps, cam_maps, nodes, node_albedo, measured, node_s.astype(np.float32), transfers,
+                    bins, bins_seen, sun_dir, e_sun, sun.method, info)
+    if sun.lit_used is not None:
+        prep.sun_pixels = (sun.lit_used, sun.shadow_used)
+    return prep
 
 
 # ---------------------------------------------------------------- cache and outputs
@@ -607,6 +540,8 @@ def save_prepared(prep: Prepared, cache_dir: Path, key: str, seconds: dict[str, 
         "cache_key": key,
         "sun_irradiance": [float(x) for x in prep.sun_irradiance],
         "sun_irradiance_source": prep.sun_irradiance_source,
+        "sun_irradiance_method": prep.sun_irradiance_source,
+        "sun_irradiance_spread": prep.info.get("sun_measurement", {}).get("sun_irradiance_spread"),
         "sun_direction_capture": [float(x) for x in prep.sun_dir_capture],
         "seconds": seconds,
         "info": prep.info,

@@ -63,6 +63,19 @@ def shadow_overlay(frame_linear: NDArray, sun_visibility: NDArray) -> NDArray[np
     return out
 
 
+def sun_measurement_overlay(radiance: NDArray, lit_used: NDArray, shadow_used: NDArray, *,
+                            scale: int = 2) -> NDArray[np.float32]:
+    """The panorama in grey with the pixels the sun's measurement used: lit yellow, shadowed cyan.
+
+    Enlarged ``scale`` times (nearest) so that single pixels stay visible.
+    """
+    grey = SRGB.encode(radiance / max(float(np.percentile(radiance, 99)), 1e-9) * 0.8).mean(axis=-1)
+    out = np.repeat(grey[..., None], 3, axis=-1) * 0.7
+    out[lit_used] = [1.0, 0.85, 0.1]
+    out[shadow_used] = [0.1, 0.85, 1.0]
+    return np.repeat(np.repeat(out, scale, axis=0), scale, axis=1).astype(np.float32)
+
+
 def overview_figure(images: dict[str, NDArray], path: Path, title: str) -> None:
     import matplotlib
 
@@ -116,6 +129,10 @@ def prepare_report(scene, prep, out_dir: Path) -> list[Path]:
         written.append(p)
     pano = scene.envmap.radiance
     write_png(out_dir / "envmap_radiance.png", SRGB.encode(pano / max(float(np.percentile(pano, 99)), 1e-9) * 0.8))
+    if prep.sun_pixels is not None:
+        p = out_dir / "sun_measurement.png"
+        write_png(p, sun_measurement_overlay(pano, *prep.sun_pixels))
+        written.append(p)
     # alignment check: the computed shadow over the first frame
     first = scene.frames.frames[0]
     codes, linear = read_frame_codes(first, scene.frames.video)
