@@ -289,3 +289,43 @@ def test_anticipated_sky_basis_gives_the_exact_terms(courtyard, cache):
     far = light.terms(away)["camera"]
     light.anticipate(np.zeros((0, 3)))
     np.testing.assert_array_equal(far.ambient, light.terms(away)["camera"].ambient)
+
+
+def _test_pass_rates(courtyard, cache, frames=30):
+    """How often the last estimate passes the test: the same path-traced frame again, again with fresh
+    sensor noise (2 levels), and with the light 10 % brighter (the first two must pass, the last must not)."""
+    from sunlit.io.images import read_ldr_codes
+
+    scene = load_scene(courtyard)
+    prep, _ = prepare(scene, cache_dir=cache, progress=False, report=False)
+    suns = frame_suns(scene)
+    codes = read_ldr_codes(scene.frames.frames[0].file)
+    tf = scene.camera.transfer
+    brighter = (np.rint(np.clip(tf.encode(tf.decode(codes) * 1.1), 0, 1) * 255) / 255).astype(np.float32)
+    rng = np.random.default_rng(5)
+    rates = {}
+    for name in ("identical", "noisy", "brighter"):
+        est = make_estimator(scene, prep)
+        est.process(codes, suns[0])
+        passed = 0
+        for _ in range(frames):
+            if name == "identical":
+                c = codes
+            elif name == "noisy":
+                c = (np.rint(np.clip(codes * 255 + rng.normal(0, 2, codes.shape), 0, 255)) / 255).astype(np.float32)
+            else:
+                c = brighter
+            rec = est.process(c, suns[0])
+            passed += rec["updated"] == "none"
+            if name == "brighter":
+                est.process(codes, suns[0])       # back to the frame's light before the next change
+        rates[name] = passed / frames
+    return rates
+
+
+def test_the_test_passes_unchanged_light_and_fails_changed_light(courtyard, cache):
+    rates = _test_pass_rates(courtyard, cache)
+    print(f"test passes: identical frames {rates['identical']:.0%}, with 2 levels of fresh noise "
+          f"{rates['noisy']:.0%}, light 10 % brighter {rates['brighter']:.0%}")
+    assert rates["identical"] >= 0.9 and rates["noisy"] >= 0.9
+    assert rates["brighter"] == 0.0

@@ -24,11 +24,14 @@ def synthetic_site(folder: Path, *, pano_height: int = 512, width: int = 640, he
 
     The site: a subdivided ground, a street of boxes and a dense sphere (a
     statue-like object) that brings the count to ``target_triangles``. The
-    panorama is shaded with a simple sun and sky (only its size matters here).
+    panorama is shaded with a simple sun and sky, the sun where the solar
+    model puts it at the capture time, so that ``prepare`` measures the
+    sun's strength from the shadows as it would on a capture.
     """
     import trimesh
 
-    from .conventions import equirect_directions, sun_vector
+    from .conventions import equirect_directions
+    from .solar import sun_direction
     from .geometry import RayCaster, cast_view, sun_visibility
     from .io.images import write_exr, write_png
     from .io.meshes import Mesh, save_mesh
@@ -63,7 +66,8 @@ def synthetic_site(folder: Path, *, pano_height: int = 512, width: int = 640, he
     capture = np.array([0.0, 0.0, 1.6])
     dirs = equirect_directions(pano_height)
     pos, nrm, depth = cast_view(caster, capture, dirs)
-    sun = sun_vector(220.0, 45.0)
+    captured_at = "2024-06-01T14:00:00+02:00"
+    sun = sun_direction([captured_at], 52.0, 5.0)[0]
     surface = np.isfinite(depth)
     s = np.zeros(surface.shape, np.float32)
     s[surface] = sun_visibility(caster, pos[surface], nrm[surface], sun)
@@ -83,7 +87,7 @@ mesh = "geometry.ply"
 [envmap]
 image = "envmap.exr"
 position = [0.0, 0.0, 1.6]
-captured_at = "2024-06-01T14:00:00+02:00"
+captured_at = "{captured_at}"
 [camera]
 width = {width}
 height = {height}
@@ -186,7 +190,7 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
     from .scene import load_scene
     from .solar import sun_direction
 
-    config = (dict(pano_height=64, width=160, height=120, target_triangles=20_000, sky_rays=32) if small
+    config = (dict(pano_height=128, width=160, height=120, target_triangles=20_000, sky_rays=32) if small
               else dict(pano_height=256, width=640, height=480, target_triangles=200_000, sky_rays=128))
     n_frames = 10 if small else 40
     with tempfile.TemporaryDirectory(prefix="sunlit-bench-") as tmp:

@@ -411,3 +411,60 @@ def measure_sun_irradiance(radiance: NDArray, fraction: NDArray, lit: NDArray[np
     used = {"regions": (r_lit, r_sh), "pairs": (p_lit, p_sh)}[best]
     value = np.maximum(np.asarray(measured[best]["value"], dtype=np.float64), 0.0)
     return SunMeasurement(value, best, np.asarray(measured[best]["spread"]), methods, *used)
+
+
+# ---------------------------------------------------------------- is it the stated time and place?
+
+
+def sun_in_the_sky(radiance: NDArray, sky: NDArray[np.bool_], heading_deg: float, *, contrast: float = 20.0
+                   ) -> NDArray[np.float64] | None:
+    """Direction of the sun as the capture shows it: the centre of its brightest sky pixels.
+
+    A sunny capture's sun (or the blob it clips to) is far brighter than
+    the rest of the sky. Returns None when no sky pixel is ``contrast``
+    times brighter than the sky's median (overcast, or the sun hidden).
+    """
+    from .conventions import equirect_directions, equirect_solid_angle
+
+    if not sky.any():
+        return None
+    value = radiance.mean(axis=-1)
+    peak, median = float(value[sky].max()), float(np.median(value[sky]))
+    if peak < contrast * max(median, tol.min_irradiance):
+        return None
+    bright = sky & (value >= 0.9 * peak)
+    h = radiance.shape[0]
+    dirs = equirect_directions(h, heading_deg)[bright]
+    weights = np.repeat(equirect_solid_angle(h)[:, None], 2 * h, axis=1)[bright]
+    d = (dirs * weights[:, None]).sum(axis=0)
+    return d / np.linalg.norm(d)
+
+
+def capture_warnings(radiance: NDArray, sky: NDArray[np.bool_], heading_deg: float, sun_dir: NDArray,
+                     sun: SunMeasurement, *, max_angle_deg: float = 5.0, max_spread: float = 0.3) -> list[str]:
+    """Checks that the capture's light agrees with the sun at the stated time and site.
+
+    - the sun the panorama shows lies within ``max_angle_deg`` of the solar
+      model's (a wrong date, time zone, heading or swapped coordinates move it);
+    - a measured sun's spread over its regions or pairs stays below
+      ``max_spread`` (the model's shadows fall where the capture's are).
+    """
+    from .conventions import vector_to_azimuth_elevation
+
+    out = []
+    seen = sun_in_the_sky(radiance, sky, heading_deg)
+    fix = ("check [envmap] captured_at (and its UTC offset or [site] timezone), [envmap] heading_deg, and "
+           "[site] latitude/longitude (degrees north, east)")
+    if seen is not None:
+        angle = float(np.degrees(np.arccos(np.clip(seen @ np.asarray(sun_dir), -1.0, 1.0))))
+        if angle > max_angle_deg:
+            az, el = vector_to_azimuth_elevation(seen)
+            maz, mel = vector_to_azimuth_elevation(np.asarray(sun_dir))
+            out.append(f"the panorama shows the sun at azimuth {float(az):.1f}, elevation {float(el):.1f} deg, "
+                       f"but the solar model puts it at {float(maz):.1f}, {float(mel):.1f} deg at the capture time, "
+                       f"{angle:.0f} deg apart: {fix}")
+    if sun.method in ("regions", "pairs") and float(np.max(sun.spread)) > max_spread:
+        out.append(f"the sun's strength was measured with a spread of {float(np.max(sun.spread)):.0%} over its "
+                   f"{sun.method}: the capture's shadows do not fall where the model casts them at the capture "
+                   f"time, or the capture is overcast; {fix}, or give [envmap] sun_irradiance")
+    return out

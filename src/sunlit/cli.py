@@ -47,6 +47,8 @@ def _print_prepare_summary(scene, prep, cache_dir: Path, reused: bool) -> None:
     total = record.get("seconds", {}).get("total")
     if total is not None:
         print(f"  offline stage took {total:.1f} s ({prep.info.get('rays_cast', 0) / 1e6:.1f} M rays)")
+    for w in prep.info.get("warnings", []):
+        print(f"warning: {w}", file=sys.stderr)
     print(f"  maps:    {cache_dir / 'maps'}")
     print(f"  report:  {cache_dir / 'report'}")
     print(f"  summary: {cache_dir / 'prepare.json'}")

@@ -626,11 +626,25 @@ def _predict(albedo: NDArray, coef: NDArray, ambient: NDArray, direct: NDArray) 
 
 
 def _deviation(linear: NDArray, pred: NDArray) -> float:
-    """The test statistic: mean absolute relative deviation of pixels from their prediction."""
+    """The test statistic: the largest over channels of the median signed relative deviation.
+
+    Pixel noise and the albedo's own errors scatter each sample about its
+    prediction with zero median: their spread (5-10 % per sample on
+    path-traced or real frames) passes, while a change of the light shifts
+    every sample of a class one way and moves the median by that change.
+    The thesis's mean absolute deviation counts that scatter as change, so
+    noise alone failed its test on 28 of 30 identical frames.
+
+    Parameters
+    ----------
+    linear, pred : (M, 3) float
+        Observed and predicted linear pixels of one class.
+    """
     with np.errstate(divide="ignore", invalid="ignore"):
-        rel = np.abs(linear - pred) / pred
-    rel = rel[np.isfinite(rel)]
-    return float(np.mean(rel)) if len(rel) else np.nan
+        rel = (linear - pred) / pred
+    finite = np.isfinite(rel)
+    out = [np.median(rel[finite[:, k], k]) for k in range(rel.shape[1]) if finite[:, k].any()]
+    return float(np.max(np.abs(out))) if out else np.nan
 
 
 def _patch_albedo(albedo: NDArray, normal: NDArray, diffuse_mask: NDArray | None

@@ -221,7 +221,7 @@ class Runner:
         self.light = self.estimator.model
         self.suns = frame_suns(scene)                 # (N, 3) the sun at each frame
         self.light.anticipate(self.suns)              # the sky weight from a small basis of their skies
-        self.warnings: list[str] = []
+        self.warnings: list[str] = list(self.prep.info.get("warnings", []))
         self.compositor = None
         self.probes = None
         self.placed = None
@@ -246,7 +246,7 @@ class Runner:
     def place(self, overrides: dict | None = None) -> None:
         """(Re)build the probes and the compositor for the objects at their (overridden) placement."""
         from .probes import Probes, build_grid, default_bounds, default_spacing, gather_probes
-        from .shade import Compositor, place_objects, placement_warnings
+        from .shade import Compositor, place_objects, placement_warnings, unseen_object_warnings
 
         scene = self.scene
         self.overrides = overrides
@@ -254,7 +254,7 @@ class Runner:
         given = scene.probes.get("bounds")
         bounds = given if given is not None else default_bounds(self.placed.bounds)
         spacing = scene.probes.get("spacing_m") or default_spacing(bounds)
-        self.warnings = placement_warnings(self.placed, self.caster, given)
+        self.warnings = list(self.prep.info.get("warnings", [])) + placement_warnings(self.placed, self.caster, given)
         with self.steps.step("irradiance probes"):
             grid = build_grid(bounds, spacing, self.caster)
             transfer = gather_probes(self.caster, grid.positions, self.prep.nodes,
@@ -263,6 +263,7 @@ class Runner:
         with self.steps.step("objects: pixels, occlusion"):
             self.compositor = Compositor(scene.camera.camera, self.light, self.caster, self.placed, self.probes,
                                          seed=scene.prepare.seed)
+        self.warnings += unseen_object_warnings(self.placed, scene.camera.camera, self.compositor.coverage)
         if self.estimator.terms is not None:
             self.compositor.update_sun(self.estimator.terms_sun, self.estimator.terms)
 

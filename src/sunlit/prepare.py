@@ -27,7 +27,8 @@ from numpy.typing import NDArray
 
 from . import __version__
 from .conventions import camera_rays, direction_to_equirect, equirect_directions, equirect_solid_angle
-from .capture_sun import SunMeasurement, SunNotMeasured, footprint_sun_fraction, measure_sun_irradiance, pure_classes
+from .capture_sun import (SunMeasurement, SunNotMeasured, capture_warnings, footprint_sun_fraction,
+                          measure_sun_irradiance, pure_classes)
 from .geometry import RayCaster, cast_view, denoise_operator, sun_visibility, visible_from
 from .progress import Steps
 from .scene import Scene
@@ -323,6 +324,25 @@ def _view_points(maps_pos, maps_norm):
     return surface, maps_pos[surface].astype(np.float64), maps_norm[surface].astype(np.float64)
 
 
+def scale_warnings(scene: Scene, *, smallest_m: float = 2.0, largest_m: float = 50_000.0) -> list[str]:
+    """A site mesh whose size cannot be metres, or viewpoints far off it (a unit or frame mix-up)."""
+    lo, hi = scene.mesh.vertices.min(axis=0), scene.mesh.vertices.max(axis=0)
+    size = float(np.linalg.norm(hi - lo))
+    key = f"{scene.raw['geometry']['mesh']}"
+    if not smallest_m <= size <= largest_m:
+        return [f"[geometry] mesh {key} spans {size:.3g} m: sunlit reads metres (ENU); if it was modelled in "
+                "other units (mm, cm, feet), scale it to metres"]
+    out = []
+    for name, point in (("[envmap] position", scene.envmap.position), ("[camera] position",
+                                                                      scene.camera.camera.position)):
+        off = float(np.linalg.norm(np.maximum(0.0, np.maximum(lo - point, point - hi))))
+        if off > size:
+            out.append(f"{name} {np.round(point, 3).tolist()} lies {off:.3g} m outside the mesh's bounds "
+                       f"({np.round(lo, 2).tolist()}..{np.round(hi, 2).tolist()}): check that both are in the same "
+                       "ENU metres")
+    return out
+
+
 def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
     """Compute the offline stage for ``scene`` (no caching; see :func:`prepare`)."""
     steps = steps or Steps(enabled=False)
@@ -460,6 +480,7 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         cam_smooth = denoise_operator(cam_pos, cam_nrm, cam_footprint)
         cam_c[cam_surface] = np.clip(cam_smooth @ transfers["camera"].sky_visibility(), 0.0, 1.0)
 
+    warnings = capture_warnings(env.radiance, sky, env.heading_deg, sun_dir, sun) + scale_warnings(scene)
     env_maps = ViewMaps(env_pos, env_nrm, env_depth, env_c, env_s, env_albedo, env_node)
     cam_maps = ViewMaps(cam_pos, cam_nrm, cam_depth, cam_c, cam_s, cam_albedo.astype(np.float32), cam_node)
     info = {
@@ -467,6 +488,7 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         "nodes_measured": int(measured.sum()),
         "sun_pixels_replaced": int(replaced.sum()), "clipped_pixels": int(clipped.sum()),
         "sun_measurement": sun.record(),
+        "warnings": warnings,
         "camera_albedo_from_panorama": float(found.sum() / max(1, cam_surface.sum())),
         "rays_cast": int(caster.rays_cast),
         "lost_ray_fraction": {k: float(t.lost.mean()) if len(t.lost) else 0.0 for k, t in transfers.items()},

@@ -159,6 +159,29 @@ def placement_warnings(placed: PlacedObjects, scene_caster: RayCaster, probe_bou
     return out
 
 
+def unseen_object_warnings(placed: PlacedObjects, camera, coverage: NDArray) -> list[str]:
+    """Warnings for objects the camera cannot see: behind it, outside its view, or hidden by real
+    geometry (underground, inside a building). ``coverage``: (H*W,) the compositor's object coverage."""
+    from .conventions import project
+
+    out = []
+    vertices = placed.mesh.vertices
+    vertex_object = np.full(len(vertices), -1, np.int64)
+    vertex_object[placed.mesh.faces.ravel()] = np.repeat(placed.object_of_face, 3)
+    u, v, depth = project(camera, vertices)
+    inside = (depth > 0) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    in_view = [bool(np.any(inside[vertex_object == i])) for i in range(len(placed.per_object_bounds))]
+    for i, seen in enumerate(in_view):
+        if not seen:
+            where = "behind the camera" if np.all(depth[vertex_object == i] <= 0) else "outside the camera's view"
+            out.append(f"object {i} is {where}: it will not appear in the composite; check [[objects]] position "
+                       "(ENU metres) against [camera] position and look_at")
+    if any(in_view) and not np.any(coverage > 0):
+        out.append("the objects are in the camera's view but hidden by the scene geometry everywhere (below the "
+                   "ground, inside a building?): check [[objects]] position")
+    return out
+
+
 # ---------------------------------------------------------------- the object's pixels
 
 
@@ -543,5 +566,6 @@ def _contact_rays(combined: RayCaster, scene: RayCaster, n_scene_faces: int, nod
                        placed.face_albedo[tri])
 
 
-__all__ = ["rotation_matrix", "PlacedObjects", "place_objects", "placement_warnings", "ObjectSamples",
+__all__ = ["rotation_matrix", "PlacedObjects", "place_objects", "placement_warnings", "unseen_object_warnings",
+           "ObjectSamples",
            "object_samples", "ambient_occlusion", "Compositor"]
