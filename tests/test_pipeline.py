@@ -329,3 +329,24 @@ def test_the_test_passes_unchanged_light_and_fails_changed_light(courtyard, cach
           f"{rates['noisy']:.0%}, light 10 % brighter {rates['brighter']:.0%}")
     assert rates["identical"] >= 0.9 and rates["noisy"] >= 0.9
     assert rates["brighter"] == 0.0
+
+
+@pytest.mark.parametrize("change", ["december", "swapped"])
+def test_a_wrong_date_or_swapped_coordinates_is_flagged(bundle_copy, tmp_path, change):
+    """The frames and capture moved to December, or latitude and longitude swapped: prepare warns that
+    the panorama's sun is not the solar model's, and the frames are not reported as plain ok."""
+    toml = (bundle_copy / "scene.toml").read_text()
+    if change == "december":
+        (bundle_copy / "scene.toml").write_text(toml.replace("2005-05-27", "2005-12-27"))
+        csv_path = bundle_copy / "frames.csv"
+        csv_path.write_text(csv_path.read_text().replace("2005-05-27", "2005-12-27"))
+    else:
+        (bundle_copy / "scene.toml").write_text(toml.replace("latitude = 57.0488", "latitude = 9.9217")
+                                                .replace("longitude = 9.9217", "longitude = 57.0488"))
+    scene = load_scene(bundle_copy)
+    prep, _ = prepare(scene, cache_dir=tmp_path / "cache", progress=False, report=False)
+    assert any("solar model puts it at" in w for w in prep.info["warnings"]), prep.info["warnings"]
+    rows = run_estimate(scene, tmp_path / "out", cache_dir=tmp_path / "cache", progress=False)
+    statuses = [r["status"] for r in rows]
+    print(f"{change}: " + ", ".join(f"{statuses.count(s)} {s}" for s in sorted(set(statuses))))
+    assert statuses.count("ok") <= 0.1 * len(rows)

@@ -160,3 +160,14 @@ def test_replace_sun_fills_the_clipped_disc_from_its_rim():
     assert np.all(np.isfinite(bins)) and bins.max() < 0.2
     assert seen.all()   # a panorama of sky only: every bin is measured
 
+
+
+def test_a_mesh_that_cannot_be_metres_is_warned_of(bundle_copy):
+    from sunlit.io.meshes import Mesh, load_mesh, save_mesh
+    from sunlit.prepare import scale_warnings
+
+    assert scale_warnings(load_scene(bundle_copy)) == []
+    mesh = load_mesh(bundle_copy / "geometry.ply")
+    save_mesh(bundle_copy / "geometry.ply", Mesh(mesh.vertices * 1000.0, mesh.faces))   # modelled in millimetres
+    warnings = scale_warnings(load_scene(bundle_copy))
+    assert len(warnings) == 1 and "spans 2.83e+05 m" in warnings[0] and "metres" in warnings[0]

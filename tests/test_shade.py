@@ -83,3 +83,19 @@ def test_relit_panorama_is_linear_in_the_light_and_keeps_the_capture(courtyard):
     diffuse &= prep.envmap.sun_visibility > 0.5
     ratio = relit[diffuse].mean(axis=1) / np.maximum(rl.radiance[diffuse].mean(axis=1), 1e-6)
     assert abs(np.median(ratio) - 1.0) < 0.05
+
+
+def test_objects_the_camera_cannot_see_are_warned_of(courtyard):
+    from sunlit.scene import load_scene
+    from sunlit.shade import place_objects, unseen_object_warnings
+
+    scene = load_scene(courtyard)
+    cam = scene.camera.camera
+    coverage = np.ones(cam.width * cam.height)
+    seen = place_objects(scene.objects)
+    assert unseen_object_warnings(seen, cam, coverage) == []
+    behind = place_objects(scene.objects, {0: {"position": (cam.position + (cam.position - [3.0, 10.0, 0.0])).tolist()}})
+    warnings = unseen_object_warnings(behind, cam, coverage)
+    assert len(warnings) == 1 and "object 0 is behind the camera" in warnings[0]
+    hidden = unseen_object_warnings(seen, cam, np.zeros_like(coverage))
+    assert len(hidden) == 1 and "hidden by the scene geometry" in hidden[0]

@@ -51,6 +51,9 @@ STATUS_ADVICE = {
     "over-exposed": "most pixels are saturated: the last estimate is kept; lower the exposure or widen "
                     "[estimation] saturation",
     "unreadable": "the frame could not be read and was skipped",
+    "poor-fit": "the light model explains this frame poorly (its fit leaves a relative residual above "
+                "[estimation] poor_fit): the shadows it casts may not fall where the frame's do; check the "
+                "frame times (and their UTC offset), [site] latitude/longitude, the camera pose and the geometry",
 }
 
 
@@ -559,6 +562,7 @@ class EstimatorState:
     direct: NDArray[np.float64] | None = None
     ratio: NDArray[np.float64] | None = None     # Pd / Pa, survives exposure changes
     frames_seen: int = 0
+    residual: float = float("nan")               # the last derivation's robust relative residual
 
 
 class _Table:
@@ -1027,6 +1031,9 @@ class Estimator:
         if status != "ok":
             need = True
         if not need:
+            # the last estimate still explains the frame: so does its fit, well or poorly
+            if rec["status"] == "ok" and self.state.residual > opts.poor_fit:
+                rec["status"] = "poor-fit"
             return self._finish(rec, scale, marks=marks)
         # pass 1: Delta against the last estimate (per class, unless it has gone stale), robust fit
         lin = linear[derive]
@@ -1057,7 +1064,9 @@ class Estimator:
         marks.rejected(derive)
         marks.used(derive[sel], lit_final)
         rec["samples_lit"], rec["samples_shadow"] = int(lit_final.sum()), int((~lit_final).sum())
-        rec["residual"] = float(np.mean(est.residual))
+        rec["residual"] = self.state.residual = float(np.mean(est.residual))
+        if rec["status"] == "ok" and rec["residual"] > opts.poor_fit:
+            rec["status"] = "poor-fit"
         rec["rejected_outliers"] = int(np.max(est.outliers))
         self.state.ambient, self.state.direct = est.ambient, est.direct
         if mode == "both":

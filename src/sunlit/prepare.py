@@ -41,6 +41,7 @@ from .transfer import (SKY_BINS_COLS, SKY_BINS_ROWS, NodeLayout, Nodes, Transfer
 CACHE_FORMAT = 2
 MAP_NAMES = ("albedo", "normal", "position", "sky_visibility", "sun_visibility")
 MIN_SUN_COS = 0.3      # n.l below which a lit pixel says too little about the sun (SPEC §5.4)
+MIN_CAMERA_SEEN = 0.5  # share of the camera's surface the panorama should see (else its albedo is a guess)
 
 
 @dataclass
@@ -481,6 +482,11 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         cam_c[cam_surface] = np.clip(cam_smooth @ transfers["camera"].sky_visibility(), 0.0, 1.0)
 
     warnings = capture_warnings(env.radiance, sky, env.heading_deg, sun_dir, sun) + scale_warnings(scene)
+    seen_share = float(found.sum() / max(1, cam_surface.sum()))
+    if seen_share < MIN_CAMERA_SEEN:
+        warnings.append(f"the panorama sees only {seen_share:.0%} of the surfaces the camera sees: the rest of the "
+                        "camera's albedo is taken from the nearest surfaces the panorama does see; capture "
+                        "[envmap] where it sees what the camera sees")
     env_maps = ViewMaps(env_pos, env_nrm, env_depth, env_c, env_s, env_albedo, env_node)
     cam_maps = ViewMaps(cam_pos, cam_nrm, cam_depth, cam_c, cam_s, cam_albedo.astype(np.float32), cam_node)
     info = {
@@ -489,7 +495,7 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         "sun_pixels_replaced": int(replaced.sum()), "clipped_pixels": int(clipped.sum()),
         "sun_measurement": sun.record(),
         "warnings": warnings,
-        "camera_albedo_from_panorama": float(found.sum() / max(1, cam_surface.sum())),
+        "camera_albedo_from_panorama": seen_share,
         "rays_cast": int(caster.rays_cast),
         "lost_ray_fraction": {k: float(t.lost.mean()) if len(t.lost) else 0.0 for k, t in transfers.items()},
     }

@@ -41,7 +41,8 @@ SECTIONS = {
     "probes": {"bounds", "spacing_m"},
     "estimation": {"model", "test_samples", "derivation_samples", "deviation",
                    "difference_deviation", "penumbra_px", "accept_min", "saturation",
-                   "filter", "filter_strength", "sun_tolerance_deg", "region_deviation"},
+                   "filter", "filter_strength", "sun_tolerance_deg", "region_deviation",
+                   "poor_fit"},
     "truth": {"file"},
 }
 REQUIRED_SECTIONS = ("site", "geometry", "envmap", "camera", "frames")
@@ -142,6 +143,7 @@ class EstimationOptions:
     filter_strength: float = 0.5
     sun_tolerance_deg: float = 0.1
     region_deviation: float = 0.06
+    poor_fit: float = 0.08
 
 
 @dataclass
@@ -438,6 +440,7 @@ def _estimation(t: dict, f: Path) -> EstimationOptions:
         filter_strength=float(expect_number(t.get("filter_strength", d.filter_strength), f, f"{s}.filter_strength", lo=0.0, hi=1.0)),
         sun_tolerance_deg=float(expect_number(t.get("sun_tolerance_deg", d.sun_tolerance_deg), f, f"{s}.sun_tolerance_deg", lo=0.0)),
         region_deviation=float(expect_number(t.get("region_deviation", d.region_deviation), f, f"{s}.region_deviation", lo=0.0)),
+        poor_fit=float(expect_number(t.get("poor_fit", d.poor_fit), f, f"{s}.poor_fit", positive=True)),
     )
 
 

@@ -53,6 +53,7 @@ KNOBS: dict[str, tuple[str, dict]] = {
     "filter_strength": ("slider", {"min": 0.0, "max": 0.99, "step": 0.01}),
     "sun_tolerance_deg": ("number", {"min": 0.0, "step": 0.05}),
     "region_deviation": ("slider", {"min": 0.0, "max": 0.5, "step": 0.01}),
+    "poor_fit": ("slider", {"min": 0.01, "max": 1.0, "step": 0.01}),
 }
 HINTS = {
     "model": "light model: gi (sky + interreflections) or thesis (sky visibility only)",
@@ -68,6 +69,7 @@ HINTS = {
     "filter_strength": "filter strength (0 = none)",
     "sun_tolerance_deg": "sun movement that refreshes the light terms",
     "region_deviation": "image regions whose residual differs by more than this are left out",
+    "poor_fit": "a frame whose fit leaves a larger relative residual is flagged poor-fit",
 }
 
 
