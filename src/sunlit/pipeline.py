@@ -28,6 +28,7 @@ from .prepare import Prepared, prepare
 from .progress import Steps
 from .scene import Scene
 from .solar import sun_direction
+from .stabilize import Registration, Stabilizer
 from .validate import InputError
 
 STILLS_FPS = 8.0   # composite.mp4 frame rate for a sequence of stills
@@ -37,7 +38,7 @@ CSV_COLUMNS = ["frame", "time", "sun_azimuth_deg", "sun_elevation_deg", "ambient
 EXTRA_COLUMNS = ["samples_lit", "samples_shadow", "rejected_saturation", "rejected_penumbra", "penumbra_pixels",
                  "rejected_difference", "rejected_region", "difference_bypassed", "rejected_outliers", "residual", "updated", "test_deviation_lit",
                  "test_deviation_shadow", "sun_update", "exposure_stops", "recon_mean_levels",
-                 "recon_std_levels", "advice"]
+                 "recon_std_levels", "shift_x_px", "shift_y_px", "advice"]
 
 
 def _read_still(scene: Scene, fr) -> tuple[NDArray | None, str | None]:
@@ -221,6 +222,7 @@ class Runner:
         self.light = self.estimator.model
         self.suns = frame_suns(scene)                 # (N, 3) the sun at each frame
         self.light.anticipate(self.suns)              # the sky weight from a small basis of their skies
+        self.stabilizer = make_stabilizer(scene, self.prep)
         self.warnings: list[str] = list(self.prep.info.get("warnings", []))
         self.compositor = None
         self.probes = None
@@ -284,15 +286,20 @@ class Runner:
                 reconstruction: bool = True) -> tuple[dict, NDArray | None]:
         """Estimate one frame and composite the objects into it: (record, composite codes or None)."""
         est = self.estimator
-        rec = est.process(codes, sun, exposure_stops=frame.exposure_stops, error=error)
+        aligned, reg = stabilized(self.stabilizer, codes)
+        rec = est.process(aligned, sun, exposure_stops=frame.exposure_stops, error=error)
         rec["exposure_stops"] = frame.exposure_stops if frame.exposure_stops is not None else np.nan
+        _record_shift(rec, reg)
         good = codes is not None and rec["status"] != "unreadable" and bool(np.all(np.isfinite(rec["ambient"])))
         if reconstruction and good:
-            m, s, _ = est.reconstruction_levels(codes, rec["ambient"], rec["direct"], frame.exposure_stops)
+            m, s, _ = est.reconstruction_levels(aligned, rec["ambient"], rec["direct"], frame.exposure_stops)
             rec["recon_mean_levels"], rec["recon_std_levels"] = m, s
         else:
             rec["recon_mean_levels"] = rec["recon_std_levels"] = np.nan
-        return rec, self.composite(codes, rec["ambient"], rec["direct"]) if good else None
+        if not good:
+            return rec, None
+        out = self.composite(aligned, rec["ambient"], rec["direct"])
+        return rec, self.stabilizer.to_frame(codes, out, aligned, reg) if reg is not None else out
 
     def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray) -> NDArray:
         """The frame with the objects in for a given light (the frame itself when there are none)."""
@@ -323,13 +330,43 @@ def sun_path(scene: Scene, time, *, step_minutes: float = 10.0) -> NDArray[np.fl
     return suns[suns[:, 2] > 0]
 
 
-def iter_estimates(scene: Scene, estimator: Estimator, suns: NDArray | None = None) -> Iterator[dict]:
+def iter_estimates(scene: Scene, estimator: Estimator, suns: NDArray | None = None,
+                   stabilizer: Stabilizer | None = None) -> Iterator[dict]:
     """The rows (``estimates.csv`` columns) of every frame, estimated in order; writes nothing.
-    ``suns``: the frames' sun directions when already known (:func:`frame_suns`)."""
+    ``suns``: the frames' sun directions when already known (:func:`frame_suns`); ``stabilizer``:
+    the run's, when ``[camera] stabilize`` is on."""
     suns = frame_suns(scene) if suns is None else suns
     for frame, codes, error in iter_frame_codes(scene):
-        rec = estimator.process(codes, suns[frame.index], exposure_stops=frame.exposure_stops, error=error)
+        aligned, reg = stabilized(stabilizer, codes)
+        rec = estimator.process(aligned, suns[frame.index], exposure_stops=frame.exposure_stops, error=error)
+        _record_shift(rec, reg)
         yield frame_row(frame, suns[frame.index], rec)
+
+
+def make_stabilizer(scene: Scene, prep: Prepared) -> Stabilizer | None:
+    """The frame stabiliser of ``[camera] stabilize`` (None when off): the first frame is the reference."""
+    if not scene.camera.stabilize:
+        return None
+    first = scene.frames.frames[0]
+    codes, error = _read_still(scene, first) if scene.frames.video is None else next(
+        (c, e) for _, c, e in iter_frame_codes(scene))
+    if codes is None:
+        raise InputError(first.file or scene.frames.video, "camera.stabilize",
+                         f"the first frame, the stabiliser's reference, cannot be read ({error})")
+    return Stabilizer(codes, surface=prep.camera.surface)
+
+
+def stabilized(stabilizer: Stabilizer | None, codes: NDArray | None) -> tuple[NDArray | None, Registration | None]:
+    """The frame in the reference view and its registration (the frame itself and None when off)."""
+    if stabilizer is None or codes is None:
+        return codes, None
+    reg = stabilizer.register(codes)
+    return stabilizer.to_reference(codes, reg), reg
+
+
+def _record_shift(rec: dict, reg: Registration | None) -> None:
+    rec["shift_x_px"], rec["shift_y_px"] = (float(reg.shift[0]), float(reg.shift[1])) if reg is not None \
+        else (np.nan, np.nan)
 
 
 def _resume_rows(est: Estimator, out_dir: Path, n_frames: int) -> list[dict]:

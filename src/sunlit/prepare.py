@@ -42,6 +42,7 @@ CACHE_FORMAT = 2
 MAP_NAMES = ("albedo", "normal", "position", "sky_visibility", "sun_visibility")
 MIN_SUN_COS = 0.3      # n.l below which a lit pixel says too little about the sun (SPEC §5.4)
 MIN_CAMERA_SEEN = 0.5  # share of the camera's surface the panorama should see (else its albedo is a guess)
+MAX_POSE_CORRECTION_DEG = 3.0   # refine_pose corrects a survey; a larger turn is a wrong pose, not a refinement
 
 
 @dataclass
@@ -96,6 +97,8 @@ class Prepared:
     sun_irradiance: NDArray[np.float64]       # (3,) panorama units
     sun_irradiance_source: str                # how: "given", "regions", "pairs" or "sun-below-horizon"
     info: dict[str, Any] = field(default_factory=dict)
+    # the camera's rotation the maps were made with (refined by [camera] refine_pose), (3, 3)
+    camera_rotation: NDArray[np.float64] | None = None
     # panorama pixels the sun's measurement used, lit and shadowed (for the report; not cached)
     sun_pixels: tuple[NDArray[np.bool_], NDArray[np.bool_]] | None = None
 
@@ -311,6 +314,9 @@ def cache_key(scene: Scene) -> str:
         mask = scene.raw.get(sec, {}).get("diffuse_mask")
         if mask:
             files.append(scene.root / mask)
+    if scene.camera.refine_pose:
+        first = scene.frames.frames[0]
+        files.append(first.file if first.file is not None else scene.frames.video)
     for f in files:
         h.update(Path(f).read_bytes())
     return h.hexdigest()
@@ -344,6 +350,48 @@ def scale_warnings(scene: Scene, *, smallest_m: float = 2.0, largest_m: float = 
     return out
 
 
+def _refined_camera(scene: Scene, caster: RayCaster):
+    """``[camera] refine_pose``: the camera aligned to the first frame, and the record of it."""
+    from dataclasses import replace
+
+    from .io.frames import read_frame_codes
+    from .pose import refine_pose
+
+    cam = scene.camera.camera
+    first = scene.frames.frames[0]
+    try:
+        codes, linear = read_frame_codes(first, scene.frames.video)
+    except Exception as exc:  # any decoder failure: the key that asked for it is named
+        raise InputError(first.file or scene.frames.video, "camera.refine_pose",
+                         f"the first frame cannot be read: {exc}") from None
+    frame = scene.camera.transfer.encode(codes) if linear else codes
+    sun = sun_direction([first.time], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
+    corr = refine_pose(frame, caster, cam, sun)
+    if corr is None:
+        return cam, {"applied": False, "warning": "[camera] refine_pose: the first frame shares too little "
+                     "structure with the model to align them; the surveyed pose is kept (check the pose, or "
+                     "the first frame's time)"}
+    record = corr.record(float(np.linalg.norm(np.asarray(scene.raw["camera"]["look_at"], float) - cam.position)))
+    if corr.angle_deg > MAX_POSE_CORRECTION_DEG:
+        record.update(applied=False, warning=f"[camera] refine_pose: the first frame aligns with the model "
+                      f"only {corr.angle_deg:.1f} deg away from the surveyed pose (more than "
+                      f"{MAX_POSE_CORRECTION_DEG} deg): the surveyed pose is kept; check [camera] position, "
+                      "look_at and up")
+        return cam, record
+    record["applied"] = True
+    return replace(cam, rotation=corr.camera.rotation), record
+
+
+def camera_of(scene: Scene, prep: Prepared):
+    """The camera the prepared maps were made with: the scene's, turned by ``refine_pose``'s correction."""
+    from dataclasses import replace
+
+    cam = scene.camera.camera
+    if prep.camera_rotation is None or np.array_equal(prep.camera_rotation, cam.rotation):
+        return cam
+    return replace(cam, rotation=np.asarray(prep.camera_rotation, dtype=np.float64))
+
+
 def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
     """Compute the offline stage for ``scene`` (no caching; see :func:`prepare`)."""
     steps = steps or Steps(enabled=False)
@@ -355,6 +403,10 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
 
     with steps.step("ray-casting scene"):
         caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
+    pose: dict[str, Any] | None = None
+    if scene.camera.refine_pose:
+        with steps.step("camera pose against the first frame"):
+            cam, pose = _refined_camera(scene, caster)
     with steps.step("view hits"):
         env_dirs = equirect_directions(env.height, env.heading_deg)
         env_pos, env_nrm, env_depth = cast_view(caster, env.position, env_dirs)
@@ -494,13 +546,15 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         "nodes_measured": int(measured.sum()),
         "sun_pixels_replaced": int(replaced.sum()), "clipped_pixels": int(clipped.sum()),
         "sun_measurement": sun.record(),
-        "warnings": warnings,
+        "warnings": warnings + ([pose["warning"]] if pose and "warning" in pose else []),
         "camera_albedo_from_panorama": seen_share,
         "rays_cast": int(caster.rays_cast),
         "lost_ray_fraction": {k: float(t.lost.mean()) if len(t.lost) else 0.0 for k, t in transfers.items()},
     }
+    if pose is not None:
+        info["pose_correction"] = pose
     prep = Prepared(env_maps, cam_maps, nodes, node_albedo, measured, node_s.astype(np.float32), transfers,
-                    bins, bins_seen, sun_dir, e_sun, sun.method, info)
+                    bins, bins_seen, sun_dir, e_sun, sun.method, info, camera_rotation=cam.rotation)
     if sun.lit_used is not None:
         prep.sun_pixels = (sun.lit_used, sun.shadow_used)
     return prep
@@ -559,7 +613,8 @@ def save_prepared(prep: Prepared, cache_dir: Path, key: str, seconds: dict[str, 
                    "nodes.measured": prep.node_measured, "nodes.sun_visibility": prep.node_sun_visibility,
                    "sky_bins": prep.sky_bins, "sky_bins_seen": prep.sky_bins_seen,
                    "sun_dir_capture": prep.sun_dir_capture,
-                   "sun_irradiance": prep.sun_irradiance})
+                   "sun_irradiance": prep.sun_irradiance,
+                   "camera_rotation": prep.camera_rotation if prep.camera_rotation is not None else np.eye(3)})
     with atomic_path(cache_dir / "cache" / "prepared.npz") as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
@@ -570,6 +625,7 @@ def save_prepared(prep: Prepared, cache_dir: Path, key: str, seconds: dict[str, 
         "sun_irradiance_source": prep.sun_irradiance_source,
         "sun_irradiance_method": prep.sun_irradiance_source,
         "sun_irradiance_spread": prep.info.get("sun_measurement", {}).get("sun_irradiance_spread"),
+        "pose_correction": prep.info.get("pose_correction"),
         "sun_direction_capture": [float(x) for x in prep.sun_dir_capture],
         "seconds": seconds,
         "info": prep.info,
@@ -601,7 +657,8 @@ def load_prepared(cache_dir: Path) -> Prepared:
         nodes = Nodes(layout, z["nodes.keys"], z["nodes.position"], z["nodes.normal"], z["nodes.area"])
         return Prepared(views["envmap"], views["camera"], nodes, z["nodes.albedo"], z["nodes.measured"],
                         z["nodes.sun_visibility"], transfers, z["sky_bins"], z["sky_bins_seen"], z["sun_dir_capture"],
-                        z["sun_irradiance"], record["sun_irradiance_source"], record.get("info", {}))
+                        z["sun_irradiance"], record["sun_irradiance_source"], record.get("info", {}),
+                        camera_rotation=z["camera_rotation"] if "camera_rotation" in z else None)
 
 
 def cache_is_current(cache_dir: Path, key: str) -> bool:
@@ -621,6 +678,9 @@ def prepare(scene: Scene, *, cache_dir: Path | None = None, force: bool = False,
             progress: bool = True, report: bool = True) -> tuple[Prepared, bool]:
     """The offline stage with its cache: reuse ``cache_dir`` when current, else compute and write it.
 
+    With ``[camera] refine_pose``, ``scene.camera.camera`` is replaced by the refined camera (the one
+    the maps were made with), so that every later stage projects with it.
+
     Returns
     -------
     prepared : Prepared
@@ -630,9 +690,12 @@ def prepare(scene: Scene, *, cache_dir: Path | None = None, force: bool = False,
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(scene)
     key = cache_key(scene)
     if not force and cache_is_current(cache_dir, key):
-        return load_prepared(cache_dir), True
+        prep = load_prepared(cache_dir)
+        scene.camera.camera = camera_of(scene, prep)
+        return prep, True
     steps = Steps(enabled=progress)
     prep = run_prepare(scene, steps=steps)
+    scene.camera.camera = camera_of(scene, prep)
     seconds = dict(steps.seconds)
     seconds["total"] = round(sum(steps.seconds.values()), 4)
     if report:

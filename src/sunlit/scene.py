@@ -34,7 +34,7 @@ SECTIONS = {
     "envmap": {"image", "position", "captured_at", "heading_deg", "diffuse_mask",
                "sun_irradiance"},
     "camera": {"width", "height", "fov_deg", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2",
-               "position", "look_at", "up", "transfer", "diffuse_mask"},
+               "position", "look_at", "up", "transfer", "diffuse_mask", "stabilize", "refine_pose"},
     "frames": {"video", "start", "interval_s", "count", "images", "timestamps"},
     "objects": {"mesh", "position", "rotation_deg", "scale", "albedo"},
     "prepare": {"sky_rays", "node_spacing_m", "bounces", "seed", "max_nodes"},
@@ -87,9 +87,17 @@ class Envmap:
 
 @dataclass
 class CameraSetup:
+    """``[camera]``: the pinhole camera, its tone curve, its diffuse mask and the real-camera options.
+
+    ``stabilize``: register each frame to the first before estimating (SPEC §12);
+    ``refine_pose``: ``prepare`` aligns the model to the first frame and corrects the pose.
+    """
+
     camera: Camera
     transfer: Transfer
     diffuse_mask: NDArray[np.bool_] | None
+    stabilize: bool = False
+    refine_pose: bool = False
 
 
 @dataclass(frozen=True)
@@ -286,7 +294,13 @@ def _camera(t: dict, f: Path, root: Path) -> CameraSetup:
     mask = None
     if "diffuse_mask" in t:
         mask = _mask(root, t["diffuse_mask"], f, "camera.diffuse_mask", (h, w))
-    return CameraSetup(camera, transfer, mask)
+    flags = {}
+    for key in ("stabilize", "refine_pose"):
+        value = t.get(key, False)
+        if not isinstance(value, bool):
+            raise InputError(f, f"camera.{key}", f"expected true or false, got {value!r}")
+        flags[key] = value
+    return CameraSetup(camera, transfer, mask, **flags)
 
 
 def _read_timestamps(path: Path, f: Path, site: Site) -> list[tuple[str, datetime, float | None]]:

@@ -446,7 +446,7 @@ class Viewer:
     def _start_sweep(self) -> None:
         estimator = make_estimator(self.scene, self.runner.prep, caster=self.runner.caster, options=self.options,
                                    light=self.runner.light)
-        self._sweep = iter_estimates(self.scene, estimator, self.suns)
+        self._sweep = iter_estimates(self.scene, estimator, self.suns, self.runner.stabilizer)
         self._sweep_new: list[dict] = []
         self.sweep_bar.value = 0.0
         self.sweep_bar.visible = True
