@@ -177,3 +177,41 @@ def test_overcast_capture_is_a_measured_zero(tmp_path_factory):
     print(f"overcast capture: {np.round(record['sun_irradiance'], 4).tolist()} by {record['sun_irradiance_method']}")
     assert record["sun_irradiance_method"] in ("regions", "pairs")
     assert np.all(np.asarray(record["sun_irradiance"]) < 0.05 * 3.0)
+
+
+@pytest.mark.slow
+def test_an_unclipped_sun_disc_is_measured_directly(tmp_path_factory):
+    """An HDR capture through a filter shows the sun's disc (0.27 deg, under a pixel): its radiance above the
+    sky, integrated, is the sun's irradiance; the method says so."""
+    bundle = _render_capture(tmp_path_factory, "disc", "--position=14,-8,1.6", "--pano-height", "256",
+                             "--visible-sun", "--pano-spp", "2048")
+    result = _prepare(bundle)
+    assert result.returncode == 0, result.stderr
+    record = json.loads((bundle / ".sunlit" / "prepare.json").read_text())
+    truth = np.array(json.loads((bundle / "truth.json").read_text())["envmap_sun_irradiance"])
+    rel = np.abs(np.asarray(record["sun_irradiance"]) / truth - 1)
+    print(f"visible sun: {np.round(record['sun_irradiance'], 4).tolist()} by {record['sun_irradiance_method']}, "
+          f"relative error {np.round(rel, 4).tolist()}")
+    assert record["sun_irradiance_method"] == "sun-disc"
+    assert np.all(rel <= 0.05)
+
+
+def test_a_clipped_sun_is_no_disc_measurement(capture):
+    from sunlit.capture_sun import disc_measurement
+    from sunlit.conventions import equirect_directions
+
+    h = 128
+    dirs = equirect_directions(h)
+    sun = np.array([0.3, 0.55, 0.6]) / np.linalg.norm([0.3, 0.55, 0.6])
+    sky = np.ones((h, 2 * h), bool)
+    radiance = np.full((h, 2 * h, 3), 0.2, np.float32)
+    radiance[dirs @ sun > np.cos(np.radians(3.0))] = 6.0          # a clipped blob of 3 deg
+    summary, used = disc_measurement(radiance, sky, 0.0, sun)
+    assert "clipped" in summary["reason"] and not used.any()
+    radiance[:] = 0.2
+    radiance[np.unravel_index(np.argmax(dirs @ sun), (h, 2 * h))] = 2000.0   # a sun under one pixel
+    summary, used = disc_measurement(radiance, sky, 0.0, sun)
+    omega = 2 * np.pi / (2 * h) * (np.cos(np.pi * np.arange(h) / h) - np.cos(np.pi * (np.arange(h) + 1) / h))
+    r = np.unravel_index(np.argmax(dirs @ sun), (h, 2 * h))[0]
+    np.testing.assert_allclose(summary["value"], (2000.0 - 0.2) * omega[r], rtol=1e-6)
+    assert used.sum() == summary["pixels"]

@@ -137,6 +137,23 @@ def window_override(part):
     return {"type": "diffuse", "reflectance": {"type": "rgb", "value": value}}
 
 
+def paint_sun(sky_bmp: np.ndarray, sun_dir: np.ndarray, sun_irr: np.ndarray, radius_deg: float = 0.2666
+              ) -> np.ndarray:
+    """The sky bitmap with the sun's disc in it, its radiance such that the disc's pixels give
+    ``sun_irr`` on a surface facing it (the sky bitmap should resolve the disc: 2048 rows or more)."""
+    h = sky_bmp.shape[0]
+    dirs = equirect_directions(h)
+    cos_to_sun = dirs @ sun_dir
+    disc = cos_to_sun >= np.cos(np.radians(radius_deg))
+    if not disc.any():
+        disc = cos_to_sun >= cos_to_sun.max()
+    omega = np.repeat(equirect_solid_angle(h)[:, None], 2 * h, axis=1)
+    weight = float((omega[disc] * cos_to_sun[disc]).sum())
+    out = sky_bmp.copy()
+    out[disc] = np.asarray(sun_irr, dtype=np.float32) / weight
+    return out
+
+
 def clip_sun(pano: np.ndarray, sun_dir: np.ndarray) -> np.ndarray:
     """Saturate the sun's disc and glow and everything above the clip level, as a capture does."""
     dirs = equirect_directions(pano.shape[0])
@@ -147,13 +164,13 @@ def clip_sun(pano: np.ndarray, sun_dir: np.ndarray) -> np.ndarray:
 
 
 def render_panorama(mi, parts, tex, sky_bmp, sun_dir, sun_irr, position, height: int, spp: int, out: Path,
-                    work: Path) -> None:
-    """The capture at ``position``: ``envmap.exr`` (sun clipped as a capture clips it),
-    ``envmap_diffuse.png`` and the true albedo ``truth/envmap_albedo.exr`` (0 on sky and windows)."""
+                    work: Path, *, clip: bool = True) -> None:
+    """The capture at ``position``: ``envmap.exr`` (sun clipped as a capture clips it, unless ``clip``
+    is False), ``envmap_diffuse.png`` and the true albedo ``truth/envmap_albedo.exr`` (0 on sky and windows)."""
     sensor = mitsuba_setup.panorama_sensor(position, height, 32)
     pano = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sun_dir, sun_irr, sensor, workdir=work),
                                 spp)[..., :3]
-    write_exr(out / "envmap.exr", clip_sun(pano, sun_dir))
+    write_exr(out / "envmap.exr", clip_sun(pano, sun_dir) if clip else pano)
     aov = {"type": "aov", "aovs": "alb:albedo"}
     albedo = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sun_dir, None, sensor, integrator=aov,
                                                   workdir=work), 64)[..., :3]

@@ -384,6 +384,19 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
             rec, _ = runner.process(frames[0], c, suns[0], reconstruction=False)
             (derive if rec["updated"] != "none" else test_only).append(time.perf_counter() - t)
         steady = test_only + derive
+        # the same steady frames with [camera] stabilize on (registration, warps in and out), in this run
+        from .pipeline import make_stabilizer, replace_camera_flags
+
+        runner.stabilizer = make_stabilizer(replace_camera_flags(scene, stabilize=True), runner.prep)
+        stabilized = []
+        for k in range(n_frames):
+            jump = k % 4 == 3
+            c = (np.rint(np.clip(codes[0] * (1.3 if k % 8 == 3 else 0.8), 0, 1) * 255) / 255).astype(np.float32) \
+                if jump else codes[0]
+            t = time.perf_counter()
+            runner.process(frames[0], c, suns[0], reconstruction=False)
+            stabilized.append(time.perf_counter() - t)
+        runner.stabilizer = None
         # sun-move frames: the sequence itself (the sun moves ~0.8 degrees between its frames)
         moves, rebases = [], []
         n_moves = max(3, repeats * 2)
@@ -410,7 +423,7 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
             relight.append(time.perf_counter() - t)
     med = {k: (statistics.median(v) * 1e3 if v else float("nan"))
            for k, v in (("steady_ms", steady), ("test_only_ms", test_only), ("derivation_ms", derive),
-                        ("sun_move_ms", moves), ("sun_move_new_basis_ms", rebases), ("relight_ms", relight))}
+                        ("steady_stabilized_ms", stabilized), ("sun_move_ms", moves), ("sun_move_new_basis_ms", rebases), ("relight_ms", relight))}
     from .lighting import SKY_BASIS_WINDOW
 
     per_move = ((SKY_BASIS_WINDOW - 1) * med["sun_move_ms"] + med["sun_move_new_basis_ms"]) / SKY_BASIS_WINDOW
@@ -421,6 +434,8 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
           f"({len(steady)} frames; target <= 16 ms)")
     print(f"    of which test passes: {med['test_only_ms']:.2f} ms ({len(test_only)}), "
           f"re-derivation: {med['derivation_ms']:.2f} ms ({len(derive)})")
+    print(f"  the same with [camera] stabilize on: {med['steady_stabilized_ms']:7.2f} ms ({len(stabilized)} frames; "
+          "target <= 16 ms)")
     print(f"  sun-move frames (visibility, b_a, b_d, probe sets, shadows): {med['sun_move_ms']:7.1f} ms "
           f"({len(moves)} frames; target <= 300 ms)")
     print(f"    about one sun move in {SKY_BASIS_WINDOW} also builds a new sky basis: "

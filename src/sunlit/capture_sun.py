@@ -3,14 +3,17 @@
 A real HDR capture clips the sun, so its strength is read off what it does to
 the surfaces: the step in radiance between the lit and the shadowed parts of
 one surface, ``L_lit / L_shadow = (E_sky,lit + n.l E_sun) / E_sky,shadow``
-for a shared albedo. Two measurements, each reporting how much it used and
-its spread, and the better supported one is taken:
+for a shared albedo; or, where the capture did not clip it, off the sun's
+own disc. The measurements each report how much they used and their
+spread, and the best supported one is taken:
 
 - ``pairs``: a shadowed and a lit pixel straddling a computed shadow edge on
   one plane (the thesis's idea, SPEC §5.4);
 - ``regions``: every surface region seen both lit and in shadow, its albedo
   shared within the region (a median over its shadowed pixels, robust to
-  texture), one sun for the whole panorama (a weighted median over regions).
+  texture), one sun for the whole panorama (a weighted median over regions);
+- ``sun-disc``: the disc's radiance above the sky around it, integrated over
+  its solid angle, when the capture shows it unclipped.
 
 Whether a pixel is lit is decided over its real footprint, not at its
 centre: pixels near a change of the centre-sampled shadow map or of the
@@ -64,7 +67,7 @@ class SunMeasurement:
     irradiance : (3,) float64
         On a surface facing the sun, in the panorama's units.
     method : str
-        ``"regions"``, ``"pairs"``, ``"given"`` or ``"sun-below-horizon"``.
+        ``"regions"``, ``"pairs"``, ``"sun-disc"``, ``"given"`` or ``"sun-below-horizon"``.
     spread : (3,) float64
         Median absolute deviation of the measurement's parts over its value
         (per channel); NaN when not measured.
@@ -376,10 +379,58 @@ def pair_measurement(radiance: NDArray, fraction: NDArray, lit: NDArray[np.bool_
     return summary, lit_used, shadow_used
 
 
+def disc_measurement(radiance: NDArray, sky: NDArray[np.bool_], heading_deg: float, sun_dir: NDArray, *,
+                     radius_deg: float = 2.0, contrast: float = 50.0, plateau: int = 3
+                     ) -> tuple[dict[str, Any], NDArray[np.bool_]]:
+    """The sun from its own disc, when the capture shows it unclipped (an HDR taken with a filter).
+
+    ``E_sun = sum (L - L_sky) * solid angle`` over the sky pixels within
+    ``radius_deg`` of the solar model's sun (at least two pixels), ``L_sky``
+    the median of the ring just outside (the glow). It counts only when the
+    brightest pixel is ``contrast`` times the ring and no more pixels lie
+    within 0.1 % of it than the sun's own disc covers (plus ``plateau``): a
+    clipped capture's sun is a flat blob larger than the sun.
+
+    Returns
+    -------
+    summary : dict
+        ``value``, ``spread``, ``pixels``, ``relative_std_error``, or ``reason``.
+    used : (H, W) bool
+    """
+    from .conventions import equirect_directions, equirect_solid_angle
+
+    h = radiance.shape[0]
+    none = np.zeros(sky.shape, bool)
+    dirs = equirect_directions(h, heading_deg)
+    cos_to_sun = dirs @ np.asarray(sun_dir, dtype=np.float64)
+    radius = np.radians(max(radius_deg, 2.0 * 180.0 / h))
+    disc = sky & (cos_to_sun >= np.cos(radius))
+    ring = sky & (cos_to_sun < np.cos(radius)) & (cos_to_sun >= np.cos(1.5 * radius))
+    if disc.sum() == 0 or ring.sum() < 8:
+        return {"pixels": 0, "reason": "the sun's disc is not in the panorama's sky"}, none
+    value = radiance.max(axis=-1)
+    peak = float(value[disc].max())
+    pixel_sr = float(equirect_solid_angle(h).max())
+    disc_px = np.pi * np.radians(SUN_RADIUS_DEG) ** 2 / pixel_sr
+    if int(np.sum(value[disc] >= 0.999 * peak)) > plateau + 2.0 * disc_px:
+        return {"pixels": int(disc.sum()), "reason": "the sun's disc is clipped"}, none
+    background = np.median(radiance[ring].astype(np.float64), axis=0)
+    if peak < contrast * max(float(background.max()), tol.min_irradiance):
+        return {"pixels": int(disc.sum()), "reason": "no sun disc stands out of the sky (hidden or overcast)"}, none
+    omega = np.repeat(equirect_solid_angle(h)[:, None], 2 * h, axis=1)[disc]
+    e = np.maximum(radiance[disc].astype(np.float64) - background, 0.0).T @ omega
+    # the background's uncertainty over the disc, from the ring's spread
+    mad = np.median(np.abs(radiance[ring].astype(np.float64) - background), axis=0)
+    std_error = float(np.mean(1.4826 * mad * omega.sum() / np.maximum(e, tol.min_irradiance)))
+    return ({"value": e.tolist(), "spread": [0.0, 0.0, 0.0], "pixels": int(disc.sum()),
+             "relative_std_error": std_error}, disc)
+
+
 def measure_sun_irradiance(radiance: NDArray, fraction: NDArray, lit: NDArray[np.bool_],
                            shadow: NDArray[np.bool_], n_dot_l: NDArray, sky_irr: NDArray, position: NDArray, normal: NDArray,
-                           depth: NDArray, view_cos: NDArray) -> SunMeasurement:
-    """Both measurements; the one with the smaller relative standard error is taken.
+                           depth: NDArray, view_cos: NDArray, *,
+                           disc: tuple[dict[str, Any], NDArray[np.bool_]] | None = None) -> SunMeasurement:
+    """Every measurement; the one with the smaller relative standard error is taken.
 
     Parameters
     ----------
@@ -393,6 +444,8 @@ def measure_sun_irradiance(radiance: NDArray, fraction: NDArray, lit: NDArray[np
     sky_irr : (H, W, 3) float
         Irradiance from everything but the sun (sky and surroundings).
     position, normal : (H, W, 3) float
+    disc : optional
+        :func:`disc_measurement` of the capture as it was (before its sun was replaced).
 
     Raises
     ------
@@ -403,12 +456,16 @@ def measure_sun_irradiance(radiance: NDArray, fraction: NDArray, lit: NDArray[np
     pairs, p_lit, p_sh = pair_measurement(radiance, fraction, lit, shadow, n_dot_l, sky_irr, position, normal, depth,
                                           view_cos)
     methods = {"regions": regions, "pairs": pairs}
+    used_by = {"regions": (r_lit, r_sh), "pairs": (p_lit, p_sh)}
+    if disc is not None:
+        methods["sun-disc"], disc_used = disc
+        used_by["sun-disc"] = (disc_used, np.zeros_like(disc_used))
     measured = {k: v for k, v in methods.items() if "value" in v}
     if not measured:
-        raise SunNotMeasured(f"no shadow edge in the panorama measures the sun ({regions['reason']}; "
-                             f"{pairs['reason']})")
+        raise SunNotMeasured("nothing in the panorama measures the sun (" + "; ".join(
+            v["reason"] for v in methods.values()) + ")")
     best = min(measured, key=lambda k: measured[k]["relative_std_error"])
-    used = {"regions": (r_lit, r_sh), "pairs": (p_lit, p_sh)}[best]
+    used = used_by[best]
     value = np.maximum(np.asarray(measured[best]["value"], dtype=np.float64), 0.0)
     return SunMeasurement(value, best, np.asarray(measured[best]["spread"]), methods, *used)
 

@@ -32,9 +32,10 @@ def _sun_method_line(prep) -> str:
     part = prep.info.get("sun_measurement", {}).get("sun_irradiance_methods", {}).get(src)
     if not part:
         return src
-    unit = "regions" if src == "regions" else "shadow-edge pairs"
+    key, unit = {"regions": ("regions", "regions"), "pairs": ("pairs", "shadow-edge pairs"),
+                 "sun-disc": ("pixels", "pixels of the sun's disc")}[src]
     spread = max(part["spread"])
-    return f"measured from {part[src]} {unit}, spread {spread:.1%}"
+    return f"measured from {part[key]} {unit}, spread {spread:.1%}"
 
 
 def _print_prepare_summary(scene, prep, cache_dir: Path, reused: bool) -> None:

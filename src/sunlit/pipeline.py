@@ -298,18 +298,29 @@ class Runner:
             rec["recon_mean_levels"] = rec["recon_std_levels"] = np.nan
         if not good:
             return rec, None
-        out = self.composite(aligned, rec["ambient"], rec["direct"])
-        return rec, self.stabilizer.to_frame(codes, out, aligned, reg) if reg is not None else out
+        return rec, self.composite(codes, rec["ambient"], rec["direct"], aligned=aligned, registration=reg)
 
-    def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray) -> NDArray:
-        """The frame with the objects in for a given light (the frame itself when there are none)."""
+    def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray, *, aligned: NDArray | None = None,
+                  registration: Registration | None = None) -> NDArray:
+        """The frame with the objects in for a given light (the frame itself when there are none).
+
+        With a ``registration`` (``[camera] stabilize``), ``aligned`` is the frame moved into the
+        reference view by whole pixels (:func:`stabilized`): the objects are composited there, with the
+        compositor's pixels moved exactly, and what changed is moved back onto ``codes``."""
         comp = self.compositor
         if comp is None:
             return codes
         est = self.estimator          # its update_sun (every frame, before this) holds the camera's terms
         if comp.sun_dir is None or not np.array_equal(comp.sun_dir, est.terms_sun):
             comp.update_sun(est.terms_sun, est.terms)
-        return comp.composite(codes, ambient, direct, self.scene.camera.transfer)
+        transfer = self.scene.camera.transfer
+        if registration is None:
+            return comp.composite(codes, ambient, direct, transfer)
+        stab = self.stabilizer
+        box = stab.box(comp.touched, registration)
+        stab.refine(aligned, codes, registration, box)
+        out = comp.composite(aligned, ambient, direct, transfer)
+        return stab.to_frame(codes, out, aligned, registration, box, comp.touched)
 
 
 def sun_at(scene: Scene, times) -> NDArray[np.float64]:
@@ -356,8 +367,14 @@ def make_stabilizer(scene: Scene, prep: Prepared) -> Stabilizer | None:
     return Stabilizer(codes, surface=prep.camera.surface)
 
 
+def replace_camera_flags(scene: Scene, **flags) -> Scene:
+    """The scene with ``[camera]`` ``stabilize`` / ``refine_pose`` set otherwise (the scene is not changed)."""
+    return replace(scene, camera=replace(scene.camera, **flags))
+
+
 def stabilized(stabilizer: Stabilizer | None, codes: NDArray | None) -> tuple[NDArray | None, Registration | None]:
-    """The frame in the reference view and its registration (the frame itself and None when off)."""
+    """The frame in the reference view (moved by whole pixels) and its registration; the frame
+    itself and None when off."""
     if stabilizer is None or codes is None:
         return codes, None
     reg = stabilizer.register(codes)

@@ -27,8 +27,8 @@ from numpy.typing import NDArray
 
 from . import __version__
 from .conventions import camera_rays, direction_to_equirect, equirect_directions, equirect_solid_angle
-from .capture_sun import (SunMeasurement, SunNotMeasured, capture_warnings, footprint_sun_fraction,
-                          measure_sun_irradiance, pure_classes)
+from .capture_sun import (SunMeasurement, SunNotMeasured, capture_warnings, disc_measurement,
+                          footprint_sun_fraction, measure_sun_irradiance, pure_classes)
 from .geometry import RayCaster, cast_view, denoise_operator, sun_visibility, visible_from
 from .progress import Steps
 from .scene import Scene
@@ -481,6 +481,7 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
             sun = SunMeasurement(e_sun, "sun-below-horizon", np.zeros(3))
         pure_lit, pure_shadow = pure_classes(env_sun_fraction, env_one_surface,
                                              usable & (np.nan_to_num(env_ndl) > MIN_SUN_COS))
+        disc = disc_measurement(env.radiance, sky, env.heading_deg, sun_dir) if measure else None
         node_albedo = np.full((len(nodes), 3), 0.3, dtype=np.float32)
         node_h = e_env_nodes + e_sun * (node_s * node_ndl)[:, None]
         albedo_pix = np.full(env_p.shape, np.nan)
@@ -495,7 +496,7 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
                 e_sky_map[env_surface] = e_sky_pix
                 try:
                     sun = measure_sun_irradiance(radiance, env_sun_fraction, pure_lit, pure_shadow, env_ndl,
-                                                 e_sky_map, env_pos, env_nrm, env_depth, env_view_cos)
+                                                 e_sky_map, env_pos, env_nrm, env_depth, env_view_cos, disc=disc)
                 except SunNotMeasured as err:
                     raise InputError(scene.file, "envmap.sun_irradiance",
                                      f"{err}; measure it and give [envmap] sun_irradiance "

@@ -128,20 +128,37 @@ class Stabilizer:
         shift, response = phase_shift(self._ref_spectrum, structure(codes, self.factor), self.window)
         return Registration(self.factor * shift, response)
 
-    def _warp(self, image: NDArray, dx: float, dy: float, interpolation: int | None = None) -> NDArray:
-        import cv2
-
-        m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]], dtype=np.float64)
-        flags = cv2.INTER_LINEAR if interpolation is None else interpolation
-        out = cv2.warpAffine(np.ascontiguousarray(image), m, (self.shape[1], self.shape[0]), flags=flags,
-                             borderMode=cv2.BORDER_REPLICATE)
-        return out.astype(image.dtype, copy=False)
+    def box(self, touched: NDArray | None, reg: Registration) -> tuple[slice, slice]:
+        """The bounding box of the flat pixel indices ``touched`` (all of the image for None), grown by
+        the shift and the bilinear footprint."""
+        h, w = self.shape
+        if touched is None or len(touched) == 0:
+            return slice(0, h), slice(0, w)
+        margin = int(np.ceil(np.abs(reg.shift).max())) + 2
+        rows, cols = np.divmod(np.asarray(touched), w)
+        return (slice(max(0, int(rows.min()) - margin), min(h, int(rows.max()) + 1 + margin)),
+                slice(max(0, int(cols.min()) - margin), min(w, int(cols.max()) + 1 + margin)))
 
     def to_reference(self, codes: NDArray, reg: Registration) -> NDArray:
-        """The frame moved into the reference view."""
-        return self._warp(codes, -reg.shift[0], -reg.shift[1])
+        """The frame moved into the reference view by whole pixels (the nearest).
 
-    def to_frame(self, original: NDArray, composite: NDArray, aligned: NDArray, reg: Registration) -> NDArray:
+        Enough for the estimator, whose samples lie on flat surfaces 3 px or more from any edge, where
+        half a pixel changes nothing; :meth:`refine` moves the compositor's pixels by the exact shift.
+        """
+        h, w = self.shape
+        dx, dy = (int(round(v)) for v in reg.shift)
+        if not (dx or dy):
+            return codes.copy()
+        rows = np.clip(np.arange(h) + dy, 0, h - 1)
+        cols = np.clip(np.arange(w) + dx, 0, w - 1)
+        return codes[rows[:, None], cols[None, :]]
+
+    def refine(self, aligned: NDArray, codes: NDArray, reg: Registration, box: tuple[slice, slice]) -> None:
+        """``aligned`` (from :meth:`to_reference`) moved by the exact, sub-pixel shift inside ``box``, in place."""
+        aligned[box] = _translate(_source(codes, box, reg.shift), -reg.shift, box)
+
+    def to_frame(self, original: NDArray, composite: NDArray, aligned: NDArray, reg: Registration,
+                 box: tuple[slice, slice] | None = None, touched: NDArray | None = None) -> NDArray:
         """The frame's own pixels, with what the compositor changed (in the reference view) moved
         back to where the scene is in this frame.
 
@@ -151,13 +168,64 @@ class Stabilizer:
             The frame as read.
         composite, aligned : (H, W, 3) float
             The composite made in the reference view, and the aligned frame it was made from.
+        box : (rows, cols) slices, optional
+            Where the compositor may have changed pixels (:meth:`box` of its ``touched``).
+        touched : (K,) int, optional
+            Flat indices of the pixels the compositor changes (else found by comparing the box).
         """
-        changed = np.any(composite != aligned, axis=-1).astype(np.float32)
-        if not changed.any():
-            return original
         import cv2
 
-        changed = cv2.dilate(changed, np.ones((3, 3), np.uint8))
-        moved = self._warp(composite, reg.shift[0], reg.shift[1])
-        weight = self._warp(changed, reg.shift[0], reg.shift[1])[..., None]
-        return (original * (1.0 - weight) + moved * weight).astype(original.dtype, copy=False)
+        if composite is aligned:
+            return original
+        h, w = self.shape
+        box = box or (slice(0, h), slice(0, w))
+        rows, cols = box[0].start, box[1].start
+        bh, bw = box[0].stop - rows, box[1].stop - cols
+        if touched is None:
+            changed = np.any(composite[box] != aligned[box], axis=-1).astype(np.float32)
+        else:                       # the compositor's pixels are the ones it changes
+            changed = np.zeros((bh, bw), np.float32)
+            r, c = np.divmod(np.asarray(touched), w)
+            changed[r - rows, c - cols] = 1.0
+        if not changed.any():
+            return original
+        weight = _translate(cv2.dilate(changed, np.ones((3, 3), np.uint8)), reg.shift)
+        moved = _translate(composite[box], reg.shift)
+        out = original.copy()
+        sub = original[box]
+        out[box] = sub + (moved - sub) * weight[..., None]          # exactly the frame where the weight is 0
+        return out
+
+
+def _translate(image: NDArray, shift: NDArray, box: tuple[slice, slice] | None = None) -> NDArray:
+    """``image``'s content moved by ``shift`` (bilinear, edges replicated); with ``box``, ``image`` is
+    the :func:`_source` of that box and the result is the box."""
+    import cv2
+
+    if box is None:
+        size, ox, oy = (image.shape[1], image.shape[0]), 0.0, 0.0
+    else:
+        size = (box[1].stop - box[1].start, box[0].stop - box[0].start)
+        ox, oy = image.origin
+        image = image.pixels
+    m = np.array([[1.0, 0.0, shift[0] + ox], [0.0, 1.0, shift[1] + oy]], dtype=np.float64)
+    out = cv2.warpAffine(np.ascontiguousarray(image), m, size, flags=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+    return out.astype(image.dtype, copy=False)
+
+
+@dataclass
+class _Source:
+    """A crop of an image around a box: its pixels, and its corner relative to the box's, (x, y) pixels."""
+
+    pixels: NDArray
+    origin: tuple[float, float]
+
+
+def _source(image: NDArray, box: tuple[slice, slice], shift: NDArray) -> _Source:
+    """The part of ``image`` that a box moved by ``-shift`` reads from, with its offset."""
+    h, w = image.shape[:2]
+    pad = int(np.ceil(np.abs(shift).max())) + 2
+    r0, r1 = max(0, box[0].start - pad), min(h, box[0].stop + pad)
+    c0, c1 = max(0, box[1].start - pad), min(w, box[1].stop + pad)
+    return _Source(image[r0:r1, c0:c1], (float(c0 - box[1].start), float(r0 - box[0].start)))
