@@ -171,3 +171,14 @@ def test_a_mesh_that_cannot_be_metres_is_warned_of(bundle_copy):
     save_mesh(bundle_copy / "geometry.ply", Mesh(mesh.vertices * 1000.0, mesh.faces))   # modelled in millimetres
     warnings = scale_warnings(load_scene(bundle_copy))
     assert len(warnings) == 1 and "spans 2.83e+05 m" in warnings[0] and "metres" in warnings[0]
+
+
+def test_a_panorama_inside_the_geometry_is_exit_2(bundle_copy, capsys):
+    """Captured from inside a building (no sky seen): nothing measures the sky, so prepare says so."""
+    from sunlit.cli import main
+
+    toml = (bundle_copy / "scene.toml").read_text()
+    (bundle_copy / "scene.toml").write_text(toml.replace("position = [1.5, 6.0, 1.6]", "position = [7.0, 0.5, 2.0]"))
+    assert main(["prepare", str(bundle_copy), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "envmap.position" in err[0] and "sky" in err[0]

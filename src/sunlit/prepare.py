@@ -219,13 +219,11 @@ def sky_bin_radiance(radiance: NDArray[np.float32], sky: NDArray[np.bool_], *,
 
 
 def _fill_node_albedo(nodes: Nodes, albedo: NDArray, measured: NDArray[np.bool_]) -> NDArray[np.float32]:
-    """Albedo for nodes the panorama does not see: the nearest measured node facing the same way."""
+    """Albedo for nodes the panorama does not see: the nearest measured node facing the same way
+    (``run_prepare`` has checked that some node is measured)."""
     from scipy.spatial import cKDTree
 
     out = albedo.copy()
-    if not measured.any():
-        out[:] = 0.3
-        return out.astype(np.float32)
     missing = np.nonzero(~measured)[0]
     if len(missing) == 0:
         return out.astype(np.float32)
@@ -450,6 +448,10 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
 
     with steps.step("sun and sky of the capture"):
         sky = ~env_surface
+        if sky.sum() < 0.01 * sky.size:
+            raise InputError(scene.file, "envmap.position", f"the panorama at {env.position.tolist()} sees "
+                             f"{int(sky.sum())} sky pixels: nothing measures the sky's light (is the capture "
+                             "point inside the geometry, or below the ground?)")
         radiance, replaced, clipped = replace_sun(env.radiance, sky, sun_dir, heading_deg=env.heading_deg)
         bins, bins_seen = sky_bin_radiance(radiance, sky, heading_deg=env.heading_deg)
         diffuse = env.diffuse_mask if env.diffuse_mask is not None else np.ones(env_surface.shape, bool)
@@ -462,6 +464,9 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
         # the panorama's measured radiance of each node (Lambertian: the same towards every viewer)
         node_meas, node_count = _node_means(env_node, radiance, usable & (env_node >= 0), len(nodes))
         measured = node_count > 0
+        if not measured.any():
+            raise InputError(scene.file, "envmap.diffuse_mask", "the panorama sees no usable diffuse, unclipped "
+                             "surface: nothing measures the albedo (check [envmap] diffuse_mask and position)")
 
     with steps.step("albedo by inverse GI"):
         t_env, t_nodes = transfers["envmap"], transfers["nodes"]
