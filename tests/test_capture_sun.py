@@ -138,15 +138,22 @@ def _prepare(bundle):
                           capture_output=True, text=True, timeout=600)
 
 
-@pytest.mark.slow
-def test_eye_height_capture_in_the_open_measures_the_sun_within_5_percent(tmp_path_factory):
-    """Every shadow edge on the ground 6-15 m away, seen at grazing angles (the old gates found 0 pairs)."""
-    bundle = _render_capture(tmp_path_factory, "open", "--position=14,-8,1.6", "--pano-height", "256")
+def _measured(bundle):
+    """``sunlit prepare`` on the bundle: its prepare.json and the relative error of its sun against the truth."""
     result = _prepare(bundle)
     assert result.returncode == 0, result.stderr
     record = json.loads((bundle / ".sunlit" / "prepare.json").read_text())
     truth = np.array(json.loads((bundle / "truth.json").read_text())["envmap_sun_irradiance"])
-    rel = np.abs(np.asarray(record["sun_irradiance"]) / truth - 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.abs(np.asarray(record["sun_irradiance"]) / truth - 1)
+    return record, truth, rel
+
+
+@pytest.mark.slow
+def test_eye_height_capture_in_the_open_measures_the_sun_within_5_percent(tmp_path_factory):
+    """Every shadow edge on the ground 6-15 m away, seen at grazing angles (the old gates found 0 pairs)."""
+    bundle = _render_capture(tmp_path_factory, "open", "--position=14,-8,1.6", "--pano-height", "256")
+    record, truth, rel = _measured(bundle)
     print(f"open square, eye height: {np.round(record['sun_irradiance'], 4).tolist()} by "
           f"{record['sun_irradiance_method']}, truth {truth.tolist()}, relative error {np.round(rel, 4).tolist()}; "
           f"{json.dumps(record['info']['sun_measurement']['sun_irradiance_methods'])}")
@@ -171,9 +178,7 @@ def test_capture_with_no_shadow_edge_in_view_is_exit_2(tmp_path_factory):
 def test_overcast_capture_is_a_measured_zero(tmp_path_factory):
     bundle = _render_capture(tmp_path_factory, "overcast", "--position=14,-8,1.6", "--pano-height", "256",
                              "--sun-scale", "0", "--pano-spp", "256")
-    result = _prepare(bundle)
-    assert result.returncode == 0, result.stderr
-    record = json.loads((bundle / ".sunlit" / "prepare.json").read_text())
+    record, _, _ = _measured(bundle)
     print(f"overcast capture: {np.round(record['sun_irradiance'], 4).tolist()} by {record['sun_irradiance_method']}")
     assert record["sun_irradiance_method"] in ("regions", "pairs")
     assert np.all(np.asarray(record["sun_irradiance"]) < 0.05 * 3.0)
@@ -185,11 +190,7 @@ def test_an_unclipped_sun_disc_is_measured_directly(tmp_path_factory):
     sky, integrated, is the sun's irradiance; the method says so."""
     bundle = _render_capture(tmp_path_factory, "disc", "--position=14,-8,1.6", "--pano-height", "256",
                              "--visible-sun", "--pano-spp", "2048")
-    result = _prepare(bundle)
-    assert result.returncode == 0, result.stderr
-    record = json.loads((bundle / ".sunlit" / "prepare.json").read_text())
-    truth = np.array(json.loads((bundle / "truth.json").read_text())["envmap_sun_irradiance"])
-    rel = np.abs(np.asarray(record["sun_irradiance"]) / truth - 1)
+    record, _, rel = _measured(bundle)
     print(f"visible sun: {np.round(record['sun_irradiance'], 4).tolist()} by {record['sun_irradiance_method']}, "
           f"relative error {np.round(rel, 4).tolist()}")
     assert record["sun_irradiance_method"] == "sun-disc"

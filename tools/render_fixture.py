@@ -50,6 +50,7 @@ STATUE = {"position": [3.0, 10.0, 0.0], "rotation_deg": [0.0, 0.0, 20.0], "scale
 
 CAR_SIZE = np.array([4.4, 1.8, 1.45])          # a car-sized box, in neither the geometry nor the panorama
 CAR_ALBEDO = [0.55, 0.07, 0.05]
+AOV = {"type": "aov", "aovs": "alb:albedo"}    # the true albedo, Mitsuba's albedo AOV
 BASE_GAIN = 0.7
 
 
@@ -171,10 +172,9 @@ def render_panorama(mi, parts, tex, sky_bmp, sun_dir, sun_irr, position, height:
     pano = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sun_dir, sun_irr, sensor, workdir=work),
                                 spp)[..., :3]
     write_exr(out / "envmap.exr", clip_sun(pano, sun_dir) if clip else pano)
-    aov = {"type": "aov", "aovs": "alb:albedo"}
-    albedo = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sun_dir, None, sensor, integrator=aov,
+    albedo = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sun_dir, None, sensor, integrator=AOV,
                                                   workdir=work), 64)[..., :3]
-    window = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sun_dir, None, sensor, integrator=aov,
+    window = mitsuba_setup.render(mi, build_scene(mi, parts, tex, sky_bmp, sun_dir, None, sensor, integrator=AOV,
                                                   override=window_override, workdir=work), 64)[..., 0]
     pano_diffuse = window < 1e-6
     albedo[~pano_diffuse] = 0.0
@@ -264,10 +264,10 @@ def main(argv=None) -> int:
     frames = default_frames(args.frames)
     sensor_c = mitsuba_setup.perspective_sensor(mi, cam["position"], cam["look_at"], cam["up"], cam["width"],
                                                 cam["height"], cam["fov_deg"], 32)
-    window_c = mitsuba_setup.render(mi, build_scene(mi, parts, tex, cap_sky, cap_sun, None, sensor_c, integrator=aov,
+    window_c = mitsuba_setup.render(mi, build_scene(mi, parts, tex, cap_sky, cap_sun, None, sensor_c, integrator=AOV,
                                                     override=window_override, workdir=work), 64)[..., 0]
     write_png(out / "camera_diffuse.png", (window_c < 1e-6).astype(np.float32))
-    alb_c = mitsuba_setup.render(mi, build_scene(mi, parts, tex, cap_sky, cap_sun, None, sensor_c, integrator=aov,
+    alb_c = mitsuba_setup.render(mi, build_scene(mi, parts, tex, cap_sky, cap_sun, None, sensor_c, integrator=AOV,
                                                  workdir=work), 64)[..., :3]
     alb_c[window_c >= 1e-6] = 0.0
     write_exr(out / "truth" / "camera_albedo.exr", alb_c)
