@@ -349,4 +349,4 @@ def test_a_wrong_date_or_swapped_coordinates_is_flagged(bundle_copy, tmp_path, c
     rows = run_estimate(scene, tmp_path / "out", cache_dir=tmp_path / "cache", progress=False)
     statuses = [r["status"] for r in rows]
     print(f"{change}: " + ", ".join(f"{statuses.count(s)} {s}" for s in sorted(set(statuses))))
-    assert statuses.count("ok") <= 0.1 * len(rows)
+    assert statuses.count("ok") == 0

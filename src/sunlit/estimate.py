@@ -38,6 +38,7 @@ IRLS_ITERATIONS = 8
 IRLS_TOLERANCE = 5e-3     # relative change of the solution that ends the iterations
 FIRST_PASS_ITERATIONS = 2 # the first pass only selects samples and starts the second
 CANDIDATE_FACTOR = 1.3    # candidates drawn per wanted sample (some fail saturation or Delta)
+POOR_FIT_KEPT = 0.25      # a fit keeping fewer of its derivation samples than this is poor-fit
 
 STATUS_ADVICE = {
     "ok": "",
@@ -52,7 +53,8 @@ STATUS_ADVICE = {
                     "[estimation] saturation",
     "unreadable": "the frame could not be read and was skipped",
     "poor-fit": "the light model explains this frame poorly (its fit leaves a relative residual above "
-                "[estimation] poor_fit): the shadows it casts may not fall where the frame's do; check the "
+                "[estimation] poor_fit, or keeps under a quarter of its samples): the shadows it casts may not "
+                "fall where the frame's do; check the "
                 "frame times (and their UTC offset), [site] latitude/longitude, the camera pose and the geometry",
 }
 
@@ -562,7 +564,8 @@ class EstimatorState:
     direct: NDArray[np.float64] | None = None
     ratio: NDArray[np.float64] | None = None     # Pd / Pa, survives exposure changes
     frames_seen: int = 0
-    residual: float = float("nan")               # the last derivation's robust relative residual
+    residual: float = float("nan")               # the last derivation's robust relative residual (inf: it kept
+                                                 # too few of its samples)
 
 
 class _Table:
@@ -1064,8 +1067,12 @@ class Estimator:
         marks.rejected(derive)
         marks.used(derive[sel], lit_final)
         rec["samples_lit"], rec["samples_shadow"] = int(lit_final.sum()), int((~lit_final).sum())
-        rec["residual"] = self.state.residual = float(np.mean(est.residual))
-        if rec["status"] == "ok" and rec["residual"] > opts.poor_fit:
+        rec["residual"] = float(np.mean(est.residual))
+        # a fit that leaves a large residual, or that explains only a small part of the samples it drew,
+        # is a poor one (a wrong time or place: the shadows the model casts are not the frame's)
+        kept = len(sel) / max(1, len(derive))
+        self.state.residual = rec["residual"] if kept >= POOR_FIT_KEPT else np.inf
+        if rec["status"] == "ok" and self.state.residual > opts.poor_fit:
             rec["status"] = "poor-fit"
         rec["rejected_outliers"] = int(np.max(est.outliers))
         self.state.ambient, self.state.direct = est.ambient, est.direct
