@@ -304,12 +304,14 @@ class Runner:
                   registration: Registration | None = None) -> NDArray:
         """The frame with the objects in for a given light (the frame itself when there are none).
 
-        With a ``registration`` (``[camera] stabilize``), ``aligned`` is the frame moved into the
-        reference view by whole pixels (:func:`stabilized`): the objects are composited there, with the
-        compositor's pixels moved exactly, and what changed is moved back onto ``codes``."""
+        With ``[camera] stabilize``, the objects are composited in the reference view, with the
+        compositor's pixels moved there exactly, and what changed is moved back onto ``codes``;
+        ``aligned`` and ``registration`` are the frame's :func:`stabilized` when already at hand."""
         comp = self.compositor
         if comp is None:
             return codes
+        if self.stabilizer is not None and registration is None:
+            aligned, registration = stabilized(self.stabilizer, codes)
         est = self.estimator          # its update_sun (every frame, before this) holds the camera's terms
         if comp.sun_dir is None or not np.array_equal(comp.sun_dir, est.terms_sun):
             comp.update_sun(est.terms_sun, est.terms)
