@@ -566,6 +566,12 @@ class Viewer:
         recon = rec.get("recon_mean_levels", np.nan)
         if np.isfinite(recon):
             lines.append(f"reconstruction: mean {recon:+.2f}, std {rec['recon_std_levels']:.2f} (8-bit levels)")
+        if np.isfinite(rec.get("shift_x_px", np.nan)):
+            lines.append(f"stabilised: the frame is moved ({rec['shift_x_px']:+.2f}, {rec['shift_y_px']:+.2f}) px "
+                         "from the first")
+        pose = self.runner.prep.info.get("pose_correction")
+        if pose and pose.get("applied"):
+            lines.append(f"camera pose refined by {pose['angle_deg']:.2f}° against the first frame")
         lines.append(f"estimate + composite: {cur['seconds'] * 1000:.0f} ms · frames processed: "
                      f"{self.frames_processed}")
         for w in self.runner.warnings:
