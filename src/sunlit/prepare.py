@@ -306,6 +306,8 @@ def cache_key(scene: Scene) -> str:
     h = hashlib.sha256()
     h.update(f"sunlit {__version__} cache {CACHE_FORMAT}".encode())
     relevant = {k: scene.raw.get(k) for k in ("site", "geometry", "envmap", "camera", "prepare")}
+    if relevant["camera"]:            # stabilisation is an online choice: the maps do not depend on it
+        relevant["camera"] = {k: v for k, v in relevant["camera"].items() if k != "stabilize"}
     h.update(json.dumps(relevant, sort_keys=True, default=str).encode())
     files = [scene.mesh_path, scene.envmap.path]
     for sec in ("envmap", "camera"):
