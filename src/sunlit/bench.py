@@ -375,27 +375,26 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
         on_screen = int((runner.compositor.coverage > 0).sum()) if runner.compositor else 0
         # steady frames: the sun of frame 0 (no move past the tolerance)
         runner.process(frames[0], codes[0], suns[0], reconstruction=False)
-        test_only, derive = [], []
-        for k in range(n_frames):
-            jump = k % 4 == 3        # every fourth frame the exposure jumps: a re-derivation
-            c = (np.rint(np.clip(codes[0] * (1.3 if k % 8 == 3 else 0.8), 0, 1) * 255) / 255).astype(np.float32) \
-                if jump else codes[0]
-            t = time.perf_counter()
-            rec, _ = runner.process(frames[0], c, suns[0], reconstruction=False)
-            (derive if rec["updated"] != "none" else test_only).append(time.perf_counter() - t)
+        def steady_frames():
+            """(seconds, re-derived) per frame; every fourth frame the exposure jumps: a re-derivation."""
+            out = []
+            for k in range(n_frames):
+                c = (np.rint(np.clip(codes[0] * (1.3 if k % 8 == 3 else 0.8), 0, 1) * 255) / 255
+                     ).astype(np.float32) if k % 4 == 3 else codes[0]
+                t = time.perf_counter()
+                rec, _ = runner.process(frames[0], c, suns[0], reconstruction=False)
+                out.append((time.perf_counter() - t, rec["updated"] != "none"))
+            return out
+
+        timed = steady_frames()
+        test_only = [s for s, derived in timed if not derived]
+        derive = [s for s, derived in timed if derived]
         steady = test_only + derive
         # the same steady frames with [camera] stabilize on (registration, warps in and out), in this run
         from .pipeline import make_stabilizer, replace_camera_flags
 
         runner.stabilizer = make_stabilizer(replace_camera_flags(scene, stabilize=True), runner.prep)
-        stabilized = []
-        for k in range(n_frames):
-            jump = k % 4 == 3
-            c = (np.rint(np.clip(codes[0] * (1.3 if k % 8 == 3 else 0.8), 0, 1) * 255) / 255).astype(np.float32) \
-                if jump else codes[0]
-            t = time.perf_counter()
-            runner.process(frames[0], c, suns[0], reconstruction=False)
-            stabilized.append(time.perf_counter() - t)
+        stabilized = [s for s, _ in steady_frames()]
         runner.stabilizer = None
         # sun-move frames: the sequence itself (the sun moves ~0.8 degrees between its frames)
         moves, rebases = [], []

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .conventions import dilate_panorama
 from .geometry import RayCaster
 from .tolerances import tol
 
@@ -95,16 +96,6 @@ class SunMeasurement:
 # ---------------------------------------------------------------- lit over the footprint
 
 
-def _wrap_dilate(mask: NDArray[np.bool_], radius: int) -> NDArray[np.bool_]:
-    """Square dilation of a panorama mask, wrapping in azimuth."""
-    import cv2
-
-    pad = radius + 1
-    padded = np.concatenate([mask[:, -pad:], mask, mask[:, :pad]], axis=1).astype(np.uint8)
-    out = cv2.dilate(padded, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
-    return out[:, pad:-pad].astype(bool)
-
-
 def _disc_offsets(n: int, sun_dir: NDArray) -> NDArray[np.float64]:
     """``n`` unit directions spread over the sun's disc (a golden-angle spiral), (n, 3)."""
     from .geometry import tangent_frames
@@ -151,14 +142,15 @@ def footprint_sun_fraction(caster: RayCaster, origin: NDArray, heading_deg: floa
     one_surface = surface.copy()
     lit = np.nan_to_num(sun_visibility, nan=0.0) >= 0.5
     # a change of class or of surface in a pixel's 3x3 neighbourhood
-    change = (_wrap_dilate(lit & surface, 1) & _wrap_dilate(~lit & surface, 1)) | _wrap_dilate(~surface, 1)
+    change = ((dilate_panorama(lit & surface, 1) & dilate_panorama(~lit & surface, 1))
+              | dilate_panorama(~surface, 1))
     n = np.nan_to_num(normal)
     for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
         other = np.roll(np.roll(n, -dr, 0), -dc, 1)
         differs = np.einsum("ijk,ijk->ij", n, other) < 0.995
         differs[h - dr:, :] = False
         change |= differs | np.roll(np.roll(differs, dr, 0), dc, 1)
-    cand = surface & _wrap_dilate(change, near_px)
+    cand = surface & dilate_panorama(change, near_px)
     rows, cols = np.nonzero(cand)
     if len(rows) == 0:
         return fraction, one_surface
@@ -200,8 +192,8 @@ def pure_classes(fraction: NDArray, one_surface: NDArray[np.bool_], usable: NDAr
     lit = ok & (f >= 1.0 - 1e-6)
     shadow = ok & (f <= 1e-6)
     if blur_px > 0:
-        lit &= ~_wrap_dilate(~lit, blur_px)
-        shadow &= ~_wrap_dilate(~shadow, blur_px)
+        lit &= ~dilate_panorama(~lit, blur_px)
+        shadow &= ~dilate_panorama(~shadow, blur_px)
     return lit, shadow
 
 

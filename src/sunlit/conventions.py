@@ -104,6 +104,18 @@ def equirect_solid_angle(height: int) -> NDArray[np.float64]:
     return (np.cos(edges[:-1]) - np.cos(edges[1:])) * (2.0 * np.pi / (2 * height))
 
 
+def dilate_panorama(mask: NDArray[np.bool_], radius: int, *, round_kernel: bool = False) -> NDArray[np.bool_]:
+    """Binary dilation of an H x 2H panorama mask by ``radius`` pixels, wrapping around in azimuth
+    (columns); a square kernel, or a disc with ``round_kernel``."""
+    import cv2
+
+    pad = radius + 1
+    padded = np.concatenate([mask[:, -pad:], mask, mask[:, :pad]], axis=1).astype(np.uint8)
+    shape = cv2.MORPH_ELLIPSE if round_kernel else cv2.MORPH_RECT
+    kernel = cv2.getStructuringElement(shape, (2 * radius + 1, 2 * radius + 1))
+    return cv2.dilate(padded, kernel)[:, pad:-pad].astype(bool)
+
+
 # ---------------------------------------------------------------- camera
 
 

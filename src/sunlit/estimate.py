@@ -1033,10 +1033,7 @@ class Estimator:
             return self._finish(rec, scale, marks=marks)
         if status != "ok":
             need = True
-        if not need:
-            # the last estimate still explains the frame: so does its fit, well or poorly
-            if rec["status"] == "ok" and self.state.residual > opts.poor_fit:
-                rec["status"] = "poor-fit"
+        if not need:          # the last estimate still explains the frame: so does its fit (see _finish)
             return self._finish(rec, scale, marks=marks)
         # pass 1: Delta against the last estimate (per class, unless it has gone stale), robust fit
         lin = linear[derive]
@@ -1072,8 +1069,6 @@ class Estimator:
         # is a poor one (a wrong time or place: the shadows the model casts are not the frame's)
         kept = len(sel) / max(1, len(derive))
         self.state.residual = rec["residual"] if kept >= POOR_FIT_KEPT else np.inf
-        if rec["status"] == "ok" and self.state.residual > opts.poor_fit:
-            rec["status"] = "poor-fit"
         rec["rejected_outliers"] = int(np.max(est.outliers))
         self.state.ambient, self.state.direct = est.ambient, est.direct
         if mode == "both":
@@ -1088,6 +1083,9 @@ class Estimator:
         return self._finish(rec, scale, marks=marks)
 
     def _finish(self, rec: dict, scale: float, error: str | None = None, marks: _SampleMarks | None = None) -> dict:
+        # a frame estimated (or passed) with the last fit takes that fit's verdict
+        if rec["status"] == "ok" and self.state.residual > self.opts.poor_fit:
+            rec["status"] = "poor-fit"
         rec["samples"] = marks.result(self.pixel_index) if marks is not None else None
         if self.state.ambient is None:
             pa, pd = np.full(3, np.nan), np.full(3, np.nan)

@@ -223,7 +223,7 @@ class Runner:
         self.suns = frame_suns(scene)                 # (N, 3) the sun at each frame
         self.light.anticipate(self.suns)              # the sky weight from a small basis of their skies
         self.stabilizer = make_stabilizer(scene, self.prep)
-        self.warnings: list[str] = list(self.prep.info.get("warnings", []))
+        self.placement_warnings: list[str] = []
         self.compositor = None
         self.probes = None
         self.placed = None
@@ -256,7 +256,7 @@ class Runner:
         given = scene.probes.get("bounds")
         bounds = given if given is not None else default_bounds(self.placed.bounds)
         spacing = scene.probes.get("spacing_m") or default_spacing(bounds)
-        self.warnings = list(self.prep.info.get("warnings", [])) + placement_warnings(self.placed, self.caster, given)
+        self.placement_warnings = placement_warnings(self.placed, self.caster, given)
         with self.steps.step("irradiance probes"):
             grid = build_grid(bounds, spacing, self.caster)
             transfer = gather_probes(self.caster, grid.positions, self.prep.nodes,
@@ -265,9 +265,14 @@ class Runner:
         with self.steps.step("objects: pixels, occlusion"):
             self.compositor = Compositor(scene.camera.camera, self.light, self.caster, self.placed, self.probes,
                                          seed=scene.prepare.seed)
-        self.warnings += unseen_object_warnings(self.placed, scene.camera.camera, self.compositor.coverage)
+        self.placement_warnings += unseen_object_warnings(self.placed, scene.camera.camera, self.compositor.coverage)
         if self.estimator.terms is not None:
             self.compositor.update_sun(self.estimator.terms_sun, self.estimator.terms)
+
+    @property
+    def warnings(self) -> list[str]:
+        """prepare's checks of the capture, then the objects' placement (for stderr and the viewer)."""
+        return list(self.prep.info.get("warnings", [])) + self.placement_warnings
 
     @property
     def relighter(self):

@@ -26,7 +26,8 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from . import __version__
-from .conventions import camera_rays, direction_to_equirect, equirect_directions, equirect_solid_angle
+from .conventions import (camera_rays, dilate_panorama, direction_to_equirect, equirect_directions,
+                          equirect_solid_angle)
 from .capture_sun import (SunMeasurement, SunNotMeasured, capture_warnings, disc_measurement,
                           footprint_sun_fraction, measure_sun_irradiance, pure_classes)
 from .geometry import RayCaster, cast_view, denoise_operator, sun_visibility, visible_from
@@ -106,16 +107,6 @@ class Prepared:
 # ---------------------------------------------------------------- panorama clean-up
 
 
-def _neighbourhood(mask: NDArray[np.bool_], radius: int) -> NDArray[np.bool_]:
-    """Binary dilation with wrap-around in azimuth (columns)."""
-    import cv2
-
-    pad = radius + 1
-    padded = np.concatenate([mask[:, -pad:], mask, mask[:, :pad]], axis=1).astype(np.uint8)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-    return cv2.dilate(padded, kernel)[:, pad:-pad].astype(bool)
-
-
 def replace_sun(radiance: NDArray[np.float32], sky: NDArray[np.bool_], sun_dir: NDArray, *,
                 heading_deg: float = 0.0, disc_deg: float = 1.0,
                 clip_fraction: float = 0.99) -> tuple[NDArray[np.float32], NDArray[np.bool_], NDArray[np.bool_]]:
@@ -150,7 +141,7 @@ def replace_sun(radiance: NDArray[np.float32], sky: NDArray[np.bool_], sun_dir: 
     fixed = radiance.copy()
     if not region.any():
         return fixed, region, clipped
-    rim = _neighbourhood(region, 2) & ~region & sky & ~clipped
+    rim = dilate_panorama(region, 2, round_kernel=True) & ~region & sky & ~clipped
     if not rim.any():
         rim = sky & ~region & ~clipped
     if not rim.any():
