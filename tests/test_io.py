@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sunlit.io.images import (Transfer, parse_transfer, read_exr_channels, read_hdr, read_ldr_codes, read_mask,
+from sunlit.io.images import (ToneCurve, parse_tone_curve, read_exr_channels, read_hdr, read_ldr_codes, read_mask,
                               write_exr, write_png)
 from sunlit.io.meshes import load_mesh
 
@@ -37,28 +37,28 @@ def test_read_hdr_rejects_other_formats(tmp_path):
 
 @pytest.mark.parametrize("spec", ["srgb", "linear", "gamma:2.2"])
 def test_transfer_round_trip(spec):
-    t = parse_transfer(spec)
+    t = parse_tone_curve(spec)
     codes = np.linspace(0, 1, 256, dtype=np.float32)
     np.testing.assert_allclose(t.encode(t.decode(codes)), codes, atol=2e-6)
 
 
 def test_srgb_reference_values():
     # IEC 61966-2-1: code 0.5 -> 0.214041; the linear segment below 0.04045
-    t = Transfer("srgb")
+    t = ToneCurve("srgb")
     assert float(t.decode(np.float32(0.5))) == pytest.approx(0.214041, abs=1e-5)
     assert float(t.decode(np.float32(0.02))) == pytest.approx(0.02 / 12.92)
 
 
 def test_response_curve_file(tmp_path):
     (tmp_path / "curve.csv").write_text("code,linear\n" + "\n".join(f"{i},{(i / 255) ** 2:.8f}" for i in range(256)))
-    t = parse_transfer("curve.csv", tmp_path)
+    t = parse_tone_curve("curve.csv", tmp_path)
     assert t.kind == "curve"
     assert float(t.decode(np.float32(0.5))) == pytest.approx(0.25, abs=1e-3)
     (tmp_path / "bad.csv").write_text("0.5\n0.2\n")
     with pytest.raises(ValueError, match="increasing"):
-        parse_transfer("bad.csv", tmp_path)
+        parse_tone_curve("bad.csv", tmp_path)
     with pytest.raises(ValueError, match="expected 'srgb'"):
-        parse_transfer("nonsense")
+        parse_tone_curve("nonsense")
 
 
 def test_png_codes_and_masks(tmp_path):

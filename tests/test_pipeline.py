@@ -300,7 +300,7 @@ def _test_pass_rates(courtyard, cache, frames=30):
     prep, _ = prepare(scene, cache_dir=cache, progress=False, report=False)
     suns = frame_suns(scene)
     codes = read_ldr_codes(scene.frames.frames[0].file)
-    tf = scene.camera.transfer
+    tf = scene.camera.tone_curve
     brighter = (np.rint(np.clip(tf.encode(tf.decode(codes) * 1.1), 0, 1) * 255) / 255).astype(np.float32)
     rng = np.random.default_rng(5)
     rates = {}

@@ -109,7 +109,7 @@ def test_camera_shadow_map_matches_the_rendered_frame(prepared):
     surf = np.isfinite(cam.depth)
     s = np.full(surf.shape, np.nan)
     s[surf] = sun_visibility(RayCaster(scene.mesh.vertices, scene.mesh.faces), cam.position[surf], cam.normal[surf], sun)
-    lin = scene.camera.transfer.decode(read_ldr_codes(f0.file))
+    lin = scene.camera.tone_curve.decode(read_ldr_codes(f0.file))
     ground = surf & (cam.normal[..., 2] > 0.99) & scene.camera.diffuse_mask & np.all(np.isfinite(cam.albedo), -1)
     ratio = lin / np.maximum(cam.albedo, 1e-3)
     lit = np.median(ratio[ground & (s == 1)], axis=0)

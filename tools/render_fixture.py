@@ -30,7 +30,7 @@ import fixture_scene  # noqa: E402
 import mitsuba_setup  # noqa: E402
 
 from sunlit.conventions import equirect_directions, equirect_solid_angle  # noqa: E402
-from sunlit.io.images import Transfer, write_exr, write_png  # noqa: E402
+from sunlit.io.images import ToneCurve, write_exr, write_png  # noqa: E402
 from sunlit.io.meshes import Mesh, save_mesh  # noqa: E402
 from sunlit.solar import sun_direction  # noqa: E402
 
@@ -271,7 +271,7 @@ def main(argv=None) -> int:
                                                  workdir=work), 64)[..., :3]
     alb_c[window_c >= 1e-6] = 0.0
     write_exr(out / "truth" / "camera_albedo.exr", alb_c)
-    srgb = Transfer("srgb")
+    srgb = ToneCurve("srgb")
     truth_frames, rows, composites = [], ["file,time"], []
     for i, fs in enumerate(frames):
         tf = _time.time()

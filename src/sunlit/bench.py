@@ -184,7 +184,7 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
     """
 
     from .estimate import solve_light
-    from .io.images import Transfer
+    from .io.images import ToneCurve
     from .pipeline import make_estimator
     from .prepare import prepare
     from .scene import load_scene
@@ -206,7 +206,7 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
         est.update_sun(sun, force=True)
         # a frame from the model itself: known light, exposed so that ~2 % of the surface saturates
         # (at 2.5x this exposure two thirds would)
-        srgb = Transfer("srgb")
+        srgb = ToneCurve("srgb")
         pa, pd = np.array([0.04, 0.048, 0.064]), np.array([0.4, 0.384, 0.352])
         surface = np.isfinite(prep.camera.depth)
         h, w = surface.shape
@@ -282,7 +282,7 @@ def _courtyard_at(folder: Path, width: int, pano_height: int) -> Path:
 
     import cv2
 
-    from .cli import bundled_scene
+    from .scene import bundled_scene
     from .io.images import read_hdr, read_ldr_codes, read_mask, write_exr, write_png
 
     src = bundled_scene()
@@ -309,7 +309,7 @@ def path_tracer_seconds(width: int, height: int, spp: int = 256) -> dict | None:
     """Time the fixture renderer (Mitsuba 3) on the courtyard frame 0 with the statue, at this size."""
     import sys
 
-    from .cli import bundled_scene
+    from .scene import bundled_scene
 
     tools = bundled_scene().parent.parent / "tools"
     if not (tools / "render_fixture.py").is_file():

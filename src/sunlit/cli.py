@@ -15,17 +15,6 @@ from .validate import InputError
 
 
 
-def bundled_scene() -> Path:
-    """The sample scene shipped in the repository (``examples/courtyard``)."""
-    here = Path(__file__).resolve()
-    for parent in here.parents:
-        cand = parent / "examples" / "courtyard"
-        if (cand / "scene.toml").is_file():
-            return cand
-    raise InputError(None, None, "the bundled sample scene examples/courtyard was not found "
-                     "(run from a checkout of the sunlit repository)")
-
-
 def _sun_method_line(prep) -> str:
     """How the capture's sun was had, with the measurement's support and spread."""
     src = prep.sun_irradiance_source
@@ -145,7 +134,7 @@ def cmd_demo(args) -> int:
     from .evaluate import run_eval, summary_lines
     from .pipeline import run_run
     from .prepare import prepare
-    from .scene import load_scene
+    from .scene import bundled_scene, load_scene
 
     scene = load_scene(bundled_scene())
     out = Path(args.out)

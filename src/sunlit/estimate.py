@@ -687,7 +687,7 @@ class Estimator:
         Camera albedo map (NaN where unknown).
     diffuse_mask : (H, W) bool or None
         ``psi``.
-    transfer : sunlit.io.images.Transfer
+    transfer : sunlit.io.images.ToneCurve
         Decodes code values.
     options : sunlit.scene.EstimationOptions
     initial_ratio : (3,) float

@@ -35,7 +35,7 @@ from .linalg import matmul
 from .prepare import Prepared
 from .sky import SkyModel, fit_sky, uniform_distribution
 from .tolerances import tol
-from .transfer import Transfer, upper_bins
+from .transfer import LightTransport, upper_bins
 
 MODELS = ("gi", "thesis")
 
@@ -189,7 +189,7 @@ class LightModel:
             return uniform_distribution()
         return self.sky.distribution(sun_dir)
 
-    def _split(self, t: Transfer) -> tuple:
+    def _split(self, t: LightTransport) -> tuple:
         """The transfer's sky matrix over the upper bins and its below-horizon row sums (made once)."""
         key = id(t)
         if key not in self._sky_split:
@@ -197,7 +197,7 @@ class LightModel:
                                     np.asarray(t.sky[:, ~self._up].sum(axis=1), dtype=np.float32))
         return self._sky_split[key]
 
-    def _sky_weight(self, t: Transfer, dist: NDArray, sun_dir: NDArray) -> tuple[NDArray, NDArray]:
+    def _sky_weight(self, t: LightTransport, dist: NDArray, sun_dir: NDArray) -> tuple[NDArray, NDArray]:
         """(w per unit Pa, distant-ground term per unit Pd) of a point set, each (P, 3)."""
         sky_up, down = self._split(t)
         coef = self._basis_coefficients(dist, sun_dir) if self.model == "gi" else None

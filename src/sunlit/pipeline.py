@@ -137,7 +137,7 @@ def make_estimator(scene: Scene, prep: Prepared, *, model: str | None = None, al
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(sky_capture > 0, prep.sun_irradiance / sky_capture, 5.0)
     cam_albedo = albedo if albedo is not None else prep.camera.albedo
-    return Estimator(light, cam_albedo, scene.camera.diffuse_mask, scene.camera.transfer, opts,
+    return Estimator(light, cam_albedo, scene.camera.diffuse_mask, scene.camera.tone_curve, opts,
                      initial_ratio=ratio, seed=scene.prepare.seed)
 
 
@@ -320,7 +320,7 @@ class Runner:
         est = self.estimator          # its update_sun (every frame, before this) holds the camera's terms
         if comp.sun_dir is None or not np.array_equal(comp.sun_dir, est.terms_sun):
             comp.update_sun(est.terms_sun, est.terms)
-        transfer = self.scene.camera.transfer
+        transfer = self.scene.camera.tone_curve
         if registration is None:
             return comp.composite(codes, ambient, direct, transfer)
         stab = self.stabilizer

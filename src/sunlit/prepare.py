@@ -36,7 +36,7 @@ from .scene import Scene
 from .solar import sun_direction
 from .tolerances import tol
 from .validate import InputError
-from .transfer import (SKY_BINS_COLS, SKY_BINS_ROWS, NodeLayout, Nodes, Transfer, build_nodes, gather,
+from .transfer import (SKY_BINS_COLS, SKY_BINS_ROWS, NodeLayout, Nodes, LightTransport, build_nodes, gather,
                        sky_bin_index, upper_bins)
 
 CACHE_FORMAT = 2
@@ -91,7 +91,7 @@ class Prepared:
     node_albedo: NDArray[np.float32]          # (K, 3)
     node_measured: NDArray[np.bool_]          # (K,) albedo measured by the panorama
     node_sun_visibility: NDArray[np.float32]  # (K,) at capture time
-    transfer: dict[str, Transfer]             # "envmap", "camera", "nodes"
+    transfer: dict[str, LightTransport]             # "envmap", "camera", "nodes"
     sky_bins: NDArray[np.float32]             # (bins, 3) capture radiance per direction bin
     sky_bins_seen: NDArray[np.bool_]          # (bins,) measured (not filled in)
     sun_dir_capture: NDArray[np.float64]      # (3,)
@@ -355,7 +355,7 @@ def _refined_camera(scene: Scene, caster: RayCaster):
     except Exception as exc:  # any decoder failure: the key that asked for it is named
         raise InputError(first.file or scene.frames.video, "camera.refine_pose",
                          f"the first frame cannot be read: {exc}") from None
-    frame = scene.camera.transfer.encode(codes) if linear else codes
+    frame = scene.camera.tone_curve.encode(codes) if linear else codes
     sun = sun_direction([first.time], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
     corr = refine_pose(frame, caster, cam, sun)
     if corr is None:
@@ -417,7 +417,7 @@ def run_prepare(scene: Scene, *, steps: Steps | None = None) -> Prepared:
             layout = NodeLayout(spacing, max(scale, 1.0), viewpoints)
             nodes = build_nodes(scene.mesh, layout, rng=rng)
 
-    transfers: dict[str, Transfer] = {}
+    transfers: dict[str, LightTransport] = {}
     for name, pts, nrm in (("envmap", env_p, env_n), ("camera", cam_p, cam_n),
                            ("nodes", nodes.position, nodes.normal)):
         with steps.step(f"hemisphere rays: {name}", total=len(pts)) as advance:
@@ -649,7 +649,7 @@ def load_prepared(cache_dir: Path) -> Prepared:
         for view_name in ("envmap", "camera"):
             views[view_name] = ViewMaps(*(z[f"{view_name}.{n}"] for n in (
                 "position", "normal", "depth", "sky_visibility", "sun_visibility", "albedo", "node")))
-        transfers = {name: Transfer(_unpack_csr(z, f"transfer.{name}.sky"), _unpack_csr(z, f"transfer.{name}.hits"),
+        transfers = {name: LightTransport(_unpack_csr(z, f"transfer.{name}.sky"), _unpack_csr(z, f"transfer.{name}.hits"),
                                     z[f"transfer.{name}.lost"]) for name in ("envmap", "camera", "nodes")}
         spacing, near, max_level = z["nodes.layout"]
         layout = NodeLayout(float(spacing), float(near), z["nodes.viewpoints"], int(max_level))

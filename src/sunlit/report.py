@@ -9,9 +9,9 @@ from numpy.typing import NDArray
 
 from .estimate import SAMPLE_AMBIENT, SAMPLE_DIRECT, SAMPLE_REJECTED
 from .io.atomic import write_text
-from .io.images import Transfer, write_png
+from .io.images import ToneCurve, write_png
 
-SRGB = Transfer("srgb")
+SRGB = ToneCurve("srgb")
 SKY_COLOUR = np.array([0.35, 0.55, 0.85], dtype=np.float32)
 
 
@@ -136,7 +136,7 @@ def prepare_report(scene, prep, out_dir: Path) -> list[Path]:
     # alignment check: the computed shadow over the first frame
     first = scene.frames.frames[0]
     codes, linear = read_frame_codes(first, scene.frames.video)
-    frame_linear = codes if linear else scene.camera.transfer.decode(codes)
+    frame_linear = codes if linear else scene.camera.tone_curve.decode(codes)
     sun = sun_direction([first.time], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
     cam = prep.camera
     surface = np.isfinite(cam.depth)

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .conventions import Camera, make_camera
-from .io.images import (HDR_SUFFIXES, LDR_SUFFIXES, Transfer, image_size, parse_transfer,
+from .io.images import (HDR_SUFFIXES, LDR_SUFFIXES, ToneCurve, image_size, parse_tone_curve,
                         read_hdr, read_mask)
 from .io.meshes import MESH_SUFFIXES, Mesh, load_mesh
 from .solar import parse_time
@@ -94,7 +94,7 @@ class CameraSetup:
     """
 
     camera: Camera
-    transfer: Transfer
+    tone_curve: ToneCurve
     diffuse_mask: NDArray[np.bool_] | None
     stabilize: bool = False
     refine_pose: bool = False
@@ -286,11 +286,11 @@ def _camera(t: dict, f: Path, root: Path) -> CameraSetup:
         camera = make_camera(w, h, position, look_at, up, distortion=dist, **kwargs)
     except ValueError as exc:
         raise InputError(f, "camera.look_at", str(exc)) from None
-    transfer_spec = expect_string(t.get("transfer", "srgb"), f, "camera.transfer")
+    transfer_spec = expect_string(t.get("transfer", "srgb"), f, "camera.tone_curve")
     try:
-        transfer = parse_transfer(transfer_spec, root)
+        transfer = parse_tone_curve(transfer_spec, root)
     except ValueError as exc:
-        raise InputError(f, "camera.transfer", str(exc)) from None
+        raise InputError(f, "camera.tone_curve", str(exc)) from None
     mask = None
     if "diffuse_mask" in t:
         mask = _mask(root, t["diffuse_mask"], f, "camera.diffuse_mask", (h, w))
@@ -518,3 +518,14 @@ def load_scene(path: str | Path) -> Scene:
                  envmap=envmap, camera=camera, frames=frames, objects=objects,
                  prepare=_prepare(raw.get("prepare", {}), f), probes=_probes(raw.get("probes", {}), f),
                  estimation=_estimation(raw.get("estimation", {}), f), truth_path=truth)
+
+
+def bundled_scene() -> Path:
+    """The sample scene shipped in the repository (``examples/courtyard``)."""
+    here = Path(__file__).resolve()
+    for parent in here.parents:
+        cand = parent / "examples" / "courtyard"
+        if (cand / "scene.toml").is_file():
+            return cand
+    raise InputError(None, None, "the bundled sample scene examples/courtyard was not found "
+                     "(run from a checkout of the sunlit repository)")

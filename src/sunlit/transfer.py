@@ -237,7 +237,7 @@ def build_nodes(mesh: Mesh, layout: NodeLayout, *, samples_per_node: float = 4.0
 
 
 @dataclass
-class Transfer:
+class LightTransport:
     """Where the hemisphere rays of one point set end (rows sum to <= 1).
 
     Attributes
@@ -260,7 +260,7 @@ class Transfer:
 
 
 def gather(caster: RayCaster, points: NDArray, normals: NDArray, nodes: Nodes, n_rays: int,
-           rng: np.random.Generator, *, progress: Callable[[int], None] | None = None) -> Transfer:
+           rng: np.random.Generator, *, progress: Callable[[int], None] | None = None) -> LightTransport:
     """Cast ``n_rays`` cosine rays per point; bin misses by direction and snap hits to nodes.
 
     Parameters
@@ -290,9 +290,9 @@ def gather(caster: RayCaster, points: NDArray, normals: NDArray, nodes: Nodes, n
     parts = hemisphere_gather(caster, np.asarray(points, dtype=np.float64), np.asarray(normals, dtype=np.float64),
                               n_rays, rng, consume, progress=progress)
     if not parts:
-        return Transfer(sp.csr_matrix((0, n_bins), dtype=np.float32),
+        return LightTransport(sp.csr_matrix((0, n_bins), dtype=np.float32),
                         sp.csr_matrix((0, len(nodes)), dtype=np.float32), np.zeros(0, np.float32))
-    return Transfer(sp.vstack([p[0] for p in parts], format="csr"), sp.vstack([p[1] for p in parts], format="csr"),
+    return LightTransport(sp.vstack([p[0] for p in parts], format="csr"), sp.vstack([p[1] for p in parts], format="csr"),
                     np.concatenate([p[2] for p in parts]))
 
 
@@ -306,7 +306,7 @@ def _per_source(node_albedo: NDArray, sources: NDArray) -> NDArray[np.float32]:
     return rho if reps == 1 else np.tile(rho, (1, reps))
 
 
-def node_bounce(node_transfer: Transfer, node_albedo: NDArray, node_source: NDArray, *,
+def node_bounce(node_transfer: LightTransport, node_albedo: NDArray, node_source: NDArray, *,
                 bounces: int) -> NDArray[np.float32]:
     """Irradiance per unit of a source that reaches nodes via other surfaces.
 
@@ -336,7 +336,7 @@ def node_bounce(node_transfer: Transfer, node_albedo: NDArray, node_source: NDAr
     return np.asarray(b, dtype=np.float32)
 
 
-def gather_bounce(point_transfer: Transfer, node_albedo: NDArray, node_source: NDArray,
+def gather_bounce(point_transfer: LightTransport, node_albedo: NDArray, node_source: NDArray,
                   node_bounce_irr: NDArray) -> NDArray[np.float32]:
     """Bounce irradiance at points: ``hits @ (rho * (S + B))`` (SPEC §2 ``b_a``/``b_d``), (P, 3 m)
     for ``m`` sources side by side in ``node_source`` and ``node_bounce_irr`` (K, 3 m)."""

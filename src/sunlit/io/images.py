@@ -103,8 +103,8 @@ def write_exr(path: str | Path, image: NDArray, *, channels: str | None = None,
 
 
 @dataclass(frozen=True)
-class Transfer:
-    """An LDR transfer function: code value in [0, 1] <-> linear.
+class ToneCurve:
+    """A camera's tone curve (its LDR transfer function): code value in [0, 1] <-> linear.
 
     ``kind`` is ``"srgb"``, ``"linear"``, ``"gamma"`` (with ``gamma``) or
     ``"curve"`` (a camera response curve: ``curve[i]`` is the linear value of
@@ -143,7 +143,7 @@ class Transfer:
         return np.clip(out, 0.0, 1.0).astype(np.float32)
 
 
-def parse_transfer(spec: str, base: Path | None = None) -> Transfer:
+def parse_tone_curve(spec: str, base: Path | None = None) -> ToneCurve:
     """Parse ``srgb``, ``linear``, ``gamma:<g>`` or a response-curve file name.
 
     A curve file is text with one linear value per line (or CSV whose last
@@ -156,9 +156,9 @@ def parse_transfer(spec: str, base: Path | None = None) -> Transfer:
     """
     s = spec.strip()
     if s == "srgb":
-        return Transfer("srgb")
+        return ToneCurve("srgb")
     if s == "linear":
-        return Transfer("linear")
+        return ToneCurve("linear")
     if s.startswith("gamma:"):
         try:
             g = float(s.split(":", 1)[1])
@@ -166,7 +166,7 @@ def parse_transfer(spec: str, base: Path | None = None) -> Transfer:
             raise ValueError(f"bad gamma in {spec!r}") from exc
         if not np.isfinite(g) or g <= 0:
             raise ValueError(f"gamma must be positive, got {spec!r}")
-        return Transfer("gamma", gamma=g)
+        return ToneCurve("gamma", gamma=g)
     path = (base / s) if base is not None else Path(s)
     if not path.is_file():
         raise ValueError(f"expected 'srgb', 'linear', 'gamma:<g>' or a response curve file, got {spec!r}")
@@ -182,7 +182,7 @@ def parse_transfer(spec: str, base: Path | None = None) -> Transfer:
     curve = np.asarray(values)
     if len(curve) < 2 or np.any(np.diff(curve) <= 0):
         raise ValueError(f"response curve {path} must hold at least 2 strictly increasing values")
-    return Transfer("curve", curve=tuple(curve.tolist()))
+    return ToneCurve("curve", curve=tuple(curve.tolist()))
 
 
 def read_ldr_codes(path: str | Path) -> NDArray[np.float32]:

@@ -495,7 +495,7 @@ class Viewer:
         if relighter.sun_dir is None or not np.array_equal(relighter.sun_dir, cur["sun"]):
             relighter.update_sun(cur["sun"])
         pano = relighter.relight(pa, pd)
-        codes = self.scene.camera.transfer.encode(np.clip(pano, 0.0, None))
+        codes = self.scene.camera.tone_curve.encode(np.clip(pano, 0.0, None))
         h = PANORAMA_WIDTH // 2
         self.envmap_image.image = _uint8(cv2.resize(codes, (PANORAMA_WIDTH, h), interpolation=cv2.INTER_AREA))
 
