@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sunlit.evaluate import light_metrics, run_eval, summary_lines
-from sunlit.pipeline import CSV_COLUMNS, frame_suns, make_estimator, run_estimate
+from sunlit.estimate import SPEC_COLUMNS
+from sunlit.pipeline import SunTracker, frame_suns, make_estimator, make_light, run_estimate
 from sunlit.prepare import prepare
 from sunlit.scene import load_scene
 from sunlit.solar import sun_direction
@@ -89,7 +90,7 @@ def test_outputs(recovered):
         reader = csv.reader(fh)
         header = next(reader)
         body = list(reader)
-    assert header[: len(CSV_COLUMNS)] == CSV_COLUMNS
+    assert header[: len(SPEC_COLUMNS)] == SPEC_COLUMNS
     assert len(body) == 36 and body[0][0] == "0" and body[0][1].endswith("+02:00")
     lines = (out / "estimates.jsonl").read_text().splitlines()
     assert len(lines) == 36 and json.loads(lines[5])["frame"] == 5
@@ -97,45 +98,53 @@ def test_outputs(recovered):
 
 
 def _estimator(courtyard, cache, **kw):
+    """The scene, its prepared cache, an estimator and the sun tracker of its light model."""
+    from sunlit.geometry import RayCaster
+
     scene = load_scene(courtyard)
     prep, _ = prepare(scene, cache_dir=cache, progress=False)
-    return scene, prep, make_estimator(scene, prep, **kw)
+    light = make_light(scene, prep, RayCaster(scene.mesh.vertices, scene.mesh.faces), scene.estimation.model)
+    sun = SunTracker(light, scene.estimation.sun_tolerance_deg, nodes=False)
+    return scene, prep, make_estimator(scene, prep, light, **kw), sun
 
 
 def test_all_in_shadow_is_no_lit_samples_and_carries_the_ratio(courtyard, cache, truth):
     from sunlit.io.images import read_ldr_codes
 
-    scene, prep, est = _estimator(courtyard, cache)
+    scene, prep, est, sun = _estimator(courtyard, cache)
     frames = scene.frames.frames
     suns = sun_direction([f.time for f in frames[:3]], scene.site.latitude, scene.site.longitude,
                          scene.site.elevation_m)
-    est.process(read_ldr_codes(frames[0].file), suns[0])
+    est.process(read_ldr_codes(frames[0].file), sun.at(suns[0]))
     ratio = est.state.ratio.copy()
     # frame 1 seen through a view that holds only shadowed surfaces
-    est.update_sun(suns[1], force=True)
-    est.pool, est.pixel_index = est.pool[~est.lit], est.pixel_index[~est.lit]
-    for name in ("albedo", "pixel_albedo", "region_of_pool"):
-        setattr(est, name, getattr(est, name)[~est.lit])
-    est.terms_sun = None
-    est.update_sun(suns[1])
-    assert not est.lit.any()
-    rec = est.process(read_ldr_codes(frames[1].file), suns[1])
-    assert rec["status"] == "no-lit-samples" and rec["updated"] == "ambient" and rec["advice"]
-    np.testing.assert_allclose(rec["direct"], ratio * rec["ambient"])
-    np.testing.assert_allclose(rec["ambient"], truth[1]["ambient"], rtol=0.05)
+    state = sun.at(suns[1], force=True)
+    pool = est.samples
+    pool.update_sun(state.camera, est.opts.penumbra_px)
+    shadowed = ~pool.lit
+    pool.pool, pool.pixel_index = pool.pool[shadowed], pool.pixel_index[shadowed]
+    for name in ("albedo", "pixel_albedo"):
+        setattr(pool, name, getattr(pool, name)[shadowed])
+    est.regions.of_pool = est.regions.of_pool[shadowed]
+    est.sun = None                        # the pool's sun-dependent part made again for the new pool
+    rec = est.process(read_ldr_codes(frames[1].file), state)
+    assert not pool.lit.any()
+    assert rec.status == "no-lit-samples" and rec.updated == "ambient" and rec.advice
+    np.testing.assert_allclose(rec.direct, ratio * rec.ambient)
+    np.testing.assert_allclose(rec.ambient, truth[1]["ambient"], rtol=0.05)
 
 
 def test_all_white_frame_is_over_exposed_and_changes_nothing(courtyard, cache):
     from sunlit.io.images import read_ldr_codes
 
-    scene, _, est = _estimator(courtyard, cache)
+    scene, _, est, tracker = _estimator(courtyard, cache)
     f0 = scene.frames.frames[0]
-    sun = sun_direction([f0.time], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
+    sun = tracker.at(sun_direction([f0.time], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0])
     before = est.process(read_ldr_codes(f0.file), sun)
     rec = est.process(np.ones((240, 320, 3), np.float32), sun)
-    assert rec["status"] == "over-exposed" and rec["updated"] == "none"
-    np.testing.assert_array_equal(rec["ambient"], before["ambient"])
-    np.testing.assert_array_equal(rec["direct"], before["direct"])
+    assert rec.status == "over-exposed" and rec.updated == "none"
+    np.testing.assert_array_equal(rec.ambient, before.ambient)
+    np.testing.assert_array_equal(rec.direct, before.direct)
 
 
 def test_corrupt_frame_is_reported_and_skipped(bundle_copy, cache, tmp_path):
@@ -178,32 +187,33 @@ def test_samples_record_where_the_frame_was_sampled_and_what_became_of_them(cour
     from sunlit.estimate import SAMPLE_AMBIENT, SAMPLE_DIRECT, SAMPLE_REJECTED
     from sunlit.io.images import read_ldr_codes
 
-    scene, _, est = _estimator(courtyard, cache)
+    scene, _, est, tracker = _estimator(courtyard, cache)
     f0 = scene.frames.frames[0]
-    sun = sun_direction([f0.time], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
+    sun = tracker.at(sun_direction([f0.time], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0])
     rec = est.process(read_ldr_codes(f0.file), sun)
-    s = rec["samples"]
+    s = rec.samples
     count = np.bincount(s.kind, minlength=3)
-    assert count[SAMPLE_DIRECT] == rec["samples_lit"] and count[SAMPLE_AMBIENT] == rec["samples_shadow"]
+    assert count[SAMPLE_DIRECT] == rec.samples_lit and count[SAMPLE_AMBIENT] == rec.samples_shadow
     assert count[SAMPLE_REJECTED] > 0
-    visibility = est.terms.sun_visibility.reshape(-1)
-    pool_of_pixel = dict(zip(est.pixel_index.tolist(), range(len(est.pixel_index))))
-    lit = np.array([visibility[est.pool[pool_of_pixel[p]]] > 0.5 for p in s.pixels])
+    visibility = sun.camera.sun_visibility.reshape(-1)
+    pool = est.samples
+    pool_of_pixel = dict(zip(pool.pixel_index.tolist(), range(len(pool.pixel_index))))
+    lit = np.array([visibility[pool.pool[pool_of_pixel[p]]] > 0.5 for p in s.pixels])
     assert lit[s.kind == SAMPLE_DIRECT].all() and not lit[s.kind == SAMPLE_AMBIENT].any()
     # an unreadable frame has none
-    assert est.process(None, sun)["samples"] is None
+    assert est.process(None, sun).samples is None
 
 
 def test_frame_reader_gives_frames_by_index_from_stills_and_video(courtyard, tmp_path):
-    from types import SimpleNamespace
 
     from sunlit.io.images import read_ldr_codes
     from sunlit.io.video import VideoWriter, iter_video_codes
-    from sunlit.pipeline import FrameReader
+    from sunlit.io.frames import FrameReader, FrameSource
+    from sunlit.pipeline import frame_reader
     from sunlit.scene import Frames
 
     scene = load_scene(courtyard)
-    reader = FrameReader(scene, keep=2)
+    reader = frame_reader(scene, keep=2)
     for k in (5, 1, 5, 30):
         codes, error = reader.read(k)
         assert error is None
@@ -213,9 +223,8 @@ def test_frame_reader_gives_frames_by_index_from_stills_and_video(courtyard, tmp
         for k in range(6):
             w.write(read_ldr_codes(scene.frames.frames[k].file))
     decoded = list(iter_video_codes(tmp_path / "v.mp4"))
-    video = SimpleNamespace(frames=Frames(scene.frames.frames[:7], video=tmp_path / "v.mp4", fps=8.0),
-                            camera=scene.camera)
-    reader = FrameReader(video, keep=1)
+    video = Frames(scene.frames.frames[:7], video=tmp_path / "v.mp4", fps=8.0)
+    reader = FrameReader(FrameSource(video, scene.camera.tone_curve, (320, 240)), keep=1)
     for k in (3, 4, 1, 5):        # forward, then back (the video opened again), then forward
         codes, error = reader.read(k)
         assert error is None
@@ -260,9 +269,9 @@ def test_iter_estimates_gives_the_rows_sunlit_estimate_writes(courtyard, cache, 
     scene = load_scene(courtyard)
     rows = run_estimate(scene, tmp_path, cache_dir=cache, progress=False)
     runner = Runner(scene, cache_dir=cache, progress=False, composite=False)      # as the viewer builds it
-    runner.estimator.update_sun(frame_suns(scene)[20])     # its light used for another frame first
-    est = make_estimator(scene, runner.prep, caster=runner.caster, light=runner.light)
-    again = list(iter_estimates(scene, est))
+    runner.sun.at(frame_suns(scene)[20])                   # its light used for another frame first
+    est = make_estimator(scene, runner.prep, runner.light)
+    again = list(iter_estimates(scene, est, SunTracker(runner.light, scene.estimation.sun_tolerance_deg)))
     assert len(again) == len(rows) == len(scene.frames.frames)
     for a, b in zip(rows, again):
         assert a["status"] == b["status"]
@@ -273,8 +282,8 @@ def test_iter_estimates_gives_the_rows_sunlit_estimate_writes(courtyard, cache, 
 def test_anticipated_sky_basis_gives_the_exact_terms(courtyard, cache):
     """The sky weight through the anticipated suns' basis against the exact sparse product; a sun
     that was not anticipated takes the exact product."""
-    scene, prep, est = _estimator(courtyard, cache)
-    light = est.model
+    scene, prep, est, tracker = _estimator(courtyard, cache)
+    light = tracker.light
     suns = frame_suns(scene)
     probe = [0, 17, 35]
     exact = [light.terms(suns[k])["camera"] for k in probe]
@@ -304,9 +313,13 @@ def _test_pass_rates(courtyard, cache, frames=30):
     brighter = (np.rint(np.clip(tf.encode(tf.decode(codes) * 1.1), 0, 1) * 255) / 255).astype(np.float32)
     rng = np.random.default_rng(5)
     rates = {}
+    from sunlit.geometry import RayCaster
+
+    light = make_light(scene, prep, RayCaster(scene.mesh.vertices, scene.mesh.faces), scene.estimation.model)
+    sun = SunTracker(light, scene.estimation.sun_tolerance_deg, nodes=False).at(suns[0])
     for name in ("identical", "noisy", "brighter"):
-        est = make_estimator(scene, prep)
-        est.process(codes, suns[0])
+        est = make_estimator(scene, prep, light)
+        est.process(codes, sun)
         passed = 0
         for _ in range(frames):
             if name == "identical":
@@ -315,10 +328,10 @@ def _test_pass_rates(courtyard, cache, frames=30):
                 c = (np.rint(np.clip(codes * 255 + rng.normal(0, 2, codes.shape), 0, 255)) / 255).astype(np.float32)
             else:
                 c = brighter
-            rec = est.process(c, suns[0])
-            passed += rec["updated"] == "none"
+            rec = est.process(c, sun)
+            passed += rec.updated == "none"
             if name == "brighter":
-                est.process(codes, suns[0])       # back to the frame's light before the next change
+                est.process(codes, sun)       # back to the frame's light before the next change
         rates[name] = passed / frames
     return rates
 

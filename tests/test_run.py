@@ -134,17 +134,16 @@ def test_contact_light_per_albedo_equals_the_per_channel_fold(courtyard, cache, 
     scene = load_scene(courtyard)
     runner = Runner(scene, cache_dir=cache, progress=False)
     sun = runner.suns[3]
-    runner.estimator.update_sun(sun, force=True)
     comp = runner.compositor
     assert [len(columns) for columns, _, _ in comp._contact_back] == [6]       # one albedo, one fold
-    comp.update_sun(sun, runner.estimator.terms)
-    grouped = (comp.affected.copy(), comp.num[0].copy(), comp.num[1].copy())
+    runner.sun_state(sun)
+    grouped = (comp.affected.copy(), comp.num.ambient.copy(), comp.num.direct.copy())
     monkeypatch.setattr(shade, "CONTACT_ALBEDO_GROUPS", 0)
     runner.place(runner.overrides)
     comp = runner.compositor
     assert [list(columns) for columns, _, _ in comp._contact_back] == [[0, 3], [1, 4], [2, 5]]
-    comp.update_sun(sun, runner.estimator.terms)
+    runner.sun_state(sun)                     # the same state, handed to the new compositor
     np.testing.assert_array_equal(comp.affected, grouped[0])
-    for got, want in zip(comp.num, grouped[1:]):
+    for got, want in zip((comp.num.ambient, comp.num.direct), grouped[1:]):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
-    assert np.abs(grouped[1] - comp.den[0]).max() > 0.01      # the contact light does change pixels
+    assert np.abs(grouped[1] - comp.den.ambient).max() > 0.01      # the contact light does change pixels

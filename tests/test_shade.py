@@ -71,7 +71,7 @@ def test_relit_panorama_is_linear_in_the_light_and_keeps_the_capture(courtyard):
     runner = Runner(load_scene(courtyard), progress=False, composite=False)
     rl = runner.relighter
     prep = runner.prep
-    rl.update_sun(prep.sun_dir_capture)
+    rl.update_sun(runner.light.sun_state(prep.sun_dir_capture, nodes=False))
     pa0, pd0 = rl.sky_capture, prep.sun_irradiance
     relit = rl.relight(pa0, pd0)
     a, b = rl.relight([1, 0, 0], [0, 0, 0]), rl.relight([0, 0, 0], [0, 1, 0])

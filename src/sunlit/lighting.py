@@ -45,9 +45,38 @@ SKY_BASIS_CUT = 1e-7    # singular values below this fraction of the largest are
 SKY_BASIS_NEAR_DEG = 2.0  # a sun farther than this from every anticipated one takes the exact product
 
 
+CAPTURE_RATIO_NO_SKY = 5.0   # Pd/Pa taken for a capture whose sky irradiance is 0 (prepare rejects those)
+
+
 @dataclass
-class LightTerms:
-    """Coefficients of ``Pa`` and ``Pd`` for a set of points at one sun position.
+class LinearLight:
+    """A quantity linear in the light, ``ambient * Pa + direct * Pd``, as its two parts.
+
+    Everything sunlit keeps between frames is of this form (SPEC §2): the
+    light terms of pixels, the radiance of surface nodes, the probes' SH
+    sets, the re-lit panorama's maps, the compositor's shadow ratios. A
+    frame's value is :meth:`at` its ``Pa`` and ``Pd``.
+
+    Attributes
+    ----------
+    ambient : (..., 3) float
+        The part per unit ``Pa``.
+    direct : (..., 3) float
+        The part per unit ``Pd`` (same shape).
+    """
+
+    ambient: NDArray
+    direct: NDArray
+
+    def at(self, ambient: NDArray, direct: NDArray) -> NDArray:
+        """The value for ``Pa``, ``Pd`` (each (3,), broadcast over the last axis)."""
+        return self.ambient * np.asarray(ambient) + self.direct * np.asarray(direct)
+
+
+@dataclass
+class LightTerms(LinearLight):
+    """Coefficients of ``Pa`` and ``Pd`` for a set of points at one sun position: the points'
+    irradiance as a :class:`LinearLight`, and its parts.
 
     Attributes
     ----------
@@ -68,17 +97,45 @@ class LightTerms:
         coefficients is one gather of its rows.
     """
 
-    ambient: NDArray[np.float32]
-    direct: NDArray[np.float32]
     sun_visibility: NDArray[np.float32]
     sun_dir: NDArray[np.float64]
     ambient_bounce: NDArray[np.float32] | None = None
     direct_bounce: NDArray[np.float32] | None = None
     table: NDArray[np.float32] | None = None
 
-    def irradiance(self, ambient: NDArray, direct: NDArray) -> NDArray[np.float32]:
-        """``ambient * Pa + direct * Pd`` per point, (P, 3)."""
-        return self.ambient * np.asarray(ambient, np.float32) + self.direct * np.asarray(direct, np.float32)
+
+@dataclass
+class SunState:
+    """Everything that depends on the sun's direction alone, built once per sun move
+    (:meth:`LightModel.sun_state`) and handed to each stage: the estimator's samples, the
+    probes, the compositor and the re-lighter each take what they need from it.
+
+    Attributes
+    ----------
+    sun_dir : (3,) float64
+        Unit vector towards the sun, world ENU.
+    sky : (upper bins, 3) float64
+        Sky radiance per unit ``Pa`` per upper sky bin.
+    terms : dict
+        View name (``"camera"``, ``"envmap"``) -> :class:`LightTerms` of its surface pixels;
+        the panorama's are added on first use (:meth:`LightModel.add_view`).
+    nodes : LinearLight or None
+        Radiance leaving each surface node, (K, 3) per unit ``Pa`` and ``Pd``
+        (None when no stage needs it: an estimate without objects).
+    ground : LinearLight or None
+        Radiance of the distant open ground below the horizon, (3,) each.
+    """
+
+    sun_dir: NDArray[np.float64]
+    sky: NDArray[np.float64]
+    terms: dict[str, LightTerms]
+    nodes: LinearLight | None = None
+    ground: LinearLight | None = None
+
+    @property
+    def camera(self) -> LightTerms:
+        """The camera pixels' terms."""
+        return self.terms["camera"]
 
 
 class LightModel:
@@ -294,6 +351,29 @@ class LightModel:
             np.add(sun_term[:, None], b_d, out=direct)
             out[name] = LightTerms(ambient, direct, s, sun_dir, b_a, b_d, table)
         return out
+
+    def sun_state(self, sun_dir: NDArray, *, views: tuple[str, ...] = ("camera",), nodes: bool = True) -> SunState:
+        """The :class:`SunState` of a sun direction: the terms of ``views`` and, with ``nodes``,
+        the surface nodes' and the distant ground's radiance (what the probes and the compositor need)."""
+        sun_dir = np.asarray(sun_dir, dtype=np.float64)
+        state = SunState(sun_dir, self.sky_distribution(sun_dir), self.terms(sun_dir, views=views))
+        if nodes:
+            state.nodes = LinearLight(*self.node_radiance(sun_dir))
+            ground = self.ground_albedo.astype(np.float64) / np.pi
+            state.ground = LinearLight(ground, ground * max(0.0, float(sun_dir[2])))
+        return state
+
+    def add_view(self, state: SunState, name: str) -> LightTerms:
+        """The terms of view ``name`` in ``state``, computed and kept there on first use."""
+        if name not in state.terms:
+            state.terms.update(self.terms(state.sun_dir, views=(name,)))
+        return state.terms[name]
+
+    def capture_ratio(self) -> NDArray[np.float64]:
+        """The capture's ``Pd/Pa``, (3,): its sun irradiance over its sky irradiance on open ground."""
+        sky = self.capture_sky_irradiance()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(sky > 0, self.prep.sun_irradiance / sky, CAPTURE_RATIO_NO_SKY)
 
     def capture_sky_irradiance(self) -> NDArray[np.float64]:
         """The capture's sky irradiance on open horizontal ground, panorama units (3,)."""

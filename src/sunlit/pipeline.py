@@ -1,116 +1,94 @@
 """The one place that chains the stages: scene -> prepared maps -> estimate -> re-light -> probes -> shade -> composite.
 
-The CLI (and later the viewer) call this module; no stage reaches into
-another's internals.
+The CLI, the viewer and the benchmarks call this module; no stage reaches
+into another's internals. Per sun move (more than ``sun_tolerance_deg``) the
+:class:`SunTracker` builds one :class:`~sunlit.lighting.SunState`, and each
+stage takes what it needs from it.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
-import io
 import json
 import math
 import sys
 from dataclasses import replace
 from datetime import timedelta
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Iterator
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .conventions import vector_to_azimuth_elevation
-from .estimate import Estimator
+from .estimate import Estimator, FrameEstimate
+from .estimate.record import jsonable, read_estimates, write_estimates
 from .geometry import RayCaster
-from .lighting import LightModel
-from .prepare import Prepared, prepare
+from .io.frames import FrameReader, FrameSource
+from .io.images import read_hdr, write_png
+from .io.video import VideoWriter
+from .lighting import LightModel, SunState
+from .prepare import Prepared, prepare, replace_sun
+from .probes import Probes, build_grid, default_bounds, default_spacing, gather_probes
 from .progress import Steps
-from .scene import Scene
+from .relight import Relighter
+from .report import plot_estimates
+from .scene import EstimationOptions, Scene
+from .shade import Compositor, place_objects, placement_warnings, unseen_object_warnings
 from .solar import sun_direction
 from .stabilize import Registration, Stabilizer
 from .validate import InputError
 
 STILLS_FPS = 8.0   # composite.mp4 frame rate for a sequence of stills
 
-CSV_COLUMNS = ["frame", "time", "sun_azimuth_deg", "sun_elevation_deg", "ambient_r", "ambient_g", "ambient_b",
-               "direct_r", "direct_g", "direct_b", "status"]
-EXTRA_COLUMNS = ["samples_lit", "samples_shadow", "rejected_saturation", "rejected_penumbra", "penumbra_pixels",
-                 "rejected_difference", "rejected_region", "difference_bypassed", "rejected_outliers", "residual", "updated", "test_deviation_lit",
-                 "test_deviation_shadow", "sun_update", "exposure_stops", "recon_mean_levels",
-                 "recon_std_levels", "shift_x_px", "shift_y_px", "advice"]
+__all__ = ["Runner", "SunTracker", "frame_source", "FrameReader", "make_light", "make_estimator",
+           "make_stabilizer", "iter_estimates", "read_estimates", "write_estimates", "run_sequence",
+           "run_estimate", "run_run", "sun_at", "frame_suns", "sun_path", "composite_path",
+           "replace_camera_flags", "load_albedo_override", "stabilized"]
 
 
-def _read_still(scene: Scene, fr) -> tuple[NDArray | None, str | None]:
-    from .io.images import read_ldr_codes
-
-    try:
-        codes = read_ldr_codes(fr.file)
-        if codes.shape[:2] != (scene.camera.camera.height, scene.camera.camera.width):
-            raise ValueError(f"size {codes.shape[1]}x{codes.shape[0]}")
-        return codes, None
-    except Exception as exc:  # any decoder failure is the frame's problem, not the run's
-        return None, f"{fr.file.name}: {exc}"
+def frame_source(scene: Scene) -> FrameSource:
+    """The scene's frames as the camera's code values (the one frame reader)."""
+    cam = scene.camera.camera
+    return FrameSource(scene.frames, scene.camera.tone_curve, (cam.width, cam.height))
 
 
-def iter_frame_codes(scene: Scene) -> Iterator[tuple[Any, NDArray | None, str | None]]:
-    """Each frame with its code values (or None and the reason when it cannot be read)."""
-    frames = scene.frames.frames
-    if scene.frames.video is None:
-        for fr in frames:
-            yield (fr, *_read_still(scene, fr))
-        return
-    from .io.video import iter_video_codes
-
-    decoded = iter_video_codes(scene.frames.video)
-    for fr in frames:
-        try:
-            yield fr, next(decoded), None
-        except StopIteration:
-            yield fr, None, "video ended early"
-        except Exception as exc:
-            yield fr, None, str(exc)
+def frame_reader(scene: Scene, *, keep: int = 16) -> FrameReader:
+    """Frames by index, for the viewer (the last ``keep`` kept)."""
+    return FrameReader(frame_source(scene), keep=keep)
 
 
-class FrameReader:
-    """Frames by index, for the viewer: stills read on demand, a video decoded forward
-    (and opened again to go back); the last ``keep`` frames are kept."""
+class SunTracker:
+    """The sun state of the frames (SPEC §6.2): a new :class:`SunState` whenever the sun has
+    moved more than ``tolerance_deg`` from the last one's, the same object otherwise.
 
-    def __init__(self, scene: Scene, *, keep: int = 16):
-        self.scene = scene
-        self.keep = keep
-        self._cache: dict[int, tuple[NDArray | None, str | None]] = {}
-        self._stream: Iterator | None = None
-        self._next = 0
+    Parameters
+    ----------
+    light : LightModel
+    tolerance_deg : float
+    nodes : bool
+        Whether the states carry the nodes' and ground's radiance (the probes and the
+        compositor need them; an estimate alone does not).
+    """
 
-    def __len__(self) -> int:
-        return len(self.scene.frames.frames)
+    def __init__(self, light: LightModel, tolerance_deg: float, *, nodes: bool = True):
+        self.light = light
+        self.tolerance_deg = tolerance_deg
+        self.nodes = nodes
+        self.state: SunState | None = None
 
-    def read(self, index: int) -> tuple[NDArray | None, str | None]:
-        """Code values (H, W, 3) float32 in [0, 1] of frame ``index``, or None and why not."""
-        if index in self._cache:
-            return self._cache[index]
-        if self.scene.frames.video is None:
-            got = _read_still(self.scene, self.scene.frames.frames[index])
-        else:
-            if self._stream is None or index < self._next:
-                self._stream, self._next = iter_frame_codes(self.scene), 0
-            while True:
-                _, codes, error = next(self._stream)
-                self._next += 1
-                if self._next - 1 == index:
-                    got = (codes, error)
-                    break
-        self._cache[index] = got
-        while len(self._cache) > self.keep:
-            self._cache.pop(next(iter(self._cache)))
-        return got
+    def at(self, sun_dir: NDArray, *, force: bool = False) -> SunState:
+        """The state for a frame whose sun is ``sun_dir`` (a fresh one with ``force``)."""
+        sun_dir = np.asarray(sun_dir, np.float64)
+        if not force and self.state is not None:
+            cos = sum(a * b for a, b in zip(sun_dir.tolist(), self.state.sun_dir.tolist()))   # plain floats
+            if math.degrees(math.acos(min(max(cos, -1.0), 1.0))) <= self.tolerance_deg:
+                return self.state
+        self.state = self.light.sun_state(sun_dir, nodes=self.nodes)
+        return self.state
 
 
 def load_albedo_override(scene: Scene, path: str | Path) -> NDArray[np.float32]:
     """A camera albedo map from an EXR (e.g. a fixture's ``truth/camera_albedo.exr``)."""
-    from .io.images import read_hdr
-
     p = Path(path)
     if not p.is_absolute():
         p = scene.root / p if (scene.root / p).exists() else p
@@ -123,82 +101,29 @@ def load_albedo_override(scene: Scene, path: str | Path) -> NDArray[np.float32]:
     return img
 
 
-def make_estimator(scene: Scene, prep: Prepared, *, model: str | None = None, albedo: NDArray | None = None,
-                   caster: RayCaster | None = None, options=None, light: LightModel | None = None) -> Estimator:
-    """An estimator for the scene; ``light`` is reused when it is of the options' model."""
+def make_light(scene: Scene, prep: Prepared, caster: RayCaster, model: str) -> LightModel:
+    """The light model of ``model`` (``"gi"``, ``"thesis"``) for the scene."""
+    pixel_angle = {"camera": 1.0 / scene.camera.camera.fx, "envmap": np.pi / scene.envmap.height}
+    return LightModel(prep, caster, model=model, bounces=scene.prepare.bounces, pixel_angle=pixel_angle)
+
+
+def make_estimator(scene: Scene, prep: Prepared, light: LightModel, *, albedo: NDArray | None = None,
+                   options: EstimationOptions | None = None) -> Estimator:
+    """An estimator for the scene, starting from the capture's ``Pd/Pa``."""
     opts = options or scene.estimation
-    if model is not None:
-        opts = replace(opts, model=model)
-    if light is None or light.model != opts.model:
-        caster = caster or RayCaster(scene.mesh.vertices, scene.mesh.faces)
-        pixel_angle = {"camera": 1.0 / scene.camera.camera.fx, "envmap": np.pi / scene.envmap.height}
-        light = LightModel(prep, caster, model=opts.model, bounces=scene.prepare.bounces, pixel_angle=pixel_angle)
-    sky_capture = light.capture_sky_irradiance()
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(sky_capture > 0, prep.sun_irradiance / sky_capture, 5.0)
     cam_albedo = albedo if albedo is not None else prep.camera.albedo
-    return Estimator(light, cam_albedo, scene.camera.diffuse_mask, scene.camera.tone_curve, opts,
-                     initial_ratio=ratio, seed=scene.prepare.seed)
-
-
-def frame_row(frame, sun_dir, rec) -> dict[str, Any]:
-    """One `estimates.csv` row (SPEC §6 columns, then the extras) of a frame's record."""
-    az, el = vector_to_azimuth_elevation(sun_dir)
-    row = {"frame": frame.index, "time": frame.time.isoformat(), "sun_azimuth_deg": float(az),
-           "sun_elevation_deg": float(el)}
-    for k, ch in enumerate("rgb"):
-        row[f"ambient_{ch}"] = float(rec["ambient"][k])
-        row[f"direct_{ch}"] = float(rec["direct"][k])
-    row["status"] = rec["status"]
-    for key in EXTRA_COLUMNS:
-        value = rec.get(key)
-        row[key] = value.item() if isinstance(value, np.generic) else value
-    return row
-
-
-def _fmt(value) -> str:
-    if value is None:
-        return ""
-    if isinstance(value, float):
-        return "nan" if math.isnan(value) else f"{value:.6g}"
-    return str(value)
-
-
-def write_estimates(rows: list[dict], out_dir: Path) -> None:
-    """``estimates.csv`` (SPEC §6 columns first) and ``estimates.jsonl``, atomically."""
-    from .io.atomic import write_text
-
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    cols = CSV_COLUMNS + EXTRA_COLUMNS
-    writer.writerow(cols)
-    for r in rows:
-        writer.writerow([_fmt(r.get(c)) for c in cols])
-    write_text(out_dir / "estimates.csv", buf.getvalue())
-    write_text(out_dir / "estimates.jsonl", "".join(json.dumps(_jsonable(r)) + "\n" for r in rows))
-
-
-def _jsonable(row: dict) -> dict:
-    return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()}
-
-
-def read_estimates(out_dir: Path) -> list[dict]:
-    """Rows of ``estimates.jsonl`` (NaN restored where JSON holds null)."""
-    rows = []
-    path = out_dir / "estimates.jsonl"
-    for line in path.read_text().splitlines():
-        if line.strip():
-            r = json.loads(line)
-            rows.append({k: (np.nan if v is None and k not in ("advice",) else v) for k, v in r.items()})
-    return rows
+    return Estimator(prep.camera, cam_albedo, scene.camera.diffuse_mask, scene.camera.tone_curve, opts,
+                     initial_ratio=light.capture_ratio(), seed=scene.prepare.seed)
 
 
 class Runner:
-    """The stages chained for one scene: prepared cache, estimator, probes, compositor, re-lighter.
+    """The stages chained for one scene: prepared cache, light model, estimator, probes,
+    compositor, re-lighter, stabiliser.
 
     Everything the sun does not change is built once here; :meth:`process`
-    estimates a frame, refreshes the sun-dependent parts when the estimator
-    has moved its sun (more than ``sun_tolerance_deg``) and composites.
+    takes the frame's :class:`SunState` from the :class:`SunTracker` (a new one
+    on a sun move), hands it to the estimator and, when it is new, to the
+    probes and the compositor, then composites.
 
     Parameters
     ----------
@@ -210,46 +135,47 @@ class Runner:
     """
 
     def __init__(self, scene: Scene, *, cache_dir: Path | None = None, model: str | None = None,
-                 albedo: NDArray | None = None, options=None, progress: bool = True, composite: bool = True,
-                 overrides: dict | None = None):
+                 albedo: NDArray | None = None, options: EstimationOptions | None = None, progress: bool = True,
+                 composite: bool = True, overrides: dict | None = None):
         self.scene = scene
         self.steps = Steps(enabled=progress)
         self.prep, _ = prepare(scene, cache_dir=cache_dir, progress=progress)
         self.caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
         self._albedo = albedo
-        self.estimator = make_estimator(scene, self.prep, model=model, albedo=albedo, caster=self.caster,
-                                        options=options)
-        self.light = self.estimator.model
+        self.options = options or scene.estimation
+        if model is not None:
+            self.options = replace(self.options, model=model)
         self.suns = frame_suns(scene)                 # (N, 3) the sun at each frame
-        self.light.anticipate(self.suns)              # the sky weight from a small basis of their skies
+        self.light = self._light(self.options.model)
+        self.estimator = make_estimator(scene, self.prep, self.light, albedo=albedo, options=self.options)
+        self.sun = SunTracker(self.light, self.options.sun_tolerance_deg, nodes=composite and bool(scene.objects))
         self.stabilizer = make_stabilizer(scene, self.prep)
         self.placement_warnings: list[str] = []
-        self.compositor = None
-        self.probes = None
+        self.compositor: Compositor | None = None
+        self.probes: Probes | None = None
         self.placed = None
         self.overrides = overrides
-        self._relighter = None
+        self._relighter: Relighter | None = None
         if composite and scene.objects:
             self.place(overrides)
 
-    def set_options(self, options) -> None:
+    def _light(self, model: str) -> LightModel:
+        light = make_light(self.scene, self.prep, self.caster, model)
+        light.anticipate(self.suns)                   # the sky weight from a small basis of their skies
+        return light
+
+    def set_options(self, options: EstimationOptions) -> None:
         """New ``[estimation]`` options: a fresh estimator (no memory of earlier frames); a
         change of light model also rebuilds the probes' and compositor's light."""
-        old = self.light
-        self.estimator = make_estimator(self.scene, self.prep, albedo=self._albedo, caster=self.caster,
-                                        options=options, light=old)
-        self.light = self.estimator.model
-        if self.light is not old:
-            self.light.anticipate(self.suns)
+        self.options = options
+        if options.model != self.light.model:
+            self.light = self._light(options.model)
             self._relighter = None
-            if self.compositor is not None:
-                self.place(self.overrides)
+        self.estimator = make_estimator(self.scene, self.prep, self.light, albedo=self._albedo, options=options)
+        self.sun = SunTracker(self.light, options.sun_tolerance_deg, nodes=self.sun.nodes)
 
     def place(self, overrides: dict | None = None) -> None:
         """(Re)build the probes and the compositor for the objects at their (overridden) placement."""
-        from .probes import Probes, build_grid, default_bounds, default_spacing, gather_probes
-        from .shade import Compositor, place_objects, placement_warnings, unseen_object_warnings
-
         scene = self.scene
         self.overrides = overrides
         self.placed = place_objects(scene.objects, overrides)
@@ -263,11 +189,11 @@ class Runner:
                                      face_normals=scene.mesh.face_normals())
             self.probes = Probes(grid, transfer)
         with self.steps.step("objects: pixels, occlusion"):
-            self.compositor = Compositor(scene.camera.camera, self.light, self.caster, self.placed, self.probes,
+            self.compositor = Compositor(scene.camera.camera, self.prep.camera, self.prep.nodes, self.caster,
+                                         self.placed, self.probes, capture_ratio=self.light.capture_ratio(),
                                          seed=scene.prepare.seed)
         self.placement_warnings += unseen_object_warnings(self.placed, scene.camera.camera, self.compositor.coverage)
-        if self.estimator.terms is not None:
-            self.compositor.update_sun(self.estimator.terms_sun, self.estimator.terms)
+        self.sun.nodes = True
 
     @property
     def warnings(self) -> list[str]:
@@ -275,39 +201,57 @@ class Runner:
         return list(self.prep.info.get("warnings", [])) + self.placement_warnings
 
     @property
-    def relighter(self):
+    def relighter(self) -> Relighter:
         """The panorama re-lighter (built on first use: only display and export need it)."""
         if self._relighter is None:
-            from .prepare import replace_sun
-            from .relight import Relighter
-
             env = self.scene.envmap
             radiance, _, _ = replace_sun(env.radiance, ~self.prep.envmap.surface, self.prep.sun_dir_capture,
                                          heading_deg=env.heading_deg)
             self._relighter = Relighter(self.light, radiance, heading_deg=env.heading_deg)
         return self._relighter
 
+    def relit_panorama(self, sun_dir: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float32]:
+        """The panorama re-lit for a frame's sun and light (camera units), (H, 2H, 3)."""
+        state = self.sun.at(sun_dir)
+        rl = self.relighter
+        if rl.sun_dir is None or not np.array_equal(rl.sun_dir, state.sun_dir):
+            rl.update_sun(state)
+        return rl.relight(ambient, direct)
+
+    def sun_state(self, sun_dir: NDArray) -> SunState:
+        """The frame's sun state; every stage holding an older one takes it (probes first: the
+        compositor reads their sets)."""
+        state = self.sun.at(sun_dir)
+        comp = self.compositor
+        if comp is not None and (comp.sun_dir is None or comp.sun_dir is not state.sun_dir):
+            if state.nodes is None:                  # objects placed after the state was made
+                state = self.sun.at(sun_dir, force=True)
+            self.probes.update_sun(state)
+            comp.update_sun(state)
+        return state
+
     def process(self, frame, codes: NDArray | None, sun: NDArray, *, error: str | None = None,
-                reconstruction: bool = True) -> tuple[dict, NDArray | None]:
-        """Estimate one frame and composite the objects into it: (record, composite codes or None)."""
+                reconstruction: bool = True) -> tuple[FrameEstimate, NDArray | None]:
+        """Estimate one frame and composite the objects into it: (estimate, composite codes or None)."""
         est = self.estimator
         aligned, reg = stabilized(self.stabilizer, codes)
-        rec = est.process(aligned, sun, exposure_stops=frame.exposure_stops, error=error)
-        rec["exposure_stops"] = frame.exposure_stops if frame.exposure_stops is not None else np.nan
+        state = self.sun.at(sun) if codes is not None else self.sun.state    # no sun work for an unreadable frame
+        rec = est.process(aligned, state, exposure_stops=frame.exposure_stops, error=error)
+        rec.exposure_stops = frame.exposure_stops if frame.exposure_stops is not None else np.nan
         _record_shift(rec, reg)
-        good = codes is not None and rec["status"] != "unreadable" and bool(np.all(np.isfinite(rec["ambient"])))
+        good = codes is not None and rec.status != "unreadable" and bool(np.all(np.isfinite(rec.ambient)))
         if reconstruction and good:
-            m, s, _ = est.reconstruction_levels(aligned, rec["ambient"], rec["direct"], frame.exposure_stops)
-            rec["recon_mean_levels"], rec["recon_std_levels"] = m, s
+            m, s, _ = est.reconstruction_levels(aligned, rec.ambient, rec.direct, frame.exposure_stops)
+            rec.recon_mean_levels, rec.recon_std_levels = m, s
         else:
-            rec["recon_mean_levels"] = rec["recon_std_levels"] = np.nan
+            rec.recon_mean_levels = rec.recon_std_levels = np.nan
         if not good:
             return rec, None
-        return rec, self.composite(codes, rec["ambient"], rec["direct"], aligned=aligned, registration=reg)
+        return rec, self.composite(codes, sun, rec.ambient, rec.direct, aligned=aligned, registration=reg)
 
-    def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray, *, aligned: NDArray | None = None,
-                  registration: Registration | None = None) -> NDArray:
-        """The frame with the objects in for a given light (the frame itself when there are none).
+    def composite(self, codes: NDArray, sun: NDArray, ambient: NDArray, direct: NDArray, *,
+                  aligned: NDArray | None = None, registration: Registration | None = None) -> NDArray:
+        """The frame with the objects in for a given sun and light (the frame itself when there are none).
 
         With ``[camera] stabilize``, the objects are composited in the reference view, with the
         compositor's pixels moved there exactly, and what changed is moved back onto ``codes``;
@@ -317,16 +261,14 @@ class Runner:
             return codes
         if self.stabilizer is not None and registration is None:
             aligned, registration = stabilized(self.stabilizer, codes)
-        est = self.estimator          # its update_sun (every frame, before this) holds the camera's terms
-        if comp.sun_dir is None or not np.array_equal(comp.sun_dir, est.terms_sun):
-            comp.update_sun(est.terms_sun, est.terms)
-        transfer = self.scene.camera.tone_curve
+        self.sun_state(sun)
+        tone = self.scene.camera.tone_curve
         if registration is None:
-            return comp.composite(codes, ambient, direct, transfer)
+            return comp.composite(codes, ambient, direct, tone)
         stab = self.stabilizer
         box = stab.box(comp.touched, registration)
         stab.refine(aligned, codes, registration, box)
-        out = comp.composite(aligned, ambient, direct, transfer)
+        out = comp.composite(aligned, ambient, direct, tone)
         return stab.to_frame(codes, out, aligned, registration, box, comp.touched)
 
 
@@ -348,27 +290,27 @@ def sun_path(scene: Scene, time, *, step_minutes: float = 10.0) -> NDArray[np.fl
     return suns[suns[:, 2] > 0]
 
 
-def iter_estimates(scene: Scene, estimator: Estimator, suns: NDArray | None = None,
+def iter_estimates(scene: Scene, estimator: Estimator, sun: SunTracker, suns: NDArray | None = None,
                    stabilizer: Stabilizer | None = None) -> Iterator[dict]:
     """The rows (``estimates.csv`` columns) of every frame, estimated in order; writes nothing.
-    ``suns``: the frames' sun directions when already known (:func:`frame_suns`); ``stabilizer``:
-    the run's, when ``[camera] stabilize`` is on."""
+    ``sun``: the tracker of the estimator's light model; ``suns``: the frames' sun directions when
+    already known (:func:`frame_suns`); ``stabilizer``: the run's, when ``[camera] stabilize`` is on."""
     suns = frame_suns(scene) if suns is None else suns
-    for frame, codes, error in iter_frame_codes(scene):
+    for frame, codes, error in frame_source(scene):
         aligned, reg = stabilized(stabilizer, codes)
-        rec = estimator.process(aligned, suns[frame.index], exposure_stops=frame.exposure_stops, error=error)
+        state = sun.at(suns[frame.index]) if codes is not None else sun.state
+        rec = estimator.process(aligned, state, exposure_stops=frame.exposure_stops, error=error)
         _record_shift(rec, reg)
-        yield frame_row(frame, suns[frame.index], rec)
+        yield rec.row(frame, suns[frame.index])
 
 
 def make_stabilizer(scene: Scene, prep: Prepared) -> Stabilizer | None:
     """The frame stabiliser of ``[camera] stabilize`` (None when off): the first frame is the reference."""
     if not scene.camera.stabilize:
         return None
-    first = scene.frames.frames[0]
-    codes, error = _read_still(scene, first) if scene.frames.video is None else next(
-        (c, e) for _, c, e in iter_frame_codes(scene))
+    codes, error = frame_source(scene).first()
     if codes is None:
+        first = scene.frames.frames[0]
         raise InputError(first.file or scene.frames.video, "camera.stabilize",
                          f"the first frame, the stabiliser's reference, cannot be read ({error})")
     return Stabilizer(codes, surface=prep.camera.surface)
@@ -388,8 +330,8 @@ def stabilized(stabilizer: Stabilizer | None, codes: NDArray | None) -> tuple[ND
     return stabilizer.to_reference(codes, reg), reg
 
 
-def _record_shift(rec: dict, reg: Registration | None) -> None:
-    rec["shift_x_px"], rec["shift_y_px"] = (float(reg.shift[0]), float(reg.shift[1])) if reg is not None \
+def _record_shift(rec: FrameEstimate, reg: Registration | None) -> None:
+    rec.shift_x_px, rec.shift_y_px = (float(reg.shift[0]), float(reg.shift[1])) if reg is not None \
         else (np.nan, np.nan)
 
 
@@ -419,10 +361,41 @@ def composite_path(out_dir: Path, index: int) -> Path:
     return Path(out_dir) / "composite" / f"{index:04d}.png"
 
 
+class _Output:
+    """What a run writes as it goes: ``estimates.jsonl`` appended per frame (an interrupted run
+    keeps its frames), ``composite.mp4`` and the ``composite/NNNN.png`` frames."""
+
+    def __init__(self, scene: Scene, out_dir: Path, *, composite: bool, save_frames: bool, append: bool):
+        self.out_dir = out_dir
+        self.save_frames = save_frames
+        self.stack = contextlib.ExitStack()
+        self.jsonl = self.stack.enter_context(open(out_dir / "estimates.jsonl", "a" if append else "w"))
+        self.writer = None
+        if composite:
+            self.writer = self.stack.enter_context(VideoWriter(out_dir / "composite.mp4",
+                                                               scene.frames.fps or STILLS_FPS))
+        cam = scene.camera.camera
+        self.blank = np.zeros((cam.height, cam.width, 3), np.float32)
+        self.last: NDArray | None = None
+
+    def row(self, row: dict) -> None:
+        self.jsonl.write(json.dumps(jsonable(row)) + "\n")
+        self.jsonl.flush()
+
+    def frame(self, index: int, codes: NDArray | None) -> None:
+        """The frame's composite (None: unreadable, the last good frame is held; black before any)."""
+        if codes is None:
+            codes = self.last if self.last is not None else self.blank
+        elif self.save_frames:
+            write_png(composite_path(self.out_dir, index), codes)
+        self.writer.write(codes)
+        self.last = codes
+
+
 def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: bool = False,
                  cache_dir: Path | None = None, model: str | None = None, albedo_path: str | Path | None = None,
-                 options=None, progress: bool = True, resume: bool = False, reconstruction: bool = True,
-                 runner: Runner | None = None) -> list[dict]:
+                 options: EstimationOptions | None = None, progress: bool = True, resume: bool = False,
+                 reconstruction: bool = True, runner: Runner | None = None) -> list[dict]:
     """Estimate (and with ``composite`` re-light, shade and composite) every frame of a scene.
 
     Writes under ``out_dir``: ``estimates.csv``, ``.jsonl`` (appended per
@@ -432,9 +405,6 @@ def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: b
     from them, not re-estimated) and the estimator continues from the last.
     An interrupted run (Ctrl-C) still closes a valid MP4 of the frames done.
     """
-    from .io.images import write_png
-    from .report import plot_estimates
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     albedo = load_albedo_override(scene, albedo_path) if albedo_path else None   # bad input first
@@ -443,61 +413,46 @@ def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: b
                         progress=progress, composite=composite)
     for w in runner.warnings:
         print(f"warning: {w}", file=sys.stderr)
-    est = runner.estimator
-    frames = scene.frames.frames
-    suns = runner.suns
     rows: list[dict] = []
     if resume and (out_dir / "estimates.jsonl").is_file():
-        rows = _resume_rows(est, out_dir, len(frames))
-    done = {r["frame"]: r for r in rows}
-    steps = Steps(enabled=progress)
-    jsonl = out_dir / "estimates.jsonl"
-    fps = scene.frames.fps or STILLS_FPS
-    writer = None
-    if composite:
-        from .io.video import VideoWriter
-
-        writer = VideoWriter(out_dir / "composite.mp4", fps)
-    last_frame: NDArray | None = None
-    label = "estimate, shade, composite" if composite else "estimate frames"
+        rows = _resume_rows(runner.estimator, out_dir, len(scene.frames.frames))
     try:
-        with contextlib.ExitStack() as stack:
-            if writer is not None:
-                stack.enter_context(writer)
-            advance = stack.enter_context(steps.step(label, total=len(frames)))
-            live = stack.enter_context(open(jsonl, "a" if rows else "w"))   # appended per frame: an interrupted run keeps its frames
-            for frame, codes, error in iter_frame_codes(scene):
-                sun = suns[frame.index]
-                if frame.index in done:
-                    out_codes = None
-                    if composite and codes is not None:
-                        est.update_sun(sun)
-                        pa, pd = _light_of(done[frame.index])
-                        if np.all(np.isfinite(pa)):
-                            out_codes = runner.composite(codes, pa, pd)
-                else:
-                    rec, out_codes = runner.process(frame, codes, sun, error=error, reconstruction=reconstruction)
-                    row = frame_row(frame, sun, rec)
-                    rows.append(row)
-                    live.write(json.dumps(_jsonable(row)) + "\n")
-                    live.flush()
-                if composite:
-                    if out_codes is None:     # unreadable: hold the last good frame (black before any)
-                        out_codes = last_frame if last_frame is not None else \
-                            np.zeros((scene.camera.camera.height, scene.camera.camera.width, 3), np.float32)
-                    elif save_frames:
-                        write_png(composite_path(out_dir, frame.index), out_codes)
-                    writer.write(out_codes)
-                    last_frame = out_codes
-                advance(1)
+        _run_frames(runner, out_dir, rows, composite=composite, save_frames=save_frames,
+                    reconstruction=reconstruction, progress=progress)
     except KeyboardInterrupt:
         rows.sort(key=lambda r: r["frame"])
         write_estimates(rows, out_dir)          # the frames done stay valid; --resume goes on from them
         raise
     rows.sort(key=lambda r: r["frame"])
     write_estimates(rows, out_dir)
-    plot_estimates(rows, out_dir / "estimates.png", title=f"{scene.root.name}: {est.opts.model} model")
+    plot_estimates(rows, out_dir / "estimates.png", title=f"{scene.root.name}: {runner.options.model} model")
     return rows
+
+
+def _run_frames(runner: Runner, out_dir: Path, rows: list[dict], *, composite: bool, save_frames: bool,
+                reconstruction: bool, progress: bool) -> None:
+    """Every frame in order: estimated (rows appended to ``rows``) or, when already in ``rows``
+    (a resumed run), composited from its estimate."""
+    scene = runner.scene
+    done = {r["frame"]: r for r in rows}
+    label = "estimate, shade, composite" if composite else "estimate frames"
+    out = _Output(scene, out_dir, composite=composite, save_frames=save_frames, append=bool(rows))
+    with out.stack, Steps(enabled=progress).step(label, total=len(scene.frames.frames)) as advance:
+        for frame, codes, error in frame_source(scene):
+            sun = runner.suns[frame.index]
+            if frame.index in done:
+                out_codes = None
+                pa, pd = _light_of(done[frame.index])
+                if composite and codes is not None and np.all(np.isfinite(pa)):
+                    out_codes = runner.composite(codes, sun, pa, pd)
+            else:
+                rec, out_codes = runner.process(frame, codes, sun, error=error, reconstruction=reconstruction)
+                row = rec.row(frame, sun)
+                rows.append(row)
+                out.row(row)
+            if composite:
+                out.frame(frame.index, out_codes)
+            advance(1)
 
 
 def run_estimate(scene: Scene, out_dir: Path, **kwargs) -> list[dict]:

@@ -30,6 +30,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from .geometry import RayCaster
+from .lighting import LinearLight, SunState
 from .transfer import SKY_BINS_COLS, SKY_BINS_ROWS, Nodes, sky_bin_index, upper_bins
 
 # irradiance convolution per band (Ramamoorthi & Hanrahan 2001, eq. 8)
@@ -271,9 +272,9 @@ class Probes:
     def __init__(self, grid: ProbeGrid, transfer: ProbeTransfer):
         self.grid = grid
         self.transfer = transfer
-        self.per_ambient = np.zeros((len(grid), 9, 3))
-        self.per_direct = np.zeros((len(grid), 9, 3))
+        self.sh = LinearLight(np.zeros((len(grid), 9, 3)), np.zeros((len(grid), 9, 3)))   # S_a, S_d
         self.fill = self._fill_operator()
+        self.sun_dir: NDArray | None = None        # the sun of S_d
 
     def _fill_operator(self) -> sp.csr_matrix:
         """(P, P): valid probes keep their own values, invalid ones take the mean of the nearest valid ones."""
@@ -296,21 +297,22 @@ class Probes:
         keep = vals > 0
         return sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(n, n))
 
-    def update_sun(self, sky_per_ambient: NDArray, node_per_ambient: NDArray, node_per_direct: NDArray,
-                   ground_per_ambient: NDArray, ground_per_direct: NDArray) -> None:
-        """Refresh ``S_a``, ``S_d`` from radiance per unit Pa / Pd: sky (upper bins, 3), nodes (K, 3), ground (3,)."""
+    def update_sun(self, sun: SunState) -> None:
+        """Refresh ``S_a``, ``S_d`` from the sun state's radiance per unit Pa / Pd of the sky, the
+        surface nodes and the distant ground."""
         t = self.transfer
         n = len(self.grid)
-        hits = t.hits @ np.hstack([node_per_ambient, node_per_direct])     # one pass over the matrix for both
-        s_a = t.sky @ sky_per_ambient + hits[:, :3] + t.ground[:, None] * ground_per_ambient[None, :]
-        s_d = hits[:, 3:] + t.ground[:, None] * ground_per_direct[None, :]
+        nodes, ground = sun.nodes, sun.ground
+        hits = t.hits @ np.hstack([nodes.ambient, nodes.direct])     # one pass over the matrix for both
+        s_a = t.sky @ sun.sky + hits[:, :3] + t.ground[:, None] * ground.ambient[None, :]
+        s_d = hits[:, 3:] + t.ground[:, None] * ground.direct[None, :]
         filled = self.fill @ np.hstack([np.asarray(s_a).reshape(n, 27), np.asarray(s_d).reshape(n, 27)])
-        self.per_ambient = filled[:, :27].reshape(n, 9, 3)
-        self.per_direct = filled[:, 27:].reshape(n, 9, 3)
+        self.sh = LinearLight(filled[:, :27].reshape(n, 9, 3), filled[:, 27:].reshape(n, 9, 3))
+        self.sun_dir = sun.sun_dir
 
     def coefficients(self, ambient: NDArray, direct: NDArray) -> NDArray[np.float64]:
         """A frame's probe coefficients ``S_a * Pa + S_d * Pd``, (P, 9, 3)."""
-        return self.per_ambient * np.asarray(ambient)[None, None, :] + self.per_direct * np.asarray(direct)[None, None, :]
+        return self.sh.at(ambient, direct)
 
     def irradiance_operator(self, points: NDArray, normals: NDArray) -> sp.csr_matrix:
         """(N, P * 9) sparse: the trilinear probe weights of each point times the SH basis at its

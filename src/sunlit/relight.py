@@ -23,8 +23,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .conventions import equirect_directions
-from .lighting import LightModel
+from .lighting import LightModel, LinearLight, SunState
 from .sky import cie_relative, open_ground_weights
+from .tolerances import tol
+
+MIN_SKY_Z = 1e-3        # sky directions are taken at least this far above the horizon (the model's zenith angle < 90 deg)
+MIN_SKY_SHAPE = 1e-9    # floor of the sky model's relative radiance (its glow ratio divides by it)
 
 
 class Relighter:
@@ -55,10 +59,10 @@ class Relighter:
         pa0, pd0 = self.sky_capture, prep.sun_irradiance
         self._capture_irradiance = (cap.ambient * pa0 + cap.direct * pd0).astype(np.float32)
         self._sky_shape_capture = self._sky_shape(prep.sun_dir_capture)
-        # (pixels, 6): A then D per pixel; per_ambient / per_direct are (H, 2H, 3) views of it
+        # (pixels, 6): A then D per pixel; the maps' two parts are (H, 2H, 3) views of it
         self._packed = np.zeros((self.shape[0] * self.shape[1], 6), np.float32)
-        self.per_ambient = self._packed[:, :3].reshape(self.shape + (3,))
-        self.per_direct = self._packed[:, 3:].reshape(self.shape + (3,))
+        self.maps = LinearLight(self._packed[:, :3].reshape(self.shape + (3,)),
+                                self._packed[:, 3:].reshape(self.shape + (3,)))
         self.sun_dir: NDArray | None = None
 
     def _sky_shape(self, sun_dir: NDArray) -> NDArray[np.float64]:
@@ -67,16 +71,16 @@ class Relighter:
         d = self.directions
         gamma = np.arccos(np.clip(d @ np.asarray(sun_dir), -1.0, 1.0))
         zs = min(float(np.arccos(np.clip(sun_dir[2], -1.0, 1.0))), np.pi / 2)
-        shape = np.stack([cie_relative(p, np.maximum(d[:, 2], 1e-3), gamma, zs) for p in model.params], axis=1)
-        bins = np.maximum(model.radiance_shape(sun_dir), 1e-9)
+        shape = np.stack([cie_relative(p, np.maximum(d[:, 2], MIN_SKY_Z), gamma, zs) for p in model.params], axis=1)
+        bins = np.maximum(model.radiance_shape(sun_dir), MIN_SKY_SHAPE)
         if model.capture_ratio is not None:
             bins = bins * model.capture_ratio
-        return np.maximum(shape, 1e-9) / (open_ground_weights() @ bins)
+        return np.maximum(shape, MIN_SKY_SHAPE) / (open_ground_weights() @ bins)
 
-    def update_sun(self, sun_dir: NDArray) -> None:
-        """Rebuild the coefficient maps for a sun position."""
-        sun_dir = np.asarray(sun_dir, dtype=np.float64)
-        t = self.light.terms(sun_dir, views=("envmap",))["envmap"]
+    def update_sun(self, sun: SunState) -> None:
+        """Rebuild the coefficient maps for a sun state (its panorama terms added when missing)."""
+        sun_dir = sun.sun_dir
+        t = self.light.add_view(sun, "envmap")
         a = np.zeros((int(self.surface.sum()), 3), np.float32)
         d = np.zeros_like(a)
         k = self.known
@@ -84,21 +88,22 @@ class Relighter:
         d[k] = self.albedo[k] / np.pi * t.direct[k]
         # other surfaces: captured radiance per unit of the capture's irradiance
         with np.errstate(divide="ignore", invalid="ignore"):
-            per_irr = np.where(self._capture_irradiance[~k] > 1e-9,
+            per_irr = np.where(self._capture_irradiance[~k] > tol.min_irradiance,
                                self.radiance[self.surface][~k] / self._capture_irradiance[~k], 0.0)
         a[~k] = per_irr * t.ambient[~k]
         d[~k] = per_irr * t.direct[~k]
-        self.per_ambient[self.surface] = a
-        self.per_direct[self.surface] = d
+        self.maps.ambient[self.surface] = a
+        self.maps.direct[self.surface] = d
         if self.sky.any():
             glow = self._sky_shape(sun_dir) / self._sky_shape_capture
             sky = self.radiance[self.sky] / self.sky_capture[None, :].astype(np.float32) * glow
-            self.per_ambient[self.sky] = sky.astype(np.float32)
-            self.per_direct[self.sky] = 0.0
+            self.maps.ambient[self.sky] = sky.astype(np.float32)
+            self.maps.direct[self.sky] = 0.0
         self.sun_dir = sun_dir
 
     def relight(self, ambient: NDArray, direct: NDArray, out: NDArray | None = None) -> NDArray[np.float32]:
-        """The re-lit panorama for ``Pa``, ``Pd`` (camera units), (H, 2H, 3) float32."""
+        """The re-lit panorama for ``Pa``, ``Pd`` (camera units), (H, 2H, 3) float32: ``maps.at(Pa, Pd)``
+        as one (pixels, 6) @ (6, 3) product."""
         light = np.zeros((6, 3), np.float32)
         light[[0, 1, 2], [0, 1, 2]] = np.asarray(ambient, np.float32)
         light[[3, 4, 5], [0, 1, 2]] = np.asarray(direct, np.float32)

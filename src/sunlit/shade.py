@@ -33,11 +33,14 @@ from numpy.typing import NDArray
 
 from .conventions import Camera, pixel_rays, project
 from .geometry import Hits, RayCaster, stratified_cosine_directions
+from .io.images import ToneCurve
 from .io.meshes import Mesh
-from .lighting import LightModel, LightTerms
+from .lighting import LinearLight, SunState
 from .linalg import matmul
+from .prepare import ViewMaps
 from .probes import Probes
-from .transfer import sky_bin_index, upper_bins
+from .tolerances import tol
+from .transfer import Nodes, sky_bin_index, upper_bins
 
 EDGE_SAMPLES = 4            # per axis: 4x4 samples in edge pixels
 AO_RAYS = 64
@@ -305,36 +308,61 @@ class Compositor:
     """Shades the objects and their effect on the scene for one camera, frame after frame.
 
     Built once per object placement; :meth:`update_sun` on sun moves (with the
-    light model's terms of the camera); :meth:`composite` per frame.
+    pipeline's :class:`~sunlit.lighting.SunState`, after the probes took it);
+    :meth:`composite` per frame.
 
     Parameters
     ----------
     camera : Camera
-    light : LightModel
-        The light model the estimator uses (its prepared cache, sky and nodes).
+    view : ViewMaps
+        The camera's prepared maps (the scene's surface pixels).
+    nodes : Nodes
+        The prepared surface nodes (where contact rays would have ended).
     scene_caster : RayCaster
     placed : PlacedObjects
     probes : Probes
+        Their SH sets follow the sun (the pipeline updates them before this).
+    capture_ratio : (3,) float
+        The capture's ``Pd/Pa`` (:meth:`LightModel.capture_ratio`): the light at which a
+        pixel's change is judged too small to touch.
     seed : int
     """
 
-    def __init__(self, camera: Camera, light: LightModel, scene_caster: RayCaster, placed: PlacedObjects,
-                 probes: Probes, *, seed: int = 0):
+    def __init__(self, camera: Camera, view: ViewMaps, nodes: Nodes, scene_caster: RayCaster, placed: PlacedObjects,
+                 probes: Probes, *, capture_ratio: NDArray, seed: int = 0):
         self.camera = camera
-        self.light = light
-        self.prep = light.prep
         self.placed = placed
         self.probes = probes
         self.scene_caster = scene_caster
         self.n_scene_faces = scene_caster.n_faces
+        self.prune_ratio = float(np.mean(capture_ratio))
         self.objects_caster = RayCaster(placed.mesh.vertices, placed.mesh.faces)
         self.combined = RayCaster(np.concatenate([scene_caster.vertices, placed.mesh.vertices]),
                                   np.concatenate([scene_caster.faces, placed.mesh.faces + len(scene_caster.vertices)]))
         self.samples = object_samples(camera, self.combined, self.n_scene_faces, placed)
-        s = self.samples
+        self._shading(seed)
+        # the scene's surface pixels near the objects get contact occlusion
+        self.surface = np.isfinite(view.depth).ravel()
+        self.surface_index = np.full(camera.width * camera.height, -1, np.int64)
+        self.surface_index[self.surface] = np.arange(int(self.surface.sum()))
+        pos = view.position.reshape(-1, 3)
+        nrm = view.normal.reshape(-1, 3)
+        near = self.surface & _near_box(pos, placed.bounds, CONTACT_REACH * placed.radius)
+        self.contact_pixels = np.flatnonzero(near)
+        self._contact = _contact_rays(self.combined, self.scene_caster, self.n_scene_faces, nodes,
+                                      placed, pos[near], nrm[near], seed=seed + 1)
+        self._pos, self._nrm = pos, nrm
+        self._contact_back = _contact_folds(self._contact, probes)
+        # the surface pixels' offsets from the objects' centre, for the shadow candidates of a sun move
+        self._rel = np.nan_to_num(pos - placed.centre, nan=1e30)
+        self._rel2 = np.einsum("ij,ij->i", self._rel, self._rel)
+        self.sun_dir: NDArray | None = None
+
+    def _shading(self, seed: int) -> None:
+        """Per object pixel: the probe interpolation, AO, SH basis and albedo of its samples folded
+        into one matrix per channel, and the samples' weights."""
+        s, probes = self.samples, self.probes
         self.ao = ambient_occlusion(self.objects_caster, s.position, s.normal, seed=seed)
-        # per pixel: the probe interpolation, AO, SH basis and albedo of its samples folded into one matrix
-        n_px = camera.width * camera.height
         self.object_pixels = s.pixels
         local = np.searchsorted(s.pixels, s.pixel)
         op = probes.irradiance_operator(s.position, s.normal).tocoo()  # (S, P * 9): weights x SH basis
@@ -348,99 +376,17 @@ class Compositor:
         self.sample_to_pixel = sp.csr_matrix((s.weight / np.pi, (local, np.arange(len(s.pixel)))),
                                              shape=(len(s.pixels), len(s.pixel)))
         self.coverage = s.coverage[s.pixels]
-        # the scene's surface pixels near the objects get contact occlusion
-        view = self.prep.camera
-        self.surface = np.isfinite(view.depth).ravel()
-        self.surface_index = np.full(n_px, -1, np.int64)
-        self.surface_index[self.surface] = np.arange(int(self.surface.sum()))
-        pos = view.position.reshape(-1, 3)
-        nrm = view.normal.reshape(-1, 3)
-        near = self.surface & _near_box(pos, placed.bounds, CONTACT_REACH * placed.radius)
-        self.contact_pixels = np.flatnonzero(near)
-        self._contact = _contact_rays(self.combined, self.scene_caster, self.n_scene_faces, self.prep.nodes,
-                                      placed, pos[near], nrm[near], seed=seed + 1)
-        self._pos, self._nrm = pos, nrm
-        c = self._contact
-        # static (the hits do not move): the light the objects send back to each contact pixel is hit
-        # matrix x hit albedo x the probes' SH irradiance at the hits, folded into (contact pixels, probe
-        # coefficients) matrices that a sun move multiplies by the probe sets, instead of evaluating the
-        # irradiance at every hit (~5 per pixel). Each fold is (columns of the six Pa, Pd outputs it
-        # gives, their scale, matrix): objects of a few albedos get one per albedo, all six columns in
-        # one pass scaled by the albedo; others one per channel (its Pa and Pd columns) with the albedo
-        # inside. float32: a third less to read.
-        irr = probes.irradiance_operator(c.hit_position, c.hit_normal)
-        albedos, group = np.unique(c.hit_albedo, axis=0, return_inverse=True)
-        group = group.ravel()
-        if len(albedos) <= CONTACT_ALBEDO_GROUPS:
-            self._contact_back = [(np.arange(6), np.tile(a.astype(np.float64), 2),
-                                   (c.hit_matrix[:, group == g] @ irr[group == g]).tocsr().astype(np.float32))
-                                  for g, a in enumerate(albedos)]
-        else:
-            self._contact_back = [(np.array([k, 3 + k]), np.ones(2),
-                                   (c.hit_matrix @ sp.diags(c.hit_albedo[:, k].astype(np.float64)) @ irr)
-                                   .tocsr().astype(np.float32)) for k in range(3)]
-        # the surface pixels' offsets from the objects' centre, for the shadow candidates of a sun move
-        self._rel = np.nan_to_num(pos - placed.centre, nan=1e30)
-        self._rel2 = np.einsum("ij,ij->i", self._rel, self._rel)
-        self.sun_dir: NDArray | None = None
 
     # ---------------------------------------------------------- per sun position
 
-    def update_sun(self, sun_dir: NDArray, terms: LightTerms) -> None:
-        """Sun-dependent parts: probe sets, the objects' sun term, shadows and occlusion on the scene."""
-        sun_dir = np.asarray(sun_dir, dtype=np.float64)
-        light = self.light
-        dist = light.sky_distribution(sun_dir)                          # sky per unit Pa, upper bins
-        node_a, node_d = light.node_radiance(sun_dir)
-        ground_a = light.ground_albedo.astype(np.float64) / np.pi
-        ground_d = ground_a * max(0.0, float(sun_dir[2]))
-        self.probes.update_sun(dist, node_a, node_d, ground_a, ground_d)
-        up = sun_dir[2] > 0
-        s = self.samples
-        # objects: n.l and exact visibility against scene and objects
-        ndl = np.maximum(s.normal @ sun_dir, 0.0)
-        vis = np.zeros(len(s.position))
-        lit = ndl > 0
-        if up and lit.any():
-            origins = self.combined.offset(s.position[lit], s.normal[lit])
-            vis[lit] = ~self.combined.occluded(origins, np.broadcast_to(sun_dir, (int(lit.sum()), 3)))
-        self.object_direct = np.asarray(self.sample_to_pixel @ ((ndl * vis)[:, None] * s.albedo))
-        # the scene: where the objects take the sun away (s -> s')
-        surf_idx = np.flatnonzero(self.surface)
-        s_scene = terms.sun_visibility
-        cand = surf_idx[s_scene > 0.5] if up else np.zeros(0, np.int64)
-        if len(cand):   # only points whose ray to the sun passes the objects' bounding sphere can lose it
-            along = self._rel[cand] @ sun_dir
-            r = self.placed.radius
-            cand = cand[(self._rel2[cand] - along * along <= r * r) & (along <= r)]
-        shade = np.zeros(0, bool)
-        if len(cand):
-            org = self.objects_caster.offset(self._pos[cand], self._nrm[cand])
-            shade = self.objects_caster.occluded(org, np.broadcast_to(sun_dir, (len(cand), 3)))
-        shadowed = cand[shade]
+    def update_sun(self, sun: SunState) -> None:
+        """Sun-dependent parts: the objects' sun term, shadows and occlusion on the scene."""
+        sun_dir = sun.sun_dir
+        terms = sun.camera
+        self.object_direct = self._object_sun(sun_dir)
+        shadowed = self._shadowed(sun_dir, terms.sun_visibility)
         ndl_bg = np.maximum(self._nrm[shadowed] @ sun_dir, 0.0)
-        # contact: light the objects block (sky, ground, bounce) and what they reflect instead
-        c = self._contact
-        # (sparse products of one matrix done once for the Pa and the Pd parts side by side)
-        nodes_ad = matmul(c.nodes, np.hstack([node_a, node_d]))
-        lost_a = np.pi * (c.sky @ dist + nodes_ad[:, :3] + c.ground[:, None] * ground_a[None, :])
-        lost_d = np.pi * (nodes_ad[:, 3:] + c.ground[:, None] * ground_d[None, :])
-        n_coef = len(self.probes.grid) * 9
-        per_a = self.probes.per_ambient.reshape(n_coef, 3)
-        per_d = self.probes.per_direct.reshape(n_coef, 3)
-        probe_sets = np.hstack([per_a, per_d]).astype(np.float32)
-        back = np.zeros((len(self.contact_pixels), 6))
-        for columns, scale, m in self._contact_back:
-            back[:, columns] += matmul(m, probe_sets[:, columns]) * scale
-        back_a, back_d = back[:, :3], back[:, 3:]
-        # and the sun on the hits the sun reaches
-        hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
-        hit_vis = np.zeros(len(hit_ndl))
-        hl = hit_ndl > 0
-        if up and hl.any():
-            org = self.combined.offset(c.hit_position[hl], c.hit_normal[hl])
-            hit_vis[hl] = ~self.combined.occluded(org, np.broadcast_to(sun_dir, (int(hl.sum()), 3)))
-        back_d += c.hit_matrix @ (c.hit_albedo * (hit_ndl * hit_vis)[:, None])
+        (back_a, back_d), (lost_a, lost_d) = self._contact_light(sun)
         # per affected pixel: numerator coefficients (ambient', direct') and denominator (ambient, direct)
         affected = _union(shadowed, self.contact_pixels, len(self.surface))
         amb = np.zeros((len(affected), 3))
@@ -457,21 +403,73 @@ class Compositor:
         dirc[pos_c] += back_d - lost_d
         amb, dirc = np.maximum(amb, 0.0), np.maximum(dirc, 0.0)
         # pixels whose light changes by less than 0.1 % (at the capture's sun-to-sky ratio) keep their values
-        ref = float(np.mean(self.light.prep.sun_irradiance / np.maximum(self.light.capture_sky_irradiance(), 1e-9)))
+        ref = self.prune_ratio
         with np.errstate(divide="ignore", invalid="ignore"):
             effect = np.abs((amb + ref * dirc) / (amb0 + ref * dir0) - 1.0).max(axis=1)
         keep = ~(effect <= PRUNE_EFFECT)
         self.affected = affected[keep]
-        self.num = (amb[keep], dirc[keep])
-        self.den = (amb0[keep], dir0[keep])
+        self.num = LinearLight(amb[keep], dirc[keep])
+        self.den = LinearLight(amb0[keep], dir0[keep])
         self.touched = _union(self.affected, self.object_pixels, len(self.surface))
         self._ia = np.searchsorted(self.touched, self.affected)
         self._io = np.searchsorted(self.touched, self.object_pixels)
         self.sun_dir = sun_dir
 
+    def _object_sun(self, sun_dir: NDArray) -> NDArray[np.float64]:
+        """The objects' pixels' sun term per unit Pd: n.l and exact visibility against scene and objects."""
+        s = self.samples
+        ndl = np.maximum(s.normal @ sun_dir, 0.0)
+        vis = np.zeros(len(s.position))
+        lit = ndl > 0
+        if sun_dir[2] > 0 and lit.any():
+            origins = self.combined.offset(s.position[lit], s.normal[lit])
+            vis[lit] = ~self.combined.occluded(origins, np.broadcast_to(sun_dir, (int(lit.sum()), 3)))
+        return np.asarray(self.sample_to_pixel @ ((ndl * vis)[:, None] * s.albedo))
+
+    def _shadowed(self, sun_dir: NDArray, sun_visibility: NDArray) -> NDArray[np.int64]:
+        """The scene's sunlit pixels (flat indices) whose sun the objects take away (s -> s')."""
+        surf_idx = np.flatnonzero(self.surface)
+        cand = surf_idx[sun_visibility > tol.sunlit] if sun_dir[2] > 0 else np.zeros(0, np.int64)
+        if len(cand):   # only points whose ray to the sun passes the objects' bounding sphere can lose it
+            along = self._rel[cand] @ sun_dir
+            r = self.placed.radius
+            cand = cand[(self._rel2[cand] - along * along <= r * r) & (along <= r)]
+        shade = np.zeros(0, bool)
+        if len(cand):
+            org = self.objects_caster.offset(self._pos[cand], self._nrm[cand])
+            shade = self.objects_caster.occluded(org, np.broadcast_to(sun_dir, (len(cand), 3)))
+        return cand[shade]
+
+    def _contact_light(self, sun: SunState) -> tuple[tuple[NDArray, NDArray], tuple[NDArray, NDArray]]:
+        """Per contact pixel, per unit Pa and Pd: the light the objects send back, and the light
+        (sky, ground, bounce) they block: ``((back_a, back_d), (lost_a, lost_d))``, each (N, 3)."""
+        c = self._contact
+        nodes, ground = sun.nodes, sun.ground
+        # (sparse products of one matrix done once for the Pa and the Pd parts side by side)
+        nodes_ad = matmul(c.nodes, np.hstack([nodes.ambient, nodes.direct]))
+        lost_a = np.pi * (c.sky @ sun.sky + nodes_ad[:, :3] + c.ground[:, None] * ground.ambient[None, :])
+        lost_d = np.pi * (nodes_ad[:, 3:] + c.ground[:, None] * ground.direct[None, :])
+        n_coef = len(self.probes.grid) * 9
+        sh = self.probes.sh
+        probe_sets = np.hstack([sh.ambient.reshape(n_coef, 3), sh.direct.reshape(n_coef, 3)]).astype(np.float32)
+        back = np.zeros((len(self.contact_pixels), 6))
+        for columns, scale, m in self._contact_back:
+            back[:, columns] += matmul(m, probe_sets[:, columns]) * scale
+        back_a, back_d = back[:, :3], back[:, 3:]
+        # and the sun on the hits the sun reaches
+        sun_dir = sun.sun_dir
+        hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
+        hit_vis = np.zeros(len(hit_ndl))
+        hl = hit_ndl > 0
+        if sun_dir[2] > 0 and hl.any():
+            org = self.combined.offset(c.hit_position[hl], c.hit_normal[hl])
+            hit_vis[hl] = ~self.combined.occluded(org, np.broadcast_to(sun_dir, (int(hl.sum()), 3)))
+        back_d += c.hit_matrix @ (c.hit_albedo * (hit_ndl * hit_vis)[:, None])
+        return (back_a, back_d), (lost_a, lost_d)
+
     # ---------------------------------------------------------- per frame
 
-    def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray, transfer) -> NDArray:
+    def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray, tone_curve: ToneCurve) -> NDArray:
         """The frame's code values (H, W, 3) in [0, 1] with the objects in; untouched pixels unchanged."""
         h, w = self.camera.height, self.camera.width
         pa, pd = np.asarray(ambient, np.float64), np.asarray(direct, np.float64)
@@ -479,24 +477,46 @@ class Compositor:
         out = flat.copy()
         # background scaled by the ratio rule
         touched, ia, io = self.touched, self._ia, self._io
-        linear = transfer.decode(flat[touched]).astype(np.float64)
+        linear = tone_curve.decode(flat[touched]).astype(np.float64)
         scale = np.ones((len(touched), 3))
-        num = self.num[0] * pa + self.num[1] * pd
-        den = self.den[0] * pa + self.den[1] * pd
+        num = self.num.at(pa, pd)
+        den = self.den.at(pa, pd)
         with np.errstate(divide="ignore", invalid="ignore"):
-            scale[ia] = np.where(den > 1e-12, num / den, 1.0)
+            scale[ia] = np.where(den > tol.tiny, num / den, 1.0)
         bg = linear * scale
         # objects over it
         coeff = self.probes.coefficients(pa, pd).reshape(len(self.probes.grid) * 9, 3)
         obj = np.stack([self.shade_matrix[c] @ coeff[:, c] for c in range(3)], axis=1) + self.object_direct * pd
         bg[io] = bg[io] * (1.0 - self.coverage[:, None]) + obj
-        encoded = transfer.encode(np.maximum(bg, 0.0))
+        encoded = tone_curve.encode(np.maximum(bg, 0.0))
         out[touched] = np.clip(encoded, 0.0, 1.0)
         return out.reshape(h, w, 3)
 
     def object_mask(self) -> NDArray[np.float64]:
         """Coverage of each pixel by the objects, (H, W)."""
         return self.samples.coverage.reshape(self.camera.height, self.camera.width)
+
+
+def _contact_folds(c: ContactRays, probes: Probes) -> list[tuple[NDArray, NDArray, sp.csr_matrix]]:
+    """Static (the hits do not move): the light the objects send back to each contact pixel is hit
+    matrix x hit albedo x the probes' SH irradiance at the hits, folded into (contact pixels, probe
+    coefficients) matrices that a sun move multiplies by the probe sets, instead of evaluating the
+    irradiance at every hit (~5 per pixel).
+
+    Each fold is (columns of the six Pa, Pd outputs it gives, their scale, matrix): objects of a
+    few albedos get one per albedo, all six columns in one pass scaled by the albedo; others one
+    per channel (its Pa and Pd columns) with the albedo inside. float32: a third less to read.
+    """
+    irr = probes.irradiance_operator(c.hit_position, c.hit_normal)
+    albedos, group = np.unique(c.hit_albedo, axis=0, return_inverse=True)
+    group = group.ravel()
+    if len(albedos) <= CONTACT_ALBEDO_GROUPS:
+        return [(np.arange(6), np.tile(a.astype(np.float64), 2),
+                 (c.hit_matrix[:, group == g] @ irr[group == g]).tocsr().astype(np.float32))
+                for g, a in enumerate(albedos)]
+    return [(np.array([k, 3 + k]), np.ones(2),
+             (c.hit_matrix @ sp.diags(c.hit_albedo[:, k].astype(np.float64)) @ irr)
+             .tocsr().astype(np.float32)) for k in range(3)]
 
 
 def _near_box(points: NDArray, box: NDArray, reach: float) -> NDArray[np.bool_]:

@@ -1,10 +1,11 @@
-"""estimate_light on arrays, the robust solver, the temporal filter."""
+"""estimate_light on arrays and the robust solver (sunlit.estimate.solver)."""
 
 import numpy as np
 import pytest
 
 from sunlit.conventions import sun_vector
-from sunlit.estimate import TemporalFilter, estimate_light, solve_light
+from sunlit.estimate import estimate_light, solve_light
+from sunlit.estimate.solver import row_median
 
 
 def synthetic_samples(rng, m=600, pa=(0.3, 0.35, 0.45), pd=(3.0, 2.9, 2.6), shadow_fraction=0.3):
@@ -108,38 +109,48 @@ def test_ratio_modes_carry_the_missing_light(rng):
     np.testing.assert_allclose(est.direct, ratio * est.ambient)
 
 
-def test_temporal_filters_smooth_log_ambient_and_ratio(rng):
-    truth_pa, truth_pd = np.array([0.3, 0.3, 0.4]), np.array([3.0, 3.0, 2.5])
-    for kind in ("ema", "kalman"):
-        f = TemporalFilter(kind, 0.7)
-        out = []
-        for _ in range(200):
-            noise = np.exp(0.1 * rng.normal(size=2))
-            out.append(f(truth_pa * noise[0], truth_pd * noise[0] * noise[1]))
-        pa = np.array([o[0] for o in out[50:]])
-        raw_spread = 0.1
-        assert np.std(np.log(pa[:, 0])) < 0.6 * raw_spread
-        np.testing.assert_allclose(np.exp(np.mean(np.log(pa), axis=0)), truth_pa, rtol=0.05)
-    off = TemporalFilter("off")
-    assert off(truth_pa, truth_pd)[0] is truth_pa
-    with pytest.raises(ValueError, match="filter"):
-        TemporalFilter("median")
-
-
-def test_row_median_is_numpy_median_and_the_masked_lower_middle(rng):
-    from sunlit.estimate import _row_median
-
+def testrow_median_is_numpy_median_and_the_masked_lower_middle(rng):
     for m in (1, 2, 7, 8, 1001):
         v = rng.normal(size=(3, m))
-        np.testing.assert_array_equal(_row_median(v), np.median(v, axis=1))
+        np.testing.assert_array_equal(row_median(v), np.median(v, axis=1))
     v = rng.normal(size=(3, 9))
     v[1, 4] = np.nan
-    np.testing.assert_array_equal(np.isnan(_row_median(v)), [False, True, False])
+    np.testing.assert_array_equal(np.isnan(row_median(v)), [False, True, False])
     v[1, 4] = 0.5
     valid = rng.random((3, 9)) > 0.4
     valid[2] = False
-    got = _row_median(v, valid)
+    got = row_median(v, valid)
     for c in range(2):
         s = np.sort(v[c][valid[c]])
         assert got[c] == s[(len(s) - 1) // 2]
     assert got[2] == 0.0
+
+
+def test_two_unknowns_with_one_sample_class_missing_fall_on_an_axis(rng):
+    """All samples in shadow (no direct coefficient): the non-negative solution has Pd = 0, Pa
+    from the shadowed samples alone (a singular system, solved on its axis)."""
+    pixels, albedo, c, s, n, sun = synthetic_samples(rng, shadow_fraction=1.0)
+    a = np.repeat(c[:, None], 3, 1)
+    est = solve_light(pixels, albedo, a, np.zeros_like(a), mode="both", robust=False)
+    np.testing.assert_allclose(est.ambient, [0.3, 0.35, 0.45], rtol=1e-9)
+    np.testing.assert_array_equal(est.direct, 0.0)
+
+
+def test_solver_modes_are_checked():
+    x = np.ones((4, 3))
+    with pytest.raises(ValueError, match="mode"):
+        solve_light(x, x, x, x, mode="sun_only")
+    with pytest.raises(ValueError, match="ratio"):
+        solve_light(x, x, x, x, mode="ratio_ambient")
+
+
+def test_a_start_is_rescaled_to_the_frames_exposure(rng):
+    """A prior from the last frame at half this frame's exposure: the robust fit still lands on
+    this frame's light (the start is rescaled by the median ratio, then refined)."""
+    pixels, albedo, c, s, n, sun = synthetic_samples(rng)
+    a = np.repeat(c[:, None], 3, 1)
+    d = np.repeat((s * np.maximum(n @ sun, 0))[:, None], 3, 1)
+    prior = (np.array([0.15, 0.175, 0.225]), np.array([1.5, 1.45, 1.3]))
+    est = solve_light(pixels, albedo, a, d, start=prior)
+    np.testing.assert_allclose(est.ambient, [0.3, 0.35, 0.45], rtol=1e-4)
+    np.testing.assert_allclose(est.direct, [3.0, 2.9, 2.6], rtol=1e-4)
