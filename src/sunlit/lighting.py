@@ -30,12 +30,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .geometry import RayCaster, sun_visibility
+from .geometry import RayCaster, denoise_operator, sun_visibility
 from .linalg import matmul
 from .prepare import Prepared
-from .sky import SkyModel, fit_sky, uniform_distribution
+from .sky import SkyModel, fit_sky, open_ground_weights, uniform_distribution
 from .tolerances import tol
-from .transfer import LightTransport, upper_bins
+from .transfer import LightTransport, gather_bounce, node_bounce, upper_bins
 
 MODELS = ("gi", "thesis")
 
@@ -230,8 +230,6 @@ class LightModel:
         if name not in self._pixel_angle:
             return values
         if name not in self._denoise:
-            from .geometry import denoise_operator
-
             view = self._views[name]
             footprint = np.where(self._surface[name], view.depth, 0.0) * self._pixel_angle[name]
             self._denoise[name] = denoise_operator(view.position, view.normal, footprint,
@@ -286,8 +284,6 @@ class LightModel:
         """Nodes' own irradiance and bounce irradiance per unit Pa and per unit Pd:
         ``(src_a, src_d, bounce_a, bounce_d)``, each (K, 3); kept for the last sun position
         (the estimator, the probes and the compositor all ask for the same one)."""
-        from .transfer import node_bounce
-
         sun_dir = np.asarray(sun_dir, dtype=np.float64)
         if self._node_light is not None and np.array_equal(self._node_light[0], sun_dir):
             return self._node_light[1]
@@ -316,8 +312,6 @@ class LightModel:
         The arrays hold the view's surface pixels in row-major order
         (``view.position[np.isfinite(view.depth)]``).
         """
-        from .transfer import gather_bounce
-
         sun_dir = np.asarray(sun_dir, dtype=np.float64)
         dist = self.sky_distribution(sun_dir)
         out = {}
@@ -377,6 +371,4 @@ class LightModel:
 
     def capture_sky_irradiance(self) -> NDArray[np.float64]:
         """The capture's sky irradiance on open horizontal ground, panorama units (3,)."""
-        from .sky import open_ground_weights
-
         return open_ground_weights() @ self.prep.sky_bins[self._up].astype(np.float64)

@@ -13,9 +13,9 @@ import json
 import math
 import sys
 from dataclasses import replace
-from datetime import timedelta
+from datetime import datetime, timedelta
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,7 +32,7 @@ from .probes import Probes, build_grid, default_bounds, default_spacing, gather_
 from .progress import Steps
 from .relight import Relighter
 from .report import plot_estimates
-from .scene import EstimationOptions, Scene
+from .scene import EstimationOptions, Frame, Scene
 from .shade import Compositor, place_objects, placement_warnings, unseen_object_warnings
 from .solar import sun_direction
 from .stabilize import Registration, Stabilizer
@@ -230,7 +230,7 @@ class Runner:
             comp.update_sun(state)
         return state
 
-    def process(self, frame, codes: NDArray | None, sun: NDArray, *, error: str | None = None,
+    def process(self, frame: Frame, codes: NDArray | None, sun: NDArray, *, error: str | None = None,
                 reconstruction: bool = True) -> tuple[FrameEstimate, NDArray | None]:
         """Estimate one frame and composite the objects into it: (estimate, composite codes or None)."""
         est = self.estimator
@@ -272,7 +272,7 @@ class Runner:
         return stab.to_frame(codes, out, aligned, registration, box, comp.touched)
 
 
-def sun_at(scene: Scene, times) -> NDArray[np.float64]:
+def sun_at(scene: Scene, times: Iterable[datetime]) -> NDArray[np.float64]:
     """(N, 3) ENU unit vectors towards the sun at the scene's site for ``times``."""
     return sun_direction(list(times), scene.site.latitude, scene.site.longitude, scene.site.elevation_m)
 
@@ -282,7 +282,7 @@ def frame_suns(scene: Scene) -> NDArray[np.float64]:
     return sun_at(scene, [f.time for f in scene.frames.frames])
 
 
-def sun_path(scene: Scene, time, *, step_minutes: float = 10.0) -> NDArray[np.float64]:
+def sun_path(scene: Scene, time: datetime, *, step_minutes: float = 10.0) -> NDArray[np.float64]:
     """(M, 3) sun directions above the horizon over the (local) day of ``time``, in time order."""
     start = time.replace(hour=0, minute=0, second=0, microsecond=0)
     n = int(24 * 60 / step_minutes) + 1

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from .geometry import RayCaster
 from .lighting import LinearLight, SunState
@@ -278,8 +279,6 @@ class Probes:
 
     def _fill_operator(self) -> sp.csr_matrix:
         """(P, P): valid probes keep their own values, invalid ones take the mean of the nearest valid ones."""
-        from scipy.spatial import cKDTree
-
         valid = self.transfer.valid
         n = len(valid)
         if valid.all() or not valid.any():

@@ -27,9 +27,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from .conventions import Camera, pixel_rays, project
 from .geometry import Hits, RayCaster, stratified_cosine_directions
@@ -62,8 +64,6 @@ def rotation_matrix(rotation_deg: NDArray) -> NDArray[np.float64]:
 
 def rotation_degrees(matrix: NDArray) -> NDArray[np.float64]:
     """The ``rotation_deg`` (about world x, y, z) whose :func:`rotation_matrix` is ``matrix`` (3, 3)."""
-    from scipy.spatial.transform import Rotation
-
     return Rotation.from_matrix(np.asarray(matrix, dtype=np.float64)).as_euler("xyz", degrees=True)
 
 
@@ -162,11 +162,9 @@ def placement_warnings(placed: PlacedObjects, scene_caster: RayCaster, probe_bou
     return out
 
 
-def unseen_object_warnings(placed: PlacedObjects, camera, coverage: NDArray) -> list[str]:
+def unseen_object_warnings(placed: PlacedObjects, camera: Camera, coverage: NDArray) -> list[str]:
     """Warnings for objects the camera cannot see: behind it, outside its view, or hidden by real
     geometry (underground, inside a building). ``coverage``: (H*W,) the compositor's object coverage."""
-    from .conventions import project
-
     out = []
     vertices = placed.mesh.vertices
     vertex_object = np.full(len(vertices), -1, np.int64)
@@ -228,8 +226,6 @@ def object_samples(camera: Camera, combined: RayCaster, n_scene_faces: int, plac
     centre_hit = _cast_pixels(camera, combined, uu + 0.5, vv + 0.5)
     on_obj = centre_hit.triangle >= n_scene_faces
     grid = on_obj.reshape(uu.shape)
-    import cv2
-
     g8 = grid.astype(np.uint8)
     kernel = np.ones((3, 3), np.uint8)
     edge = (cv2.dilate(g8, kernel) != cv2.erode(g8, kernel))

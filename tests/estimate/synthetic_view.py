@@ -7,6 +7,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
+
 from sunlit.conventions import sun_vector
 from sunlit.io.images import ToneCurve
 from sunlit.lighting import LightTerms, SunState

@@ -62,6 +62,7 @@ def test_flight_envelope_statuses(synthetic):
 
 def test_sun_below_the_horizon_estimates_the_sky_alone(synthetic):
     from synthetic_view import _terms
+
     from sunlit.lighting import SunState
 
     night_sun = np.array([0.0, 0.6, -0.8])

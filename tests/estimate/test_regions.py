@@ -1,8 +1,8 @@
 """Image regions and their residual history (sunlit.estimate.regions): the consistency pass."""
 
 import numpy as np
-
 from synthetic_view import H, W
+
 from sunlit.estimate.regions import HISTORY_RATE, RegionHistory
 from sunlit.estimate.samples import SamplePool, SampleTable
 from sunlit.estimate.solver import LightEstimate

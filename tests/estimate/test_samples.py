@@ -3,9 +3,16 @@ class per sun, reading and accepting a frame's patches."""
 
 import numpy as np
 import pytest
+from synthetic_view import SHADOW_COLS, H, W
 
-from synthetic_view import H, SHADOW_COLS, W
-from sunlit.estimate.samples import Accepted, SampleMarks, SamplePool, SampleTable, patch_albedo, predict
+from sunlit.estimate.samples import (
+    Accepted,
+    SampleMarks,
+    SamplePool,
+    SampleTable,
+    patch_albedo,
+    predict,
+)
 
 SATURATION = (0.02, 0.98)
 

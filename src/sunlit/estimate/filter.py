@@ -8,7 +8,6 @@ from numpy.typing import NDArray
 
 from ..tolerances import tol
 
-
 FILTERS = ("off", "ema", "kalman")
 MIN_RATIO = 1e-6       # Pd/Pa below this is no sun: the filter keeps it 0 (and logs are taken above it)
 MIN_STRENGTH = 1e-3    # the Kalman filter's strength floor (its noise ratio divides by it)

@@ -207,7 +207,7 @@ class _Irls:
         self.cols, self.prods = design[:, :self.k + self.nb], design[:, self.k + self.nb:]
         self.xm = np.zeros((c, 2 if self.nb else 1, self.k + self.nb))
 
-    def predict(self, x) -> NDArray:
+    def predict(self, x: NDArray | list) -> NDArray:
         """(C, 1 or 2, M): the prediction of ``x`` (C, K; a channel's unknowns per row) and its bounce part."""
         self.xm[:, 0, :self.k] = x
         if self.nb:

@@ -50,7 +50,7 @@ class FrameSource:
     def __len__(self) -> int:
         return len(self.frames)
 
-    def read_still(self, frame) -> tuple[NDArray[np.float32] | None, str | None]:
+    def read_still(self, frame: Any) -> tuple[NDArray[np.float32] | None, str | None]:
         """A still frame's code values, or None and why not (any decoder failure is the frame's problem,
         not the run's)."""
         try:
