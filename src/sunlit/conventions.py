@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .tolerances import tol
+
 
 def sun_vector(azimuth_deg: ArrayLike, elevation_deg: ArrayLike) -> NDArray[np.float64]:
     """Unit vector towards the sun.
@@ -90,7 +92,7 @@ def direction_to_equirect(direction: ArrayLike, height: int,
     """
     d = np.asarray(direction, dtype=np.float64)
     norm = np.linalg.norm(d, axis=-1)
-    theta = np.arccos(np.clip(d[..., 2] / np.maximum(norm, 1e-300), -1.0, 1.0))
+    theta = np.arccos(np.clip(d[..., 2] / np.maximum(norm, tol.min_norm), -1.0, 1.0))
     phi = np.arctan2(d[..., 0], d[..., 1]) - np.radians(heading_deg)
     width = 2 * height
     col = ((phi / (2.0 * np.pi) + 0.5) % 1.0) * width
@@ -179,7 +181,7 @@ def look_at_rotation(position: ArrayLike, look_at: ArrayLike, up: ArrayLike) -> 
     forward /= n
     right = np.cross(forward, np.asarray(up, dtype=np.float64))
     n = np.linalg.norm(right)
-    if n < 1e-9:
+    if n < tol.parallel_sin:
         raise ValueError("up is parallel to the viewing direction")
     right /= n
     down = np.cross(forward, right)
@@ -213,7 +215,7 @@ def _undistort(camera: Camera, u: NDArray, v: NDArray) -> tuple[NDArray, NDArray
     # OpenCV's pixel-centre convention puts pixel (u, v) at (u, v); ours at (u+0.5, v+0.5):
     # the intrinsic matrix is the same, the coordinates are passed unchanged.
     und = cv2.undistortPointsIter(pts, camera.matrix, camera.distortion, None, None,
-                                  (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12))
+                                  (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, tol.undistort_convergence))
     return und[:, 0, 0].reshape(u.shape), und[:, 0, 1].reshape(u.shape)
 
 

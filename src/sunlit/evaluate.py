@@ -8,12 +8,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .scene import Scene
 from .validate import InputError
+
+if TYPE_CHECKING:
+    from .options import EstimationOptions
+    from .prepare import Prepared
 
 
 def _median(values) -> float:
@@ -74,7 +78,7 @@ def light_metrics(rows: list[dict], truth_frames: list[dict]) -> dict[str, Any]:
     return out
 
 
-def albedo_metrics(scene: Scene, prep, truth: dict) -> dict[str, Any]:
+def albedo_metrics(scene: Scene, prep: Prepared, truth: dict) -> dict[str, Any]:
     """Median relative error of the panorama (and camera) albedo over diffuse pixels with true albedo > 0.02."""
     from .io.images import read_hdr
 
@@ -172,7 +176,8 @@ def composite_metrics(scene: Scene, out_dir: Path, truth: dict) -> dict[str, Any
 
 
 def run_eval(scene: Scene, out_dir: Path, *, cache_dir: Path | None = None, model: str | None = None,
-             albedo_path: str | Path | None = None, options=None, progress: bool = True) -> dict[str, Any]:
+             albedo_path: str | Path | None = None, options: EstimationOptions | None = None,
+             progress: bool = True) -> dict[str, Any]:
     """Evaluate the estimates in ``out_dir`` (running them first when missing); write ``eval.json``."""
     from .io.atomic import write_text
     from .pipeline import read_estimates, run_estimate

@@ -6,12 +6,15 @@ All rays are cast in chunks; numpy ray generation is vectorised per chunk.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .tolerances import tol
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 CHUNK_RAYS = 1 << 20
 
@@ -315,7 +318,7 @@ def visible_from(caster: RayCaster, viewpoint: NDArray, points: NDArray) -> NDAr
         return out
     v = p[valid] - viewpoint
     dist = np.linalg.norm(v, axis=1)
-    d = v / np.maximum(dist, 1e-12)[:, None]
+    d = v / np.maximum(dist, tol.tiny)[:, None]
     origins = np.broadcast_to(np.asarray(viewpoint, dtype=np.float32), d.shape)
     t = caster.cast(origins, d).distance
     out[valid] = t >= dist * (1.0 - tol.visible_rel) - tol.visible_abs_m
@@ -345,7 +348,7 @@ def cast_view(caster: RayCaster, origin: NDArray, directions: NDArray) -> tuple[
 
 
 def denoise_operator(position: NDArray, normal: NDArray, footprint_m: NDArray | float, *, radius_px: int = 3,
-                     wrap_columns: bool = False, normal_cos: float = 0.9):
+                     wrap_columns: bool = False, normal_cos: float = 0.9) -> sp.csr_matrix:
     """The edge-aware smoothing of :func:`denoise_map` as a sparse matrix over the surface pixels.
 
     Row ``i`` holds the normalised weights of pixel ``i``'s window neighbours
@@ -376,7 +379,7 @@ def denoise_operator(position: NDArray, normal: NDArray, footprint_m: NDArray | 
     pos = np.where(valid[..., None], position, 0.0).astype(np.float32)
     nrm = np.where(valid[..., None], normal, 0.0).astype(np.float32)
     fp = np.broadcast_to(np.asarray(footprint_m, dtype=np.float32), (h, w))
-    inv2s2 = 1.0 / (2.0 * (2.0 * np.maximum(fp, 1e-6)) ** 2)
+    inv2s2 = 1.0 / (2.0 * (2.0 * np.maximum(fp, tol.min_footprint_m)) ** 2)
     rows_i, cols_i, vals = [], [], []
     rr, cc = np.nonzero(valid)
     for dy in range(-radius_px, radius_px + 1):
@@ -396,7 +399,7 @@ def denoise_operator(position: NDArray, normal: NDArray, footprint_m: NDArray | 
     n = int(valid.sum())
     m = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows_i), np.concatenate(cols_i))), shape=(n, n))
     norm = np.asarray(m.sum(axis=1)).ravel()
-    inv = np.where(norm > 0, 1.0 / np.maximum(norm, 1e-30), 0.0).astype(np.float32)
+    inv = np.where(norm > 0, 1.0 / np.maximum(norm, tol.min_weight_sum), 0.0).astype(np.float32)
     out = (sp.diags(inv) @ m).tocsr().astype(np.float32)
     out.sort_indices()          # neighbours in column order: its product reads x in order (20 % faster)
     return out

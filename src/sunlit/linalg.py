@@ -62,7 +62,7 @@ def _blocks(matrix: sp.csr_matrix, n: int) -> list[tuple[int, int, sp.csr_matrix
     return blocks
 
 
-def matmul(matrix, x: NDArray) -> NDArray:
+def matmul(matrix: sp.spmatrix | NDArray, x: NDArray) -> NDArray:
     """``matrix @ x`` for a CSR ``matrix`` (M, N) and dense ``x`` (N,) or (N, C), on all cores."""
     global _pool
     n = _workers()

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from .tolerances import tol
+
 HIGHPASS_SIGMA_PX = 2.0        # the high pass removes light varying slower than this (working pixels) ...
 SMOOTH_SIGMA_PX = 0.7          # ... and noise (and JPEG blocks) finer than this
 WORKING_WIDTH = 320            # frames wider than this are registered at a power-of-two reduction
@@ -55,7 +57,8 @@ def structure(codes: NDArray, factor: int = 1) -> NDArray[np.float32]:
     out = cv2.GaussianBlur(log, (0, 0), SMOOTH_SIGMA_PX) - cv2.GaussianBlur(log, (0, 0), HIGHPASS_SIGMA_PX)
     # shadow edges move with the sun and have ten times the texture's contrast: compressed, so that
     # the static texture, not the moving shadows, sets the correlation peak
-    scale = np.float32(3.75 * float(np.mean(np.abs(out))) + 1e-6)     # 3 median absolute values for a normal
+    # 3.75 mean absolute values: 3 median absolute values for a normal
+    scale = np.float32(3.75 * float(np.mean(np.abs(out))) + tol.min_structure_scale)
     return np.tanh(out / scale)
 
 
@@ -81,7 +84,7 @@ def phase_shift(ref_spectrum: NDArray, image: NDArray[np.float32], window: NDArr
     import cv2
 
     cross = cv2.mulSpectrums(spectrum(image, window), ref_spectrum, 0, conjB=True)
-    mag = cv2.magnitude(cross[..., 0], cross[..., 1]) + np.float32(1e-12)
+    mag = cv2.magnitude(cross[..., 0], cross[..., 1]) + np.float32(tol.tiny)
     corr = cv2.idft(cross / mag[..., None], flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
     m = max_shift
     h, w = corr.shape
@@ -90,7 +93,7 @@ def phase_shift(ref_spectrum: NDArray, image: NDArray[np.float32], window: NDArr
     rr = np.clip(np.arange(r - 1, r + 2), 0, 2 * m)
     cc = np.clip(np.arange(c - 1, c + 2), 0, 2 * m)
     patch = np.maximum(near[np.ix_(rr, cc)], 0.0)                 # its negative lobes clipped
-    total = float(patch.sum()) + 1e-12
+    total = float(patch.sum()) + tol.tiny
     dy = r - m + float(patch.sum(axis=1) @ (rr - r)) / total
     dx = c - m + float(patch.sum(axis=0) @ (cc - c)) / total
     return np.array([dx, dy], dtype=np.float64), float(near[r, c])

@@ -36,7 +36,7 @@ def _type_name(value: Any) -> str:
     return type(value).__name__
 
 
-def expect_number(value: Any, file, key, *, lo: float | None = None,
+def expect_number(value: Any, file: str | Path | None, key: str | None, *, lo: float | None = None,
                   hi: float | None = None, integer: bool = False,
                   positive: bool = False) -> float:
     """Return ``value`` as a finite number, or raise :class:`InputError`."""
@@ -56,7 +56,8 @@ def expect_number(value: Any, file, key, *, lo: float | None = None,
     return value
 
 
-def expect_string(value: Any, file, key, *, choices: tuple[str, ...] | None = None) -> str:
+def expect_string(value: Any, file: str | Path | None, key: str | None, *,
+                  choices: tuple[str, ...] | None = None) -> str:
     """Return ``value`` as a string (one of ``choices`` if given)."""
     if not isinstance(value, str):
         raise InputError(file, key, f"expected a string, got {value!r} ({_type_name(value)})")
@@ -65,7 +66,7 @@ def expect_string(value: Any, file, key, *, choices: tuple[str, ...] | None = No
     return value
 
 
-def expect_vector(value: Any, file, key, *, length: int = 3, lo: float | None = None,
+def expect_vector(value: Any, file: str | Path | None, key: str | None, *, length: int = 3, lo: float | None = None,
                   hi: float | None = None) -> np.ndarray:
     """Return ``value`` as a float64 array of ``length`` finite numbers."""
     if not isinstance(value, (list, tuple)) or len(value) != length:
@@ -75,7 +76,7 @@ def expect_vector(value: Any, file, key, *, length: int = 3, lo: float | None = 
     return np.asarray(value, dtype=np.float64)
 
 
-def expect_file(base: Path, value: Any, file, key) -> Path:
+def expect_file(base: Path, value: Any, file: str | Path | None, key: str | None) -> Path:
     """Resolve ``value`` relative to ``base`` and check the file exists."""
     name = expect_string(value, file, key)
     path = (base / name).resolve()
@@ -84,7 +85,7 @@ def expect_file(base: Path, value: Any, file, key) -> Path:
     return path
 
 
-def expect_finite_image(image: np.ndarray, file, key) -> np.ndarray:
+def expect_finite_image(image: np.ndarray, file: str | Path | None, key: str | None) -> np.ndarray:
     """Raise when an HDR image holds NaN or Inf values."""
     bad = ~np.isfinite(image)
     if bad.any():
@@ -94,7 +95,7 @@ def expect_finite_image(image: np.ndarray, file, key) -> np.ndarray:
     return image
 
 
-def reject_unknown(table: dict, allowed: set[str], file, section: str) -> None:
+def reject_unknown(table: dict, allowed: set[str], file: str | Path | None, section: str) -> None:
     """Raise for the first key of ``table`` that is not in ``allowed``."""
     for key in table:
         if key not in allowed:
