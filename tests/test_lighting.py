@@ -273,7 +273,8 @@ def test_more_bounces_add_light(grey):
 
 def test_node_radiance_of_open_ground_is_rho_over_pi_times_its_irradiance(grey):
     light = LightModel(grey.prep, grey.caster)
-    per_a, per_d = light.node_radiance(SUN)
+    radiance = light.node_radiance(SUN)
+    per_a, per_d = radiance.ambient, radiance.direct
     nodes = grey.prep.nodes
     assert per_a.shape == per_d.shape == (len(nodes), 3)
     far = (nodes.normal[:, 2] > 0.99) & (nodes.position[:, 2] < 0.1) & (np.abs(nodes.position[:, 0]) < 70) \

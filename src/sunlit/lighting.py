@@ -280,10 +280,10 @@ class LightModel:
         direct = (s * ndl)[:, None] + ground
         return w, direct, s
 
-    def node_light(self, sun_dir: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
-        """Nodes' own irradiance and bounce irradiance per unit Pa and per unit Pd:
-        ``(src_a, src_d, bounce_a, bounce_d)``, each (K, 3); kept for the last sun position
-        (the estimator, the probes and the compositor all ask for the same one)."""
+    def node_light(self, sun_dir: NDArray) -> tuple[LinearLight, LinearLight]:
+        """Nodes' own irradiance and bounce irradiance, each a (K, 3) :class:`LinearLight`; kept for
+        the last sun position (the camera's and the panorama's terms and the sun state ask for the
+        same one)."""
         sun_dir = np.asarray(sun_dir, dtype=np.float64)
         if self._node_light is not None and np.array_equal(self._node_light[0], sun_dir):
             return self._node_light[1]
@@ -295,14 +295,14 @@ class LightModel:
             bounce_a, bounce_d = both[:, :3], both[:, 3:]
         else:
             bounce_a = bounce_d = np.zeros_like(src_a)
-        self._node_light = (sun_dir.copy(), (src_a, src_d, bounce_a, bounce_d))
+        self._node_light = (sun_dir.copy(), (LinearLight(src_a, src_d), LinearLight(bounce_a, bounce_d)))
         return self._node_light[1]
 
-    def node_radiance(self, sun_dir: NDArray) -> tuple[NDArray, NDArray]:
-        """Radiance leaving each node per unit Pa and per unit Pd, ``rho/pi * (own + bounce)``, (K, 3) each."""
-        src_a, src_d, bounce_a, bounce_d = self.node_light(sun_dir)
+    def node_radiance(self, sun_dir: NDArray) -> LinearLight:
+        """Radiance leaving each node, ``rho/pi * (own + bounce)``, (K, 3) per unit Pa and per unit Pd."""
+        own, bounce = self.node_light(sun_dir)
         rho = self.prep.node_albedo
-        return rho * (src_a + bounce_a) / np.pi, rho * (src_d + bounce_d) / np.pi
+        return LinearLight(rho * (own.ambient + bounce.ambient) / np.pi, rho * (own.direct + bounce.direct) / np.pi)
 
     # -------------------------------------------------------------- terms
 
@@ -316,7 +316,7 @@ class LightModel:
         dist = self.sky_distribution(sun_dir)
         out = {}
         if self.model == "gi":
-            src_a, src_d, bounce_a, bounce_d = self.node_light(sun_dir)
+            own, node_bounced = self.node_light(sun_dir)
             rho = self.prep.node_albedo
         for name in views:
             view = self._views[name]
@@ -338,7 +338,8 @@ class LightModel:
                 out[name] = LightTerms(ambient, direct, s, sun_dir, None, None, table)
                 continue
             w, ground = self._sky_weight(t, dist, sun_dir)
-            bounce = gather_bounce(t, rho, np.hstack([src_a, src_d]), np.hstack([bounce_a, bounce_d]))
+            bounce = gather_bounce(t, rho, np.hstack([own.ambient, own.direct]),
+                                  np.hstack([node_bounced.ambient, node_bounced.direct]))
             smooth = self._smooth(name, np.hstack([w, bounce[:, :3], ground + bounce[:, 3:]]))
             b_a[:], b_d[:] = smooth[:, 3:6], smooth[:, 6:]
             np.add(smooth[:, :3], b_a, out=ambient)
@@ -352,7 +353,7 @@ class LightModel:
         sun_dir = np.asarray(sun_dir, dtype=np.float64)
         state = SunState(sun_dir, self.sky_distribution(sun_dir), self.terms(sun_dir, views=views))
         if nodes:
-            state.nodes = LinearLight(*self.node_radiance(sun_dir))
+            state.nodes = self.node_radiance(sun_dir)
             ground = self.ground_albedo.astype(np.float64) / np.pi
             state.ground = LinearLight(ground, ground * max(0.0, float(sun_dir[2])))
         return state
