@@ -95,6 +95,11 @@ CASES = {
                               "scene.toml", "site.latitude"),
     "timestamps CSV names a missing image": (_missing_image_in_csv, "frames.csv", "frames.timestamps"),
     "count larger than the video": (_video_count, "scene.toml", "frames.count"),
+    "estimation option out of range": (
+        lambda b: edit_toml(b, "[truth]", "[estimation]\nfilter_strength = 1.0\n\n[truth]"),
+        "scene.toml", "estimation.filter_strength"),
+    "unknown prepare option": (lambda b: edit_toml(b, "[truth]", "[prepare]\nrays = 16\n\n[truth]"),
+                               "scene.toml", "prepare.rays"),
 }
 
 

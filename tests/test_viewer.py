@@ -78,12 +78,12 @@ def test_viewer_in_process_knob_and_gizmo_update_the_composite(courtyard, cache)
 
         settle(1)
         first = viewer.current
-        assert first["rec"]["status"] == "ok" and first["composite"] is not None
-        assert len(first["rec"]["samples"].kind) > 1500
+        assert first["rec"].status == "ok" and first["composite"] is not None
+        assert len(first["rec"].samples.kind) > 1500
         viewer.knobs["derivation_samples"].value = 600
         settle(2)
         assert viewer.runner.estimator.opts.derivation_samples == 600
-        assert np.sum(viewer.current["rec"]["samples"].kind > 0) <= 600
+        assert np.sum(viewer.current["rec"].samples.kind > 0) <= 600
 
         before = viewer.current["composite"].copy()
         gizmo = viewer.gizmos[0]

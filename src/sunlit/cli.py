@@ -7,15 +7,24 @@ traceback), 1 internal error.
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
+from collections import Counter
 from pathlib import Path
 
 from . import __version__
+from .bench import bench_estimate, bench_prepare, bench_run
+from .evaluate import run_eval, summary_lines
+from .linalg import single_threaded_blas
+from .options import EstimationOptions, add_cli_flags, apply_cli_flags
+from .pipeline import run_estimate, run_run
+from .prepare import Prepared, default_cache_dir, prepare
+from .scene import Scene, bundled_scene, load_scene
 from .validate import InputError
 
 
-
-def _sun_method_line(prep) -> str:
+def _sun_method_line(prep: Prepared) -> str:
     """How the capture's sun was had, with the measurement's support and spread."""
     src = prep.sun_irradiance_source
     part = prep.info.get("sun_measurement", {}).get("sun_irradiance_methods", {}).get(src)
@@ -27,9 +36,7 @@ def _sun_method_line(prep) -> str:
     return f"measured from {part[key]} {unit}, spread {spread:.1%}"
 
 
-def _print_prepare_summary(scene, prep, cache_dir: Path, reused: bool) -> None:
-    import json
-
+def _print_prepare_summary(scene: Scene, prep: Prepared, cache_dir: Path, reused: bool) -> None:
     record = json.loads((cache_dir / "prepare.json").read_text())
     print(f"{'cache is current: reused' if reused else 'prepared'} {scene.root}")
     print(f"  sun irradiance at capture ({_sun_method_line(prep)}): "
@@ -44,10 +51,7 @@ def _print_prepare_summary(scene, prep, cache_dir: Path, reused: bool) -> None:
     print(f"  summary: {cache_dir / 'prepare.json'}")
 
 
-def cmd_prepare(args) -> int:
-    from .prepare import default_cache_dir, prepare
-    from .scene import load_scene
-
+def cmd_prepare(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)
     cache_dir = Path(args.cache) if args.cache else default_cache_dir(scene)
     prep, reused = prepare(scene, cache_dir=cache_dir, force=args.force, progress=not args.quiet,
@@ -56,25 +60,12 @@ def cmd_prepare(args) -> int:
     return 0
 
 
-def _estimation_options(scene, args):
-    from dataclasses import replace
-
-    opts = scene.estimation
-    changes = {}
-    if getattr(args, "model", None):
-        changes["model"] = args.model
-    if getattr(args, "filter", None):
-        changes["filter"] = args.filter
-    if getattr(args, "filter_strength", None) is not None:
-        if not 0.0 <= args.filter_strength <= 1.0:
-            raise InputError(None, "--filter-strength", f"expected a value in [0, 1], got {args.filter_strength}")
-        changes["filter_strength"] = args.filter_strength
-    return replace(opts, **changes)
+def _estimation_options(scene: Scene, args: argparse.Namespace) -> EstimationOptions:
+    """The scene's ``[estimation]`` with the command line's flags (``--model``, ``--filter``, ...) applied."""
+    return apply_cli_flags(scene.estimation, args)
 
 
-def _print_estimate_summary(rows, out: Path) -> None:
-    from collections import Counter
-
+def _print_estimate_summary(rows: list[dict], out: Path) -> None:
     statuses = Counter(r["status"] for r in rows)
     print(f"estimated {len(rows)} frames: " + ", ".join(f"{n} {s}" for s, n in sorted(statuses.items())))
     for r in rows:
@@ -85,10 +76,7 @@ def _print_estimate_summary(rows, out: Path) -> None:
     print(f"  {out / 'estimates.png'}")
 
 
-def cmd_estimate(args) -> int:
-    from .pipeline import run_estimate
-    from .scene import load_scene
-
+def cmd_estimate(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)
     out = Path(args.out)
     rows = run_estimate(scene, out, cache_dir=Path(args.cache) if args.cache else None,
@@ -98,10 +86,7 @@ def cmd_estimate(args) -> int:
     return 0
 
 
-def cmd_run(args) -> int:
-    from .pipeline import run_run
-    from .scene import load_scene
-
+def cmd_run(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)
     out = Path(args.out)
     if not scene.objects:
@@ -116,10 +101,7 @@ def cmd_run(args) -> int:
     return 0
 
 
-def cmd_eval(args) -> int:
-    from .evaluate import run_eval, summary_lines
-    from .scene import load_scene
-
+def cmd_eval(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)
     out = Path(args.out)
     result = run_eval(scene, out, cache_dir=Path(args.cache) if args.cache else None, albedo_path=args.albedo,
@@ -130,12 +112,7 @@ def cmd_eval(args) -> int:
     return 0
 
 
-def cmd_demo(args) -> int:
-    from .evaluate import run_eval, summary_lines
-    from .pipeline import run_run
-    from .prepare import prepare
-    from .scene import bundled_scene, load_scene
-
+def cmd_demo(args: argparse.Namespace) -> int:
     scene = load_scene(bundled_scene())
     out = Path(args.out)
     cache_dir = out / "prepared"
@@ -155,9 +132,7 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def cmd_bench(args) -> int:
-    from .bench import bench_estimate, bench_prepare, bench_run
-
+def cmd_bench(args: argparse.Namespace) -> int:
     if args.stage == "run":
         return bench_run(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small,
                          path_tracer=not args.no_path_tracer)
@@ -165,9 +140,7 @@ def cmd_bench(args) -> int:
     return bench(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small)
 
 
-def cmd_view(args) -> int:
-    from .scene import load_scene
-
+def cmd_view(args: argparse.Namespace) -> int:
     try:
         from .viewer import serve
     except ImportError as exc:      # viser is a dependency; a broken install says what is missing
@@ -201,11 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
         s.add_argument("--out", required=True, metavar="DIR", help="output folder")
         s.add_argument("--cache", metavar="DIR", help="prepare cache folder (default SCENE/.sunlit)")
-        s.add_argument("--model", choices=("gi", "thesis"), help="light model (default [estimation] model, gi)")
         s.add_argument("--albedo", metavar="EXR", help="camera albedo map to use instead of the recovered one "
                        "(e.g. a fixture's truth/camera_albedo.exr)")
-        s.add_argument("--filter", choices=("off", "ema", "kalman"), help="temporal filter on log Pa, log Pd/Pa")
-        s.add_argument("--filter-strength", type=float, metavar="S", help="filter strength in [0, 1]")
+        add_cli_flags(s, EstimationOptions, "estimation")     # --model, --filter, --filter-strength
         s.add_argument("--quiet", action="store_true", help="no progress bars")
         if name in ("estimate", "run"):
             s.add_argument("--resume", action="store_true", help="keep the frames already in DIR and go on")
@@ -243,8 +214,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from .linalg import single_threaded_blas
-
     single_threaded_blas()
     try:
         return int(args.func(args) or 0)
@@ -255,8 +224,6 @@ def main(argv: list[str] | None = None) -> int:
         print("sunlit: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:           # `sunlit ... | head`: the reader left; not an error of ours
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
 

@@ -32,12 +32,12 @@ from numpy.typing import NDArray
 
 from .geometry import RayCaster, denoise_operator, sun_visibility
 from .linalg import matmul
+from .options import MODEL_CHOICES as MODELS
 from .prepare import Prepared
 from .sky import SkyModel, fit_sky, open_ground_weights, uniform_distribution
 from .tolerances import tol
 from .transfer import LightTransport, gather_bounce, node_bounce, upper_bins
 
-MODELS = ("gi", "thesis")
 
 SKY_BASIS_WINDOW = 32   # consecutive anticipated suns whose sky distributions make one basis
 SKY_BASIS_RANK = 48     # most vectors of a basis (memory: P x rank float32 per view)

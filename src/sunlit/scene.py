@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,6 +23,8 @@ from .conventions import Camera, make_camera
 from .io.images import (HDR_SUFFIXES, LDR_SUFFIXES, ToneCurve, image_size, parse_tone_curve,
                         read_hdr, read_mask)
 from .io.meshes import MESH_SUFFIXES, Mesh, load_mesh
+from .io.video import probe_video
+from .options import EstimationOptions, PrepareOptions, keys, parse_section  # the options re-exported here too
 from .solar import parse_time
 from .validate import (InputError, expect_file, expect_finite_image, expect_number,
                        expect_string, expect_vector, reject_unknown)
@@ -37,12 +40,9 @@ SECTIONS = {
                "position", "look_at", "up", "transfer", "diffuse_mask", "stabilize", "refine_pose"},
     "frames": {"video", "start", "interval_s", "count", "images", "timestamps"},
     "objects": {"mesh", "position", "rotation_deg", "scale", "albedo"},
-    "prepare": {"sky_rays", "node_spacing_m", "bounces", "seed", "max_nodes"},
+    "prepare": keys(PrepareOptions),
     "probes": {"bounds", "spacing_m"},
-    "estimation": {"model", "test_samples", "derivation_samples", "deviation",
-                   "difference_deviation", "penumbra_px", "accept_min", "saturation",
-                   "filter", "filter_strength", "sun_tolerance_deg", "region_deviation",
-                   "poor_fit"},
+    "estimation": keys(EstimationOptions),
     "truth": {"file"},
 }
 REQUIRED_SECTIONS = ("site", "geometry", "envmap", "camera", "frames")
@@ -128,32 +128,6 @@ class SceneObject:
     albedo: NDArray[np.float64] | None
 
 
-@dataclass(frozen=True)
-class PrepareOptions:
-    sky_rays: int = 128
-    node_spacing_m: float | None = None
-    bounces: int = 3
-    seed: int = 0
-    max_nodes: int = 150_000
-
-
-@dataclass(frozen=True)
-class EstimationOptions:
-    model: str = "gi"
-    test_samples: int = 200
-    derivation_samples: int = 2000
-    deviation: float = 0.05
-    difference_deviation: float = 0.10
-    penumbra_px: int = 3
-    accept_min: int = 20
-    saturation: tuple[float, float] = (0.02, 0.98)
-    filter: str = "off"
-    filter_strength: float = 0.5
-    sun_tolerance_deg: float = 0.1
-    region_deviation: float = 0.06
-    poor_fit: float = 0.08
-
-
 @dataclass
 class Scene:
     """A validated scene bundle."""
@@ -187,8 +161,6 @@ def _site(t: dict, f: Path) -> Site:
     tz = t.get("timezone")
     if tz is not None:
         expect_string(tz, f, "site.timezone")
-        from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
-
         try:
             ZoneInfo(tz)
         except (ZoneInfoNotFoundError, ValueError):
@@ -339,8 +311,6 @@ def _frames(t: dict, f: Path, root: Path, site: Site, camera: Camera) -> Frames:
     if "count" in t:
         count = int(expect_number(t["count"], f, "frames.count", integer=True, positive=True))
     if has_video:
-        from .io.video import probe_video
-
         for k in ("timestamps",):
             if k in t:
                 raise InputError(f, f"frames.{k}", "only used with frames.images")
@@ -420,44 +390,6 @@ def _objects(items: Any, f: Path, root: Path) -> list[SceneObject]:
     return out
 
 
-def _prepare(t: dict, f: Path) -> PrepareOptions:
-    d = PrepareOptions()
-    spacing = t.get("node_spacing_m")
-    if spacing is not None:
-        spacing = float(expect_number(spacing, f, "prepare.node_spacing_m", positive=True))
-    return PrepareOptions(
-        sky_rays=int(expect_number(t.get("sky_rays", d.sky_rays), f, "prepare.sky_rays", integer=True, lo=4, hi=65536)),
-        node_spacing_m=spacing,
-        bounces=int(expect_number(t.get("bounces", d.bounces), f, "prepare.bounces", integer=True, lo=0, hi=20)),
-        seed=int(expect_number(t.get("seed", d.seed), f, "prepare.seed", integer=True, lo=0)),
-        max_nodes=int(expect_number(t.get("max_nodes", d.max_nodes), f, "prepare.max_nodes", integer=True, lo=100)),
-    )
-
-
-def _estimation(t: dict, f: Path) -> EstimationOptions:
-    d = EstimationOptions()
-    s = "estimation"
-    sat = t.get("saturation", list(d.saturation))
-    sat_v = expect_vector(sat, f, f"{s}.saturation", length=2, lo=0.0, hi=1.0)
-    if sat_v[0] >= sat_v[1]:
-        raise InputError(f, f"{s}.saturation", f"expected [low, high] with low < high, got {sat!r}")
-    return EstimationOptions(
-        model=expect_string(t.get("model", d.model), f, f"{s}.model", choices=("gi", "thesis")),
-        test_samples=int(expect_number(t.get("test_samples", d.test_samples), f, f"{s}.test_samples", integer=True, lo=1)),
-        derivation_samples=int(expect_number(t.get("derivation_samples", d.derivation_samples), f, f"{s}.derivation_samples", integer=True, lo=2)),
-        deviation=float(expect_number(t.get("deviation", d.deviation), f, f"{s}.deviation", lo=0.0)),
-        difference_deviation=float(expect_number(t.get("difference_deviation", d.difference_deviation), f, f"{s}.difference_deviation", lo=0.0)),
-        penumbra_px=int(expect_number(t.get("penumbra_px", d.penumbra_px), f, f"{s}.penumbra_px", integer=True, lo=0)),
-        accept_min=int(expect_number(t.get("accept_min", d.accept_min), f, f"{s}.accept_min", integer=True, lo=1)),
-        saturation=(float(sat_v[0]), float(sat_v[1])),
-        filter=expect_string(t.get("filter", d.filter), f, f"{s}.filter", choices=("off", "ema", "kalman")),
-        filter_strength=float(expect_number(t.get("filter_strength", d.filter_strength), f, f"{s}.filter_strength", lo=0.0, hi=1.0)),
-        sun_tolerance_deg=float(expect_number(t.get("sun_tolerance_deg", d.sun_tolerance_deg), f, f"{s}.sun_tolerance_deg", lo=0.0)),
-        region_deviation=float(expect_number(t.get("region_deviation", d.region_deviation), f, f"{s}.region_deviation", lo=0.0)),
-        poor_fit=float(expect_number(t.get("poor_fit", d.poor_fit), f, f"{s}.poor_fit", positive=True)),
-    )
-
-
 def _probes(t: dict, f: Path) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if "bounds" in t:
@@ -516,8 +448,10 @@ def load_scene(path: str | Path) -> Scene:
         truth = expect_file(root, _need(raw["truth"], "file", f, "truth"), f, "truth.file")
     return Scene(root=root, file=f.resolve(), raw=raw, site=site, mesh_path=mesh_path, mesh=mesh,
                  envmap=envmap, camera=camera, frames=frames, objects=objects,
-                 prepare=_prepare(raw.get("prepare", {}), f), probes=_probes(raw.get("probes", {}), f),
-                 estimation=_estimation(raw.get("estimation", {}), f), truth_path=truth)
+                 prepare=parse_section(PrepareOptions, raw.get("prepare", {}), f, "prepare"),
+                 probes=_probes(raw.get("probes", {}), f),
+                 estimation=parse_section(EstimationOptions, raw.get("estimation", {}), f, "estimation"),
+                 truth_path=truth)
 
 
 def bundled_scene() -> Path:

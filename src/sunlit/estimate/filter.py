@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from ..options import FILTER_CHOICES as FILTERS
 from ..tolerances import tol
 
-FILTERS = ("off", "ema", "kalman")
 MIN_RATIO = 1e-6       # Pd/Pa below this is no sun: the filter keeps it 0 (and logs are taken above it)
 MIN_STRENGTH = 1e-3    # the Kalman filter's strength floor (its noise ratio divides by it)
 
@@ -26,7 +26,9 @@ class TemporalFilter:
         if kind not in FILTERS:
             raise ValueError(f"filter must be 'off', 'ema' or 'kalman', got {kind!r}")
         self.kind = kind
-        self.strength = float(np.clip(strength, 0.0, 0.999))
+        if not 0.0 <= strength < 1.0:       # at 1 neither filter would ever move off its first frame
+            raise ValueError(f"filter strength must be in [0, 1), got {strength!r}")
+        self.strength = float(strength)
         self.mean: NDArray | None = None
         self.var: NDArray | None = None
 
