@@ -68,13 +68,15 @@ def test_many_matrices_in_turn_each_get_their_own_product(parallel, rng):
             np.testing.assert_array_equal(matmul(m, x), m @ x)
 
 
-@pytest.mark.xfail(strict=True, reason="the row blocks are copies cached by the matrix's identity: a matrix "
-                   "changed in place after a first product keeps giving the old product")
 def test_a_matrix_changed_in_place_gives_its_new_product(parallel, rng):
+    """The row blocks are views of the matrix's arrays: values changed in place, or arrays
+    replaced, are seen by the next product."""
     m = _random_csr(rng, 60, 20, 0.2)
     x = np.ones(20, np.float32)
     matmul(m, x)
     m.data *= 2.0
+    np.testing.assert_array_equal(matmul(m, x), m @ x)
+    m.data = m.data * 3.0
     np.testing.assert_array_equal(matmul(m, x), m @ x)
 
 

@@ -22,7 +22,7 @@ PARALLEL_MIN_WORK = 2_000_000   # non-zeros x columns below which one thread is 
 _CACHED_SPLITS = 32             # matrices whose row blocks are kept (least recently used dropped)
 
 _pool: ThreadPoolExecutor | None = None
-_splits: OrderedDict[int, tuple[sp.csr_matrix, list[tuple[int, int, sp.csr_matrix]]]] = OrderedDict()
+_splits: OrderedDict[int, tuple] = OrderedDict()   # id -> (matrix, its data, its indices, row blocks)
 
 
 def single_threaded_blas() -> None:
@@ -48,15 +48,25 @@ def _workers() -> int:
 
 
 def _blocks(matrix: sp.csr_matrix, n: int) -> list[tuple[int, int, sp.csr_matrix]]:
+    """Row blocks of ``matrix`` balanced by non-zeros, as views of its arrays (a value changed in
+    place is seen by every block); kept while the matrix keeps the same arrays."""
     key = id(matrix)
     hit = _splits.get(key)
-    if hit is not None and hit[0] is matrix:
+    if hit is not None and hit[0] is matrix and hit[1] is matrix.data and hit[2] is matrix.indices:
         _splits.move_to_end(key)
-        return hit[1]
-    bounds = np.searchsorted(matrix.indptr, np.linspace(0, matrix.nnz, n + 1)[1:-1])
+        return hit[3]
+    indptr = matrix.indptr
+    bounds = np.searchsorted(indptr, np.linspace(0, matrix.nnz, n + 1)[1:-1])
     edges = [0, *sorted(set(int(b) for b in bounds)), matrix.shape[0]]
-    blocks = [(a, b, matrix[a:b]) for a, b in zip(edges[:-1], edges[1:]) if b > a]
-    _splits[key] = (matrix, blocks)        # the matrix is held, so its id is not reused while cached
+    blocks = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        if b > a:
+            lo, hi = indptr[a], indptr[b]
+            view = sp.csr_matrix((b - a, matrix.shape[1]), dtype=matrix.dtype)   # the constructor would copy
+            view.data, view.indices = matrix.data[lo:hi], matrix.indices[lo:hi]
+            view.indptr = (indptr[a:b + 1] - lo).astype(indptr.dtype)
+            blocks.append((a, b, view))
+    _splits[key] = (matrix, matrix.data, matrix.indices, blocks)   # held: the id is not reused while cached
     while len(_splits) > _CACHED_SPLITS:
         _splits.popitem(last=False)
     return blocks
