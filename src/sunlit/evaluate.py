@@ -12,6 +12,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .io.atomic import write_text
+from .io.images import read_hdr, read_ldr_codes
+from .pipeline import composite_path, read_estimates, run_estimate, run_run
+from .prepare import prepare
+from .report import plot_estimates
 from .scene import Scene
 from .validate import InputError
 
@@ -80,8 +85,6 @@ def light_metrics(rows: list[dict], truth_frames: list[dict]) -> dict[str, Any]:
 
 def albedo_metrics(scene: Scene, prep: Prepared, truth: dict) -> dict[str, Any]:
     """Median relative error of the panorama (and camera) albedo over diffuse pixels with true albedo > 0.02."""
-    from .io.images import read_hdr
-
     out = {}
     for key, view, mask in (("envmap_albedo", prep.envmap, scene.envmap.diffuse_mask),
                             ("camera_albedo", prep.camera, scene.camera.diffuse_mask)):
@@ -141,9 +144,6 @@ def changed_region(truth_composite: np.ndarray, plain: np.ndarray) -> np.ndarray
 def composite_metrics(scene: Scene, out_dir: Path, truth: dict) -> dict[str, Any] | None:
     """PSNR and SSIM of ``DIR/composite/NNNN.png`` against the truth composites, over the frame and the
     changed region, and the same for the do-nothing baseline (the plain frame)."""
-    from .io.images import read_ldr_codes
-    from .pipeline import composite_path
-
     files = truth.get("composites")
     if not files:
         return None
@@ -179,11 +179,6 @@ def run_eval(scene: Scene, out_dir: Path, *, cache_dir: Path | None = None, mode
              albedo_path: str | Path | None = None, options: EstimationOptions | None = None,
              progress: bool = True) -> dict[str, Any]:
     """Evaluate the estimates in ``out_dir`` (running them first when missing); write ``eval.json``."""
-    from .io.atomic import write_text
-    from .pipeline import read_estimates, run_estimate
-    from .prepare import prepare
-    from .report import plot_estimates
-
     if scene.truth_path is None:
         raise InputError(scene.file, "truth", "sunlit eval needs a [truth] file")
     out_dir = Path(out_dir)
@@ -191,8 +186,6 @@ def run_eval(scene: Scene, out_dir: Path, *, cache_dir: Path | None = None, mode
     want_composites = bool(truth.get("composites")) and bool(scene.objects)
     have_composites = (out_dir / "composite").is_dir() and any((out_dir / "composite").glob("*.png"))
     if want_composites and not have_composites:
-        from .pipeline import run_run
-
         run_run(scene, out_dir, cache_dir=cache_dir, model=model, albedo_path=albedo_path, options=options,
                 progress=progress, save_frames=True, resume=(out_dir / "estimates.jsonl").is_file())
     elif not (out_dir / "estimates.jsonl").is_file():

@@ -5,16 +5,15 @@ All rays are cast in chunks; numpy ray generation is vectorised per chunk.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from .tolerances import tol
-
-if TYPE_CHECKING:
-    import scipy.sparse as sp
 
 CHUNK_RAYS = 1 << 20
 
@@ -221,8 +220,6 @@ def hemisphere_gather(caster: RayCaster, points: NDArray, normals: NDArray, n_ra
     points, normals : (N, 3) float
         Surface points and unit normals facing the side to integrate over.
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     n = len(points)
     per_chunk = max(1, CHUNK_RAYS // n_rays)
     starts = list(range(0, n, per_chunk))
@@ -370,8 +367,6 @@ def denoise_operator(position: NDArray, normal: NDArray, footprint_m: NDArray | 
     (P, P) scipy.sparse.csr_matrix, float32
         Over the surface pixels in row-major order (``np.isfinite(position).all(-1)``).
     """
-    import scipy.sparse as sp
-
     h, w = position.shape[:2]
     valid = np.all(np.isfinite(position), axis=-1)
     order = np.full((h, w), -1, dtype=np.int64)

@@ -7,6 +7,10 @@ import time
 from contextlib import contextmanager
 from typing import Callable, Iterator
 
+from rich.console import Console
+from rich.progress import (BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn,
+                           TimeRemainingColumn)
+
 
 class Steps:
     """Times named steps and shows a progress bar for each.
@@ -26,9 +30,6 @@ class Steps:
         if not self.enabled:
             yield lambda n=1: None
         else:
-            from rich.progress import (BarColumn, Progress, TaskProgressColumn, TextColumn,
-                                       TimeElapsedColumn, TimeRemainingColumn)
-
             columns = [TextColumn("{task.description:<28}"), BarColumn(), TaskProgressColumn(),
                        TimeElapsedColumn(), TimeRemainingColumn()]
             with Progress(*columns, transient=False, console=_console()) as bar:
@@ -47,7 +48,5 @@ _CONSOLE = None
 def _console():
     global _CONSOLE
     if _CONSOLE is None:
-        from rich.console import Console
-
         _CONSOLE = Console(file=sys.stderr)
     return _CONSOLE

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from datetime import datetime
 from typing import Iterable, Sequence
+from zoneinfo import ZoneInfo
 
 import numpy as np
 from numpy.typing import NDArray
@@ -38,8 +39,6 @@ def parse_time(value: str | datetime, *, timezone: str | None = None,
     if t.tzinfo is None or t.utcoffset() is None:
         if timezone is None:
             raise ValueError(f"{what}: {value!r} has no UTC offset and no [site] timezone is given")
-        from zoneinfo import ZoneInfo
-
         t = t.replace(tzinfo=ZoneInfo(timezone))
     return t
 

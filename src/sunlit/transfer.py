@@ -27,6 +27,7 @@ from typing import Callable
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from .conventions import equirect_directions
 from .geometry import RayCaster, hemisphere_gather
@@ -149,8 +150,6 @@ class Nodes:
     def tree(self):
         """A k-d tree over the node positions (built once)."""
         if getattr(self, "_tree", None) is None:
-            from scipy.spatial import cKDTree
-
             self._tree = cKDTree(self.position)
         return self._tree
 

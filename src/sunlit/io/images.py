@@ -11,7 +11,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import OpenEXR
 from numpy.typing import NDArray
+from PIL import Image
 
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
 
@@ -49,8 +51,6 @@ def read_hdr(path: str | Path) -> NDArray[np.float32]:
 
 
 def _read_exr(path: Path) -> NDArray[np.float32]:
-    import OpenEXR
-
     try:
         with OpenEXR.File(str(path), separate_channels=True) as exr:
             channels = exr.parts[0].channels
@@ -68,8 +68,6 @@ def _read_exr(path: Path) -> NDArray[np.float32]:
 
 def read_exr_channels(path: str | Path) -> dict[str, NDArray[np.float32]]:
     """Every channel of an EXR's first part by name, float32 (H, W)."""
-    import OpenEXR
-
     with OpenEXR.File(str(path), separate_channels=True) as exr:
         return {n: np.asarray(c.pixels, dtype=np.float32) for n, c in exr.parts[0].channels.items()}
 
@@ -85,8 +83,6 @@ def write_exr(path: str | Path, image: NDArray, *, channels: str | None = None,
     channels : str, optional
         Channel names; default ``"Y"`` for one channel and ``"RGB"`` for three.
     """
-    import OpenEXR
-
     img = np.asarray(image)
     if img.ndim == 2:
         img = img[..., None]
@@ -215,8 +211,6 @@ def read_mask(path: str | Path) -> NDArray[np.bool_]:
 
 def image_size(path: str | Path) -> tuple[int, int]:
     """(width, height) of an image file, read from its header."""
-    from PIL import Image
-
     with Image.open(path) as im:
         return im.size
 

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from .atomic import atomic_path
+
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
 GLTF_TO_ENU = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
@@ -121,7 +123,7 @@ def load_mesh(path: str | Path) -> Mesh:
     ValueError
         When the file cannot be read or holds no triangles.
     """
-    import trimesh
+    import trimesh  # 0.5 s to import: only where a mesh is read or written
 
     path = Path(path)
     suffix = path.suffix.lower()
@@ -170,8 +172,6 @@ def load_mesh(path: str | Path) -> Mesh:
 def save_mesh(path: str | Path, mesh: Mesh) -> None:
     """Write a mesh as PLY or OBJ (world coordinates, as stored) atomically."""
     import trimesh
-
-    from .atomic import atomic_path
 
     tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     if mesh.face_albedo is not None:

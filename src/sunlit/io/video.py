@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 from numpy.typing import NDArray
+
+from .atomic import atomic_path
 
 
 @dataclass(frozen=True)
@@ -85,8 +88,6 @@ class VideoWriter:
         self._stream = None
 
     def __enter__(self):
-        from .atomic import atomic_path
-
         self._ctx = atomic_path(self.path)
         tmp = self._ctx.__enter__()
         import av
@@ -96,8 +97,6 @@ class VideoWriter:
 
     def write(self, codes: NDArray) -> None:
         import av
-        from fractions import Fraction
-
         img = np.asarray(codes)
         if img.dtype != np.uint8:
             img = np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
