@@ -99,14 +99,8 @@ class Estimator:
 
     Parameters
     ----------
-    view : ViewMaps
-        The camera's prepared maps.
-    albedo : (H, W, 3) float32
-        Camera albedo map (NaN where unknown).
-    diffuse_mask : (H, W) bool or None
-        ``psi``.
-    tone_curve : ToneCurve
-        Decodes code values.
+    view, albedo, diffuse_mask, tone_curve
+        The camera's maps, albedo, ``psi`` and tone curve, as :class:`SamplePool` takes them.
     options : sunlit.scene.EstimationOptions
     initial_ratio : (3,) float
         ``Pd/Pa`` before any estimate (the capture's), used when the first
