@@ -9,34 +9,39 @@ layer's throughput on all cores against one thread (the baseline).
 from __future__ import annotations
 
 import json
+import os
 import platform
+import shutil
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
+
+from .conventions import equirect_directions
+from .estimate import solve_light
+from .geometry import RayCaster, cast_view, sun_visibility
+from .io.atomic import write_text
+from .io.images import ToneCurve, read_hdr, read_ldr_codes, read_mask, write_exr, write_png
+from .io.meshes import Mesh, save_mesh
+from .lighting import SKY_BASIS_WINDOW, LightModel, SunState
+from .pipeline import Runner, frame_source, make_estimator, make_light, make_stabilizer, replace_camera_flags
+from .prepare import prepare
+from .scene import bundled_scene, load_scene
+from .solar import sun_direction
+
+SITE_LATITUDE, SITE_LONGITUDE = 52.0, 5.0
+SITE_CAPTURE = np.array([0.0, 0.0, 1.6])           # the panorama's capture point, ENU metres
+SITE_CAPTURED_AT = "2024-06-01T14:00:00+02:00"
 
 
-def synthetic_site(folder: Path, *, pano_height: int = 512, width: int = 640, height: int = 480,
-                   target_triangles: int = 200_000, sky_rays: int = 128) -> Path:
-    """Write a benchmark scene bundle into ``folder`` and return it.
+def _site_mesh(target_triangles: int):
+    """A subdivided ground, a street of boxes, and dense spheres (statue-like) up to ``target_triangles``."""
+    import trimesh   # heavy, and only the benchmark site is built with it
 
-    The site: a subdivided ground, a street of boxes and a dense sphere (a
-    statue-like object) that brings the count to ``target_triangles``. The
-    panorama is shaded with a simple sun and sky, the sun where the solar
-    model puts it at the capture time, so that ``prepare`` measures the
-    sun's strength from the shadows as it would on a capture.
-    """
-    import trimesh
-
-    from .conventions import equirect_directions
-    from .solar import sun_direction
-    from .geometry import RayCaster, cast_view, sun_visibility
-    from .io.images import write_exr, write_png
-    from .io.meshes import Mesh, save_mesh
-
-    folder.mkdir(parents=True, exist_ok=True)
     parts = []
     ground = trimesh.creation.box(extents=[160.0, 160.0, 0.2])
     ground = ground.subdivide_to_size(4.0)
@@ -59,15 +64,16 @@ def synthetic_site(folder: Path, *, pano_height: int = 512, width: int = 640, he
         parts.append(sphere)
         count += len(sphere.faces)
         k += 1
-    mesh = trimesh.util.concatenate(parts)
-    save_mesh(folder / "geometry.ply", Mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces, dtype=np.int64)))
-    # a panorama: sky gradient, surfaces lit by sun + constant sky, sun clipped
-    caster = RayCaster(mesh.vertices, mesh.faces)
-    capture = np.array([0.0, 0.0, 1.6])
+    return trimesh.util.concatenate(parts)
+
+
+def _site_panorama(vertices: NDArray, faces: NDArray, pano_height: int) -> NDArray[np.float32]:
+    """The panorama at :data:`SITE_CAPTURE`: a sky gradient, surfaces lit by the sun and a constant sky,
+    the sun (where the solar model puts it at :data:`SITE_CAPTURED_AT`) clipped."""
+    caster = RayCaster(vertices, faces)
     dirs = equirect_directions(pano_height)
-    pos, nrm, depth = cast_view(caster, capture, dirs)
-    captured_at = "2024-06-01T14:00:00+02:00"
-    sun = sun_direction([captured_at], 52.0, 5.0)[0]
+    pos, nrm, depth = cast_view(caster, SITE_CAPTURE, dirs)
+    sun = sun_direction([SITE_CAPTURED_AT], SITE_LATITUDE, SITE_LONGITUDE)[0]
     surface = np.isfinite(depth)
     s = np.zeros(surface.shape, np.float32)
     s[surface] = sun_visibility(caster, pos[surface], nrm[surface], sun)
@@ -75,19 +81,21 @@ def synthetic_site(folder: Path, *, pano_height: int = 512, width: int = 640, he
     shade = 0.4 / np.pi * (3.0 * s * np.clip(np.nan_to_num(nrm) @ sun, 0, None) + 0.35)
     pano = np.where(surface[..., None], shade[..., None] * np.ones(3), sky).astype(np.float32)
     pano[dirs @ sun > np.cos(np.radians(2.0))] = 5.0
-    write_exr(folder / "envmap.exr", pano)
-    write_png(folder / "frame.png", np.full((height, width, 3), 0.5, np.float32))
-    (folder / "frames.csv").write_text("file,time\nframe.png,2024-06-01T14:00:00+02:00\n")
-    (folder / "scene.toml").write_text(f"""[site]
-latitude = 52.0
-longitude = 5.0
+    return pano
+
+
+def _site_toml(width: int, height: int, sky_rays: int) -> str:
+    capture = ", ".join(f"{x:.1f}" for x in SITE_CAPTURE)
+    return f"""[site]
+latitude = {SITE_LATITUDE}
+longitude = {SITE_LONGITUDE}
 timezone = "Europe/Amsterdam"
 [geometry]
 mesh = "geometry.ply"
 [envmap]
 image = "envmap.exr"
-position = [0.0, 0.0, 1.6]
-captured_at = "{captured_at}"
+position = [{capture}]
+captured_at = "{SITE_CAPTURED_AT}"
 [camera]
 width = {width}
 height = {height}
@@ -99,15 +107,33 @@ images = "frame.png"
 timestamps = "frames.csv"
 [prepare]
 sky_rays = {sky_rays}
-""")
+"""
+
+
+def synthetic_site(folder: Path, *, pano_height: int = 512, width: int = 640, height: int = 480,
+                   target_triangles: int = 200_000, sky_rays: int = 128) -> Path:
+    """Write a benchmark scene bundle into ``folder`` and return it.
+
+    The site: a subdivided ground, a street of boxes and a dense sphere (a
+    statue-like object) that brings the count to ``target_triangles``. The
+    panorama is shaded with a simple sun and sky, the sun where the solar
+    model puts it at the capture time, so that ``prepare`` measures the
+    sun's strength from the shadows as it would on a capture.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    mesh = _site_mesh(target_triangles)
+    save_mesh(folder / "geometry.ply", Mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces, dtype=np.int64)))
+    write_exr(folder / "envmap.exr", _site_panorama(mesh.vertices, mesh.faces, pano_height))
+    write_png(folder / "frame.png", np.full((height, width, 3), 0.5, np.float32))
+    (folder / "frames.csv").write_text(f"file,time\nframe.png,{SITE_CAPTURED_AT}\n")
+    (folder / "scene.toml").write_text(_site_toml(width, height, sky_rays))
     return folder
 
 
-def ray_throughput(mesh_vertices, mesh_faces, *, n_rays: int = 2_000_000, repeats: int = 3) -> dict:
-    """Rays per second of ``RayCaster.cast`` (all cores) and of one thread (the baseline)."""
-    import open3d as o3d
-
-    from .geometry import RayCaster
+def ray_throughput(mesh_vertices: NDArray, mesh_faces: NDArray, *, n_rays: int = 2_000_000, repeats: int = 3) -> dict:
+    """Rays per second of Open3D's ray casting on all cores and on one thread (the baseline), and through
+    ``RayCaster.cast``."""
+    import open3d as o3d   # heavy: only this benchmark builds its own tensor of rays
 
     caster = RayCaster(mesh_vertices, mesh_faces)
     rng = np.random.default_rng(0)
@@ -133,9 +159,8 @@ def ray_throughput(mesh_vertices, mesh_faces, *, n_rays: int = 2_000_000, repeat
 
 
 def bench_prepare(*, repeats: int = 3, out: Path | None = None, small: bool = False) -> int:
-    from .prepare import prepare
-    from .scene import load_scene
-
+    """The offline stage on the synthetic site (median over runs, seconds per step), and the ray-casting
+    throughput (:func:`ray_throughput`)."""
     config = (dict(pano_height=128, width=160, height=120, target_triangles=20_000, sky_rays=32) if small
               else dict(pano_height=512, width=640, height=480, target_triangles=200_000, sky_rays=128))
     with tempfile.TemporaryDirectory(prefix="sunlit-bench-") as tmp:
@@ -165,13 +190,88 @@ def bench_prepare(*, repeats: int = 3, out: Path | None = None, small: bool = Fa
     result = {"benchmark": "prepare", "config": config, "triangles": int(len(scene.mesh.faces)),
               "prepare_seconds": totals, "prepare_median_s": median, "steps_last_run": last["seconds"],
               "rays_cast": prep.info["rays_cast"], "ray_casting": rays, "machine": platform.platform(),
-              "cpus": __import__("os").cpu_count()}
-    if out is not None:
-        from .io.atomic import write_text
+              "cpus": os.cpu_count()}
+    _write_result(result, out)
+    return 0
 
+
+def _model_frame(prep, state: SunState) -> NDArray[np.float32]:
+    """The camera's linear light from the model itself: known ``Pa``, ``Pd`` at the sun of ``state``,
+    exposed so that ~2 % of the surface saturates (at 2.5x this exposure two thirds would)."""
+    pa, pd = np.array([0.04, 0.048, 0.064], np.float32), np.array([0.4, 0.384, 0.352], np.float32)
+    surface = np.isfinite(prep.camera.depth)
+    h, w = surface.shape
+    irr = state.camera.at(pa, pd)
+    lin = np.zeros((h, w, 3), np.float32)
+    lin[surface] = np.nan_to_num(prep.camera.albedo[surface]) / np.pi * irr
+    return lin
+
+
+def _time_estimates(est, lin: NDArray, sun: SunState, srgb: ToneCurve, n_frames: int
+                    ) -> tuple[list[float], list[float], list[int], NDArray[np.float32]]:
+    """Seconds per frame that passes the test, per frame that re-derives, and the samples each derivation used.
+
+    First frames where the sun has not moved past the tolerance; then frames that must re-derive: the
+    exposure (of the linear light) jumps by a fifth every frame, unknown to sunlit, and stays below
+    saturation, so that each derivation has its 2000 samples; each frame is made just before it is timed,
+    as a decoder's output would be. Returns the steady frame's codes too.
+    """
+    codes = (np.rint(srgb.encode(lin) * 255.0) / 255.0).astype(np.float32)
+    est.process(codes, sun)    # warm up
+    test_only, derive, used = [], [], []
+    for _ in range(n_frames):
+        t = time.perf_counter()
+        rec = est.process(codes, sun)
+        (derive if rec.updated != "none" else test_only).append(time.perf_counter() - t)
+    for k in range(n_frames):
+        c = (np.rint(srgb.encode(lin * (0.95 if k % 2 else 0.8)) * 255.0) / 255.0).astype(np.float32)
+        t = time.perf_counter()
+        rec = est.process(c, sun)
+        if rec.updated != "none":
+            derive.append(time.perf_counter() - t)
+            used.append(rec.samples_lit + rec.samples_shadow)
+        else:
+            test_only.append(time.perf_counter() - t)
+    return test_only, derive, used, codes
+
+
+def _time_full_lsq(est, codes: NDArray, repeats: int) -> list[float]:
+    """The baseline: a plain least-squares solve over every accepted pixel of the frame (no sampling)."""
+    base = []
+    pool = est.samples
+    all_idx = np.arange(len(pool))
+    for _ in range(max(3, repeats)):
+        t = time.perf_counter()
+        got = pool.accept(codes.reshape(-1, 3), all_idx, 1.0)
+        sel = all_idx[got.ok]
+        coef = pool.coefficients(sel)
+        solve_light(got.linear[got.ok], pool.albedo[sel], coef[:, 0:3], coef[:, 3:6], robust=False)
+        base.append(time.perf_counter() - t)
+    return base
+
+
+def _time_sun_moves(est, light: LightModel, scene, t0, repeats: int) -> list[float]:
+    """Sun-move updates (the camera's sun state: sun visibility and the transfer terms b_a, b_d; the
+    estimator's kappa), a sun 2 minutes apart."""
+    moves = []
+    times = [t0.replace(minute=(t0.minute + 2 * (k + 1)) % 60) for k in range(max(3, repeats))]
+    suns = sun_direction(times, scene.site.latitude, scene.site.longitude, scene.site.elevation_m)
+    for s in suns:
+        t = time.perf_counter()
+        est.update_sun(light.sun_state(s, nodes=False))
+        moves.append(time.perf_counter() - t)
+    return moves
+
+
+def _medians_ms(series: dict[str, list[float]]) -> dict[str, float]:
+    """Median of each series of seconds, in milliseconds (NaN for an empty one)."""
+    return {k: (statistics.median(v) * 1e3 if v else float("nan")) for k, v in series.items()}
+
+
+def _write_result(result: dict, out: Path | None) -> None:
+    if out is not None:
         write_text(out, json.dumps(result, indent=2) + "\n")
         print(f"results written to {out}")
-    return 0
 
 
 def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = False) -> int:
@@ -182,14 +282,6 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
     excluded. Baseline in the same run: a plain least-squares solve over every
     accepted pixel of the frame (no sampling), as a full-image estimator would do.
     """
-
-    from .estimate import solve_light
-    from .io.images import ToneCurve
-    from .pipeline import make_estimator
-    from .prepare import prepare
-    from .scene import load_scene
-    from .solar import sun_direction
-
     config = (dict(pano_height=128, width=160, height=120, target_triangles=20_000, sky_rays=32) if small
               else dict(pano_height=256, width=640, height=480, target_triangles=200_000, sky_rays=128))
     n_frames = 10 if small else 40
@@ -201,60 +293,17 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
         prep, _ = prepare(scene, cache_dir=Path(tmp) / "cache", progress=False, report=False)
         t0 = scene.frames.frames[0].time
         sun = sun_direction([t0], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
-        est = make_estimator(scene, prep)
+        light = make_light(scene, prep, RayCaster(scene.mesh.vertices, scene.mesh.faces), scene.estimation.model)
+        est = make_estimator(scene, prep, light)
         opts = est.opts
-        est.update_sun(sun, force=True)
-        # a frame from the model itself: known light, exposed so that ~2 % of the surface saturates
-        # (at 2.5x this exposure two thirds would)
+        state = light.sun_state(sun, nodes=False)       # an estimate alone: no node radiance
+        est.update_sun(state)
         srgb = ToneCurve("srgb")
-        pa, pd = np.array([0.04, 0.048, 0.064]), np.array([0.4, 0.384, 0.352])
-        surface = np.isfinite(prep.camera.depth)
-        h, w = surface.shape
-        irr = est.model.terms(sun)["camera"].irradiance(pa, pd)
-        lin = np.zeros((h, w, 3), np.float32)
-        lin[surface] = np.nan_to_num(prep.camera.albedo[surface]) / np.pi * irr
-        codes = np.rint(srgb.encode(lin) * 255.0) / 255.0
-        codes = codes.astype(np.float32)
-        # warm up, then frames where the sun has not moved past the tolerance
-        est.process(codes, sun)
-        test_only, derive, used = [], [], []
-        for k in range(n_frames):
-            t = time.perf_counter()
-            rec = est.process(codes, sun)
-            (derive if rec["updated"] != "none" else test_only).append(time.perf_counter() - t)
-        # frames that must re-derive: the exposure (of the linear light) jumps by a fifth every frame,
-        # unknown to sunlit, and stays below saturation, so that each derivation has its 2000 samples;
-        # each frame is made just before it is timed, as a decoder's output would be
-        for k in range(n_frames):
-            c = (np.rint(srgb.encode(lin * (0.95 if k % 2 else 0.8)) * 255.0) / 255.0).astype(np.float32)
-            t = time.perf_counter()
-            rec = est.process(c, sun)
-            if rec["updated"] != "none":
-                derive.append(time.perf_counter() - t)
-                used.append(rec["samples_lit"] + rec["samples_shadow"])
-            else:
-                test_only.append(time.perf_counter() - t)
-        # baseline: plain least squares over every accepted pixel of the frame
-        base = []
-        all_idx = np.arange(len(est.pool))
-        for _ in range(max(3, repeats)):
-            t = time.perf_counter()
-            ok, _, linear = est.accepted(codes.reshape(-1, 3), all_idx, 1.0)
-            sel = all_idx[ok]
-            coef = est.coefficients(sel)
-            solve_light(linear[ok], est.albedo[sel], coef[:, 0:3], coef[:, 3:6], robust=False)
-            base.append(time.perf_counter() - t)
-        # sun-move updates: camera sun visibility, kappa and the transfer terms b_a, b_d
-        moves = []
-        times = [t0.replace(minute=(t0.minute + 2 * (k + 1)) % 60) for k in range(max(3, repeats))]
-        suns = sun_direction(times, scene.site.latitude, scene.site.longitude, scene.site.elevation_m)
-        for s in suns:
-            t = time.perf_counter()
-            est.update_sun(s, force=True)
-            moves.append(time.perf_counter() - t)
-    med = {k: (statistics.median(v) * 1e3 if v else float("nan"))
-           for k, v in (("test_only_ms", test_only), ("derivation_ms", derive), ("baseline_full_lsq_ms", base),
-                        ("sun_move_ms", moves))}
+        test_only, derive, used, codes = _time_estimates(est, _model_frame(prep, state), state, srgb, n_frames)
+        base = _time_full_lsq(est, codes, repeats)
+        moves = _time_sun_moves(est, light, scene, t0, repeats)
+    med = _medians_ms({"test_only_ms": test_only, "derivation_ms": derive, "baseline_full_lsq_ms": base,
+                       "sun_move_ms": moves})
     print(f"estimate per frame at {config['width']}x{config['height']} (decoding excluded), median over frames:")
     print(f"  test passes, no derivation : {med['test_only_ms']:7.2f} ms  ({len(test_only)} frames)")
     print(f"  test fails, derivation     : {med['derivation_ms']:7.2f} ms  ({len(derive)} frames; target <= 5 ms)")
@@ -267,23 +316,14 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
     result = {"benchmark": "estimate", "config": config, "medians": med, "frames": {"test_only": len(test_only),
               "derivation": len(derive)}, "derivation_samples": opts.derivation_samples,
               "derivation_samples_used_median": statistics.median(used) if used else None,
-              "machine": platform.platform(), "cpus": __import__("os").cpu_count()}
-    if out is not None:
-        from .io.atomic import write_text
-
-        write_text(out, json.dumps(result, indent=2) + "\n")
-        print(f"results written to {out}")
+              "machine": platform.platform(), "cpus": os.cpu_count()}
+    _write_result(result, out)
     return 0
 
 
 def _courtyard_at(folder: Path, width: int, pano_height: int) -> Path:
     """A copy of the bundled courtyard with its frames, camera and panorama resampled to the given size."""
-    import shutil
-
-    import cv2
-
-    from .scene import bundled_scene
-    from .io.images import read_hdr, read_ldr_codes, read_mask, write_exr, write_png
+    import cv2   # heavy: imported where used (ARCHITECTURE.md)
 
     src = bundled_scene()
     shutil.copytree(src, folder, ignore=shutil.ignore_patterns(".sunlit", "truth"))
@@ -307,10 +347,6 @@ def _courtyard_at(folder: Path, width: int, pano_height: int) -> Path:
 
 def path_tracer_seconds(width: int, height: int, spp: int = 256) -> dict | None:
     """Time the fixture renderer (Mitsuba 3) on the courtyard frame 0 with the statue, at this size."""
-    import sys
-
-    from .scene import bundled_scene
-
     tools = bundled_scene().parent.parent / "tools"
     if not (tools / "render_fixture.py").is_file():
         return None
@@ -321,8 +357,6 @@ def path_tracer_seconds(width: int, height: int, spp: int = 256) -> dict | None:
         import render_fixture as rf
     except Exception as exc:   # mitsuba missing: the comparison is skipped, not the benchmark
         return {"skipped": str(exc)}
-    from .solar import sun_direction
-
     mi = mitsuba_setup.init()
     fs = rf.default_frames(36)[0]
     s = rf.SITE
@@ -340,6 +374,76 @@ def path_tracer_seconds(width: int, height: int, spp: int = 256) -> dict | None:
     return {"seconds": seconds, "spp": spp, "variant": mi.variant(), "size": [width, height]}
 
 
+def _steady_frames(runner, frame, codes: NDArray, sun: NDArray, n_frames: int) -> list[tuple[float, bool]]:
+    """(seconds, re-derived) per frame at the sun of ``frame``; every fourth frame the exposure jumps: a
+    re-derivation."""
+    out = []
+    for k in range(n_frames):
+        c = (np.rint(np.clip(codes * (1.3 if k % 8 == 3 else 0.8), 0, 1) * 255) / 255
+             ).astype(np.float32) if k % 4 == 3 else codes
+        t = time.perf_counter()
+        rec, _ = runner.process(frame, c, sun, reconstruction=False)
+        out.append((time.perf_counter() - t, rec.updated != "none"))
+    return out
+
+
+def _time_run_sun_moves(runner, frames, codes: list[NDArray], suns: NDArray, repeats: int
+                        ) -> tuple[list[float], list[float]]:
+    """Seconds of the sequence's sun-move frames (the sun moves ~0.8 degrees between them), and of the sun
+    moves that start a new sky basis (once per ``SKY_BASIS_WINDOW`` anticipated suns)."""
+    moves, rebases = [], []
+    n_moves = max(3, repeats * 2)
+    for k in range(1, min(len(frames), 1 + n_moves)):
+        t = time.perf_counter()
+        rec, _ = runner.process(frames[k], codes[k], suns[k], reconstruction=False)
+        moves.append(time.perf_counter() - t)
+        assert rec.sun_update
+    for k in range(1 + n_moves, min(len(frames), 1 + n_moves + max(2, repeats))):
+        runner.light.anticipate(suns)          # forgets the basis: the next move builds one
+        t = time.perf_counter()
+        rec, _ = runner.process(frames[k], codes[k], suns[k], reconstruction=False)
+        rebases.append(time.perf_counter() - t)
+    return moves, rebases
+
+
+def _time_relight(runner, sun: NDArray, repeats: int) -> list[float]:
+    """Seconds per re-lighting of the panorama for display."""
+    rl = runner.relighter
+    rl.update_sun(runner.sun.at(sun))
+    buf = np.empty(rl.maps.ambient.shape, np.float32)
+    pa, pd = np.array([0.1, 0.12, 0.16]), np.array([1.0, 0.96, 0.88])
+    relight = []
+    for _ in range(max(20, 10 * repeats)):
+        t = time.perf_counter()
+        rl.relight(pa, pd, out=buf)
+        relight.append(time.perf_counter() - t)
+    return relight
+
+
+def _print_run(med: dict[str, float], counts: dict[str, int], cam, pano_h: int, on_screen: int, per_move: float,
+               setup_s: float, pt: dict | None) -> None:
+    print(f"sunlit run per frame at {cam.width}x{cam.height}, object on {on_screen} pixels "
+          "(decoding/encoding excluded), medians:")
+    print(f"  sun not moved (estimate + probes + shading + composite): {med['steady_ms']:7.2f} ms "
+          f"({counts['steady']} frames; target <= 16 ms)")
+    print(f"    of which test passes: {med['test_only_ms']:.2f} ms ({counts['test_only']}), "
+          f"re-derivation: {med['derivation_ms']:.2f} ms ({counts['derivation']})")
+    print(f"  the same with [camera] stabilize on: {med['steady_stabilized_ms']:7.2f} ms "
+          f"({counts['stabilized']} frames; target <= 16 ms)")
+    print(f"  sun-move frames (visibility, b_a, b_d, probe sets, shadows): {med['sun_move_ms']:7.1f} ms "
+          f"({counts['sun_move']} frames; target <= 300 ms)")
+    print(f"    about one sun move in {SKY_BASIS_WINDOW} also builds a new sky basis: "
+          f"{med['sun_move_new_basis_ms']:.1f} ms ({counts['sun_move_new_basis']} frames); spread over a sequence "
+          f"{per_move:.1f} ms per sun move")
+    print(f"  re-lighting the {2 * pano_h}x{pano_h} panorama: {med['relight_ms']:7.2f} ms (target <= 8 ms)")
+    print(f"  set-up (prepare cache, probes, object pixels, occlusion; once): {setup_s:.1f} s")
+    if pt and "seconds" in pt:
+        print(f"  baseline: path tracer (Mitsuba {pt['variant']}, {pt['spp']} spp) on the same frame and size: "
+              f"{pt['seconds']:.1f} s = {pt['seconds'] * 1e3 / med['steady_ms']:.0f}x sunlit's steady frame")
+    elif pt:
+        print(f"  path tracer comparison skipped: {pt['skipped']}")
+
+
 def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
               path_tracer: bool = True) -> int:
     """The per-frame loop of ``sunlit run``: estimate, probe update, shading, compositing.
@@ -353,10 +457,6 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
     and, as the comparison, the path tracer's time for the same frame at the
     same resolution (the fixture renderer, Mitsuba 3, 256 samples per pixel).
     """
-    from .io.images import read_ldr_codes
-    from .pipeline import Runner
-    from .scene import load_scene
-
     width, pano_h = (160, 64) if small else (640, 512)
     n_frames = 8 if small else max(20, 10 * repeats)
     with tempfile.TemporaryDirectory(prefix="sunlit-bench-run-") as tmp:
@@ -369,92 +469,31 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
         t = time.perf_counter()
         runner = Runner(scene, cache_dir=Path(tmp) / "cache", progress=False)
         setup_s = time.perf_counter() - t
-        frames = scene.frames.frames
-        suns = runner.suns
-        codes = [read_ldr_codes(f.file) for f in frames]
+        frames, suns = scene.frames.frames, runner.suns
+        codes = [c for _, c, _ in frame_source(scene)]     # decoded beforehand: not timed
         on_screen = int((runner.compositor.coverage > 0).sum()) if runner.compositor else 0
-        # steady frames: the sun of frame 0 (no move past the tolerance)
-        runner.process(frames[0], codes[0], suns[0], reconstruction=False)
-        def steady_frames():
-            """(seconds, re-derived) per frame; every fourth frame the exposure jumps: a re-derivation."""
-            out = []
-            for k in range(n_frames):
-                c = (np.rint(np.clip(codes[0] * (1.3 if k % 8 == 3 else 0.8), 0, 1) * 255) / 255
-                     ).astype(np.float32) if k % 4 == 3 else codes[0]
-                t = time.perf_counter()
-                rec, _ = runner.process(frames[0], c, suns[0], reconstruction=False)
-                out.append((time.perf_counter() - t, rec["updated"] != "none"))
-            return out
-
-        timed = steady_frames()
+        runner.process(frames[0], codes[0], suns[0], reconstruction=False)   # steady frames: frame 0's sun
+        timed = _steady_frames(runner, frames[0], codes[0], suns[0], n_frames)
         test_only = [s for s, derived in timed if not derived]
         derive = [s for s, derived in timed if derived]
-        steady = test_only + derive
         # the same steady frames with [camera] stabilize on (registration, warps in and out), in this run
-        from .pipeline import make_stabilizer, replace_camera_flags
-
         runner.stabilizer = make_stabilizer(replace_camera_flags(scene, stabilize=True), runner.prep)
-        stabilized = [s for s, _ in steady_frames()]
+        stabilized = [s for s, _ in _steady_frames(runner, frames[0], codes[0], suns[0], n_frames)]
         runner.stabilizer = None
-        # sun-move frames: the sequence itself (the sun moves ~0.8 degrees between its frames)
-        moves, rebases = [], []
-        n_moves = max(3, repeats * 2)
-        for k in range(1, min(len(frames), 1 + n_moves)):
-            t = time.perf_counter()
-            rec, _ = runner.process(frames[k], codes[k], suns[k], reconstruction=False)
-            moves.append(time.perf_counter() - t)
-            assert rec["sun_update"]
-        # the sun move that starts a new sky basis (once per SKY_BASIS_WINDOW anticipated suns)
-        for k in range(1 + n_moves, min(len(frames), 1 + n_moves + max(2, repeats))):
-            runner.light.anticipate(suns)          # forgets the basis: the next move builds one
-            t = time.perf_counter()
-            rec, _ = runner.process(frames[k], codes[k], suns[k], reconstruction=False)
-            rebases.append(time.perf_counter() - t)
-        # re-lighting the panorama for display
-        rl = runner.relighter
-        rl.update_sun(suns[0])
-        buf = np.empty(rl.per_ambient.shape, np.float32)
-        pa, pd = np.array([0.1, 0.12, 0.16]), np.array([1.0, 0.96, 0.88])
-        relight = []
-        for _ in range(max(20, 10 * repeats)):
-            t = time.perf_counter()
-            rl.relight(pa, pd, out=buf)
-            relight.append(time.perf_counter() - t)
-    med = {k: (statistics.median(v) * 1e3 if v else float("nan"))
-           for k, v in (("steady_ms", steady), ("test_only_ms", test_only), ("derivation_ms", derive),
-                        ("steady_stabilized_ms", stabilized), ("sun_move_ms", moves), ("sun_move_new_basis_ms", rebases), ("relight_ms", relight))}
-    from .lighting import SKY_BASIS_WINDOW
-
+        moves, rebases = _time_run_sun_moves(runner, frames, codes, suns, repeats)
+        relight = _time_relight(runner, suns[0], repeats)
+    med = _medians_ms({"steady_ms": test_only + derive, "test_only_ms": test_only, "derivation_ms": derive,
+                       "steady_stabilized_ms": stabilized, "sun_move_ms": moves, "sun_move_new_basis_ms": rebases,
+                       "relight_ms": relight})
     per_move = ((SKY_BASIS_WINDOW - 1) * med["sun_move_ms"] + med["sun_move_new_basis_ms"]) / SKY_BASIS_WINDOW
     pt = path_tracer_seconds(cam.width, cam.height) if path_tracer else None
-    print(f"sunlit run per frame at {cam.width}x{cam.height}, object on {on_screen} pixels "
-          "(decoding/encoding excluded), medians:")
-    print(f"  sun not moved (estimate + probes + shading + composite): {med['steady_ms']:7.2f} ms "
-          f"({len(steady)} frames; target <= 16 ms)")
-    print(f"    of which test passes: {med['test_only_ms']:.2f} ms ({len(test_only)}), "
-          f"re-derivation: {med['derivation_ms']:.2f} ms ({len(derive)})")
-    print(f"  the same with [camera] stabilize on: {med['steady_stabilized_ms']:7.2f} ms ({len(stabilized)} frames; "
-          "target <= 16 ms)")
-    print(f"  sun-move frames (visibility, b_a, b_d, probe sets, shadows): {med['sun_move_ms']:7.1f} ms "
-          f"({len(moves)} frames; target <= 300 ms)")
-    print(f"    about one sun move in {SKY_BASIS_WINDOW} also builds a new sky basis: "
-          f"{med['sun_move_new_basis_ms']:.1f} ms ({len(rebases)} frames); spread over a sequence "
-          f"{per_move:.1f} ms per sun move")
-    print(f"  re-lighting the {2 * pano_h}x{pano_h} panorama: {med['relight_ms']:7.2f} ms (target <= 8 ms)")
-    print(f"  set-up (prepare cache, probes, object pixels, occlusion; once): {setup_s:.1f} s")
-    if pt and "seconds" in pt:
-        print(f"  baseline: path tracer (Mitsuba {pt['variant']}, {pt['spp']} spp) on the same frame and size: "
-              f"{pt['seconds']:.1f} s = {pt['seconds'] * 1e3 / med['steady_ms']:.0f}x sunlit's steady frame")
-    elif pt:
-        print(f"  path tracer comparison skipped: {pt['skipped']}")
+    counts = {"steady": len(test_only) + len(derive), "test_only": len(test_only), "derivation": len(derive),
+              "stabilized": len(stabilized), "sun_move": len(moves), "sun_move_new_basis": len(rebases)}
+    _print_run(med, counts, cam, pano_h, on_screen, per_move, setup_s, pt)
     result = {"benchmark": "run", "size": [cam.width, cam.height], "panorama": [2 * pano_h, pano_h],
               "object_pixels": on_screen, "medians": med, "frames": {"test_only": len(test_only),
               "derivation": len(derive), "sun_move": len(moves), "sun_move_new_basis": len(rebases)},
               "sun_move_mean_over_a_basis_ms": per_move, "setup_s": setup_s, "path_tracer": pt,
-              "machine": platform.platform(), "cpus": __import__("os").cpu_count()}
-    if out is not None:
-        from .io.atomic import write_text
-
-        write_text(out, json.dumps(result, indent=2) + "\n")
-        print(f"results written to {out}")
+              "machine": platform.platform(), "cpus": os.cpu_count()}
+    _write_result(result, out)
     return 0

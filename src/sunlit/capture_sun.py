@@ -42,9 +42,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.ndimage import distance_transform_edt
 
-from .conventions import dilate_panorama
-from .geometry import RayCaster
+from .conventions import dilate_panorama, equirect_directions, equirect_solid_angle, vector_to_azimuth_elevation
+from .geometry import RayCaster, tangent_frames
 from .tolerances import tol
 
 SUN_RADIUS_DEG = 0.2666          # the sun's apparent angular radius
@@ -98,8 +99,6 @@ class SunMeasurement:
 
 def _disc_offsets(n: int, sun_dir: NDArray) -> NDArray[np.float64]:
     """``n`` unit directions spread over the sun's disc (a golden-angle spiral), (n, 3)."""
-    from .geometry import tangent_frames
-
     t, b = tangent_frames(np.asarray(sun_dir, dtype=np.float64)[None, :])
     k = np.arange(n) + 0.5
     r = np.tan(np.radians(SUN_RADIUS_DEG)) * np.sqrt(k / n)
@@ -140,7 +139,7 @@ def footprint_sun_fraction(caster: RayCaster, origin: NDArray, heading_deg: floa
     surface = np.isfinite(sun_visibility)
     fraction = np.where(surface, sun_visibility, np.nan).astype(np.float32)
     one_surface = surface.copy()
-    lit = np.nan_to_num(sun_visibility, nan=0.0) >= 0.5
+    lit = np.nan_to_num(sun_visibility, nan=0.0) >= tol.sunlit
     # a change of class or of surface in a pixel's 3x3 neighbourhood
     change = ((dilate_panorama(lit & surface, 1) & dilate_panorama(~lit & surface, 1))
               | dilate_panorama(~surface, 1))
@@ -189,8 +188,8 @@ def pure_classes(fraction: NDArray, one_surface: NDArray[np.bool_], usable: NDAr
     """
     f = np.nan_to_num(fraction, nan=0.5)
     ok = usable & one_surface
-    lit = ok & (f >= 1.0 - 1e-6)
-    shadow = ok & (f <= 1e-6)
+    lit = ok & (f >= 1.0 - tol.pure_fraction)
+    shadow = ok & (f <= tol.pure_fraction)
     if blur_px > 0:
         lit &= ~dilate_panorama(~lit, blur_px)
         shadow &= ~dilate_panorama(~shadow, blur_px)
@@ -321,8 +320,7 @@ def pair_measurement(radiance: NDArray, fraction: NDArray, lit: NDArray[np.bool_
         ``value``, ``spread``, ``pairs``, ``relative_std_error``, or ``reason``.
     lit_used, shadow_used : (H, W) bool
     """
-    import cv2
-    from scipy.ndimage import distance_transform_edt
+    import cv2   # heavy: imported where used (ARCHITECTURE.md)
 
     h, w = lit.shape
     none = np.zeros(lit.shape, bool)
@@ -331,7 +329,7 @@ def pair_measurement(radiance: NDArray, fraction: NDArray, lit: NDArray[np.bool_
     rs, cs = np.nonzero(cand)
     qr, qc = idx[0][rs, cs], idx[1][rs, cs]
     vr, vc = (qr - rs).astype(np.float64), (qc - cs).astype(np.float64)
-    norm = np.maximum(np.hypot(vr, vc), 1e-9)
+    norm = np.maximum(np.hypot(vr, vc), tol.min_scale)
     lr = np.rint(qr + vr / norm * margin_px).astype(np.int64)
     lc = np.rint(qc + vc / norm * margin_px).astype(np.int64)
     inside = (lr >= 0) & (lr < h) & (lc >= 0) & (lc < w)
@@ -389,8 +387,6 @@ def disc_measurement(radiance: NDArray, sky: NDArray[np.bool_], heading_deg: flo
         ``value``, ``spread``, ``pixels``, ``relative_std_error``, or ``reason``.
     used : (H, W) bool
     """
-    from .conventions import equirect_directions, equirect_solid_angle
-
     h = radiance.shape[0]
     none = np.zeros(sky.shape, bool)
     dirs = equirect_directions(h, heading_deg)
@@ -473,8 +469,6 @@ def sun_in_the_sky(radiance: NDArray, sky: NDArray[np.bool_], heading_deg: float
     the rest of the sky. Returns None when no sky pixel is ``contrast``
     times brighter than the sky's median (overcast, or the sun hidden).
     """
-    from .conventions import equirect_directions, equirect_solid_angle
-
     if not sky.any():
         return None
     value = radiance.mean(axis=-1)
@@ -498,8 +492,6 @@ def capture_warnings(radiance: NDArray, sky: NDArray[np.bool_], heading_deg: flo
     - a measured sun's spread over its regions or pairs stays below
       ``max_spread`` (the model's shadows fall where the capture's are).
     """
-    from .conventions import vector_to_azimuth_elevation
-
     out = []
     seen = sun_in_the_sky(radiance, sky, heading_deg)
     fix = ("check [envmap] captured_at (and its UTC offset or [site] timezone), [envmap] heading_deg, and "

@@ -24,10 +24,12 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from .conventions import Camera, camera_rays, pixel_rays, vector_to_azimuth_elevation
 from .geometry import RayCaster, cast_view, sun_visibility
 from .stabilize import structure
+from .tolerances import tol
 
 SKY_SHADE = 3.0                 # the model image's sky, against surfaces shaded 0.2 .. 1.2
 ECC_ITERATIONS = 100
@@ -109,12 +111,12 @@ def refine_pose(frame_codes: NDArray, caster: RayCaster, camera: Camera, sun_dir
     sun_dir : (3,) float
         The sun at the frame's time (its shadows are part of the structure).
     """
-    import cv2
+    import cv2   # heavy: imported where used (ARCHITECTURE.md)
 
     model = structure(model_image(caster, camera, sun_dir))
     frame = structure(frame_codes)
     warp = np.eye(2, 3, dtype=np.float32)
-    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, ECC_ITERATIONS, 1e-6)
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, ECC_ITERATIONS, tol.ecc_convergence)
     try:
         score, warp = cv2.findTransformECC(model, frame, warp, cv2.MOTION_EUCLIDEAN, criteria, None, 5)
     except cv2.error:                       # the iteration diverged: nothing in common
@@ -128,8 +130,6 @@ def refine_pose(frame_codes: NDArray, caster: RayCaster, camera: Camera, sun_dir
     world = pixel_rays(camera, u.ravel(), v.ravel())
     local = pixel_rays(replace(camera, rotation=np.eye(3)), mapped[0] + 0.5, mapped[1] + 0.5)
     rotation = _kabsch(local, world)                                  # camera -> world of the true camera
-    from scipy.spatial.transform import Rotation
-
     rotvec = np.degrees(Rotation.from_matrix(camera.rotation.T @ rotation).as_rotvec())
     centre = warp.astype(np.float64) @ np.array([camera.cx - 0.5, camera.cy - 0.5, 1.0])
     return PoseCorrection(replace(camera, rotation=rotation), float(np.linalg.norm(rotvec)), rotvec,

@@ -3,13 +3,24 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .estimate import SAMPLE_AMBIENT, SAMPLE_DIRECT, SAMPLE_REJECTED
-from .io.atomic import write_text
+from .estimate import SAMPLE_AMBIENT, SAMPLE_DIRECT, SAMPLE_REJECTED, Samples
+from .geometry import RayCaster, sun_visibility
+from .io.atomic import atomic_path, write_text
+from .io.frames import FrameSource
 from .io.images import ToneCurve, write_png
+from .solar import sun_direction
+from .tolerances import tol
+
+if TYPE_CHECKING:                      # report is imported by prepare() itself: these only for the hints
+    from matplotlib.figure import Figure
+
+    from .prepare import Prepared, ViewMaps
+    from .scene import Scene
 
 SRGB = ToneCurve("srgb")
 SKY_COLOUR = np.array([0.35, 0.55, 0.85], dtype=np.float32)
@@ -18,13 +29,13 @@ SKY_COLOUR = np.array([0.35, 0.55, 0.85], dtype=np.float32)
 def _colormap(values: NDArray, lo: float = 0.0, hi: float = 1.0, name: str = "viridis") -> NDArray:
     from matplotlib import colormaps
 
-    v = np.clip((np.nan_to_num(values, nan=lo) - lo) / max(hi - lo, 1e-12), 0, 1)
+    v = np.clip((np.nan_to_num(values, nan=lo) - lo) / max(hi - lo, tol.tiny), 0, 1)
     out = colormaps[name](v)[..., :3].astype(np.float32)
     out[~np.isfinite(values)] = SKY_COLOUR
     return out
 
 
-def map_images(view) -> dict[str, NDArray[np.float32]]:
+def map_images(view: ViewMaps) -> dict[str, NDArray[np.float32]]:
     """Display images (H, W, 3) in [0, 1] for every map of a view (sky drawn blue)."""
     sky = ~np.isfinite(view.depth)
     albedo = SRGB.encode(np.nan_to_num(view.albedo))
@@ -34,7 +45,7 @@ def map_images(view) -> dict[str, NDArray[np.float32]]:
     pos = view.position
     lo = np.nanpercentile(pos.reshape(-1, 3), 2, axis=0) if np.isfinite(pos).any() else np.zeros(3)
     hi = np.nanpercentile(pos.reshape(-1, 3), 98, axis=0) if np.isfinite(pos).any() else np.ones(3)
-    position = np.clip((np.nan_to_num(pos) - lo) / np.maximum(hi - lo, 1e-9), 0, 1)
+    position = np.clip((np.nan_to_num(pos) - lo) / np.maximum(hi - lo, tol.min_scale), 0, 1)
     position[sky] = 0.0
     depth = view.depth.astype(np.float64)
     finite = np.isfinite(depth)
@@ -53,7 +64,7 @@ def shadow_overlay(frame_linear: NDArray, sun_visibility: NDArray) -> NDArray[np
     """The frame with the computed shadow map drawn over it: shadow tinted, edges red."""
     img = SRGB.encode(frame_linear)
     s = np.nan_to_num(sun_visibility, nan=1.0)
-    shadow = s < 0.5
+    shadow = s < tol.sunlit
     out = img.copy()
     out[shadow] = 0.6 * out[shadow] + 0.4 * np.array([0.1, 0.2, 0.9])
     edge = np.zeros_like(shadow)
@@ -69,7 +80,7 @@ def sun_measurement_overlay(radiance: NDArray, lit_used: NDArray, shadow_used: N
 
     Enlarged ``scale`` times (nearest) so that single pixels stay visible.
     """
-    grey = SRGB.encode(radiance / max(float(np.percentile(radiance, 99)), 1e-9) * 0.8).mean(axis=-1)
+    grey = SRGB.encode(radiance / max(float(np.percentile(radiance, 99)), tol.min_scale) * 0.8).mean(axis=-1)
     out = np.repeat(grey[..., None], 3, axis=-1) * 0.7
     out[lit_used] = [1.0, 0.85, 0.1]
     out[shadow_used] = [0.1, 0.85, 1.0]
@@ -101,21 +112,38 @@ def _save_figure(fig, path: Path, *, dpi: int) -> None:
     """Save a matplotlib figure as PNG atomically and close it."""
     import matplotlib.pyplot as plt
 
-    from .io.atomic import atomic_path
-
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")
     plt.close(fig)
 
 
-def prepare_report(scene, prep, out_dir: Path) -> list[Path]:
-    """Write a PNG of every map of both views, an overview sheet per view, the shadow
-    map at the first frame's time over that frame, and ``prepare.txt``."""
-    from .geometry import RayCaster, sun_visibility
-    from .io.frames import read_frame_codes
-    from .solar import sun_direction
+def _shadow_over_first_frame(scene, prep, out_dir: Path, caster: RayCaster) -> Path | None:
+    """The alignment check: the camera's shadow map at the first frame's time over that frame
+    (``shadow_over_frame0.png``; None when the frame cannot be read: the run reports it)."""
+    cam = scene.camera.camera
+    codes, _ = FrameSource(scene.frames, scene.camera.tone_curve, (cam.width, cam.height)).first()
+    if codes is None:
+        return None
+    first = scene.frames.frames[0]
+    sun = sun_direction([first.time], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
+    view = prep.camera
+    surface = np.isfinite(view.depth)
+    s = np.full(surface.shape, np.nan, np.float32)
+    if surface.any():
+        s[surface] = sun_visibility(caster, view.position[surface], view.normal[surface], sun)
+    p = out_dir / "shadow_over_frame0.png"
+    write_png(p, shadow_overlay(scene.camera.tone_curve.decode(codes), s))
+    return p
 
+
+def prepare_report(scene: Scene, prep: Prepared, out_dir: Path, *, caster: RayCaster) -> list[Path]:
+    """Write a PNG of every map of both views, an overview sheet per view, the shadow
+    map at the first frame's time over that frame, and ``prepare.txt``.
+
+    ``caster`` is the site's ray-casting scene that ``prepare`` made the maps with (the
+    report casts the first frame's shadow rays through it, and builds none of its own).
+    """
     out_dir = Path(out_dir)
     written = []
     for view_name, view in (("envmap", prep.envmap), ("camera", prep.camera)):
@@ -128,25 +156,15 @@ def prepare_report(scene, prep, out_dir: Path) -> list[Path]:
         overview_figure(images, p, f"{view_name} maps")
         written.append(p)
     pano = scene.envmap.radiance
-    write_png(out_dir / "envmap_radiance.png", SRGB.encode(pano / max(float(np.percentile(pano, 99)), 1e-9) * 0.8))
+    write_png(out_dir / "envmap_radiance.png",
+              SRGB.encode(pano / max(float(np.percentile(pano, 99)), tol.min_scale) * 0.8))
     if prep.sun_pixels is not None:
         p = out_dir / "sun_measurement.png"
         write_png(p, sun_measurement_overlay(pano, *prep.sun_pixels))
         written.append(p)
-    # alignment check: the computed shadow over the first frame
-    first = scene.frames.frames[0]
-    codes, linear = read_frame_codes(first, scene.frames.video)
-    frame_linear = codes if linear else scene.camera.tone_curve.decode(codes)
-    sun = sun_direction([first.time], scene.site.latitude, scene.site.longitude, scene.site.elevation_m)[0]
-    cam = prep.camera
-    surface = np.isfinite(cam.depth)
-    s = np.full(surface.shape, np.nan, np.float32)
-    if surface.any():
-        caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
-        s[surface] = sun_visibility(caster, cam.position[surface], cam.normal[surface], sun)
-    p = out_dir / "shadow_over_frame0.png"
-    write_png(p, shadow_overlay(frame_linear, s))
-    written.append(p)
+    shadow = _shadow_over_first_frame(scene, prep, out_dir, caster)
+    if shadow is not None:
+        written.append(shadow)
     lines = [f"sunlit prepare report for {scene.root}",
              f"sun irradiance at capture ({prep.sun_irradiance_source}): "
              + ", ".join(f"{x:.4g}" for x in prep.sun_irradiance),
@@ -158,7 +176,7 @@ def prepare_report(scene, prep, out_dir: Path) -> list[Path]:
 
 
 def estimates_figure(rows: list[dict], *, title: str = "", truth: list[dict] | None = None,
-                     size_in: tuple[float, float] = (9, 8), font: float = 7):
+                     size_in: tuple[float, float] = (9, 8), font: float = 7) -> Figure:
     """The matplotlib figure of ``Pa``, ``Pd`` and ``Pd/Pa`` per channel over frames
     (statuses other than ok marked grey; ``truth`` frames dashed)."""
     import matplotlib
@@ -249,7 +267,7 @@ class EstimatesPlot:
 SAMPLE_COLOURS = {SAMPLE_REJECTED: (170, 60, 210), SAMPLE_DIRECT: (40, 100, 255), SAMPLE_AMBIENT: (30, 200, 60)}
 
 
-def draw_samples(image: NDArray[np.uint8], samples, *, scale: int = 1, radius: int = 1) -> NDArray[np.uint8]:
+def draw_samples(image: NDArray[np.uint8], samples: Samples, *, scale: int = 1, radius: int = 1) -> NDArray[np.uint8]:
     """``image`` (H, W, 3) uint8 enlarged ``scale`` times (nearest) with the samples drawn
     on it as small squares: blue = direct sample (in sun), green = ambient sample (in
     shadow), purple = rejected.

@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .conventions import equirect_solid_angle
+from .tolerances import tol
 from .transfer import SKY_BINS_COLS, SKY_BINS_ROWS, sky_bin_directions, upper_bins
 
 CLEAR_SKY = np.array([-1.0, -0.32, 10.0, -3.0, 0.45])   # CIE type 12 (a, b, c, d, e)
@@ -89,7 +90,7 @@ class SkyModel:
         Normalised so that ``sum(l * cos(theta) * omega) = 1`` over the upper
         bins: ``pi * T_sky @ l`` is then the sky weight ``w`` (1 on open ground).
         """
-        shape = np.maximum(self.radiance_shape(sun_dir), 1e-9)
+        shape = np.maximum(self.radiance_shape(sun_dir), tol.min_scale)
         if self.capture_ratio is not None:
             shape = shape * self.capture_ratio
         return shape / (open_ground_weights() @ shape)
@@ -116,7 +117,7 @@ def fit_sky(bin_radiance: NDArray, seen: NDArray[np.bool_], sun_dir: NDArray, *,
     exclude_sun_deg : float
         Bins this close to the sun are left out (their radiance was interpolated).
     """
-    from scipy.optimize import least_squares
+    from scipy.optimize import least_squares   # heavy: imported where used (ARCHITECTURE.md)
 
     up = upper_bins()
     d = sky_bin_directions()
@@ -129,10 +130,10 @@ def fit_sky(bin_radiance: NDArray, seen: NDArray[np.bool_], sun_dir: NDArray, *,
     w = np.sqrt(np.maximum(dd[:, 2], 0.05) * bin_solid_angles()[use])
     params, residual, scales = [], [], []
     for k in range(3):
-        target = np.log(np.maximum(bin_radiance[use, k], 1e-12))
+        target = np.log(np.maximum(bin_radiance[use, k], tol.log_floor))
 
         def res(x):
-            model = np.log(np.maximum(cie_relative(x[:5], dd[:, 2], gamma, zs), 1e-12)) + x[5]
+            model = np.log(np.maximum(cie_relative(x[:5], dd[:, 2], gamma, zs), tol.log_floor)) + x[5]
             return w * (model - target)
 
         x0 = np.concatenate([CLEAR_SKY, [np.median(target)]])
