@@ -139,8 +139,8 @@ class Runner:
                  composite: bool = True, overrides: dict | None = None):
         self.scene = scene
         self.steps = Steps(enabled=progress)
-        self.prep, _ = prepare(scene, cache_dir=cache_dir, progress=progress)
         self.caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
+        self.prep, _ = prepare(scene, cache_dir=cache_dir, progress=progress, caster=self.caster)
         self._albedo = albedo
         self.options = options or scene.estimation
         if model is not None:

@@ -28,7 +28,6 @@ from .sky import cie_relative, open_ground_weights
 from .tolerances import tol
 
 MIN_SKY_Z = 1e-3        # sky directions are taken at least this far above the horizon (the model's zenith angle < 90 deg)
-MIN_SKY_SHAPE = 1e-9    # floor of the sky model's relative radiance (its glow ratio divides by it)
 
 
 class Relighter:
@@ -72,10 +71,10 @@ class Relighter:
         gamma = np.arccos(np.clip(d @ np.asarray(sun_dir), -1.0, 1.0))
         zs = min(float(np.arccos(np.clip(sun_dir[2], -1.0, 1.0))), np.pi / 2)
         shape = np.stack([cie_relative(p, np.maximum(d[:, 2], MIN_SKY_Z), gamma, zs) for p in model.params], axis=1)
-        bins = np.maximum(model.radiance_shape(sun_dir), MIN_SKY_SHAPE)
+        bins = np.maximum(model.radiance_shape(sun_dir), tol.min_scale)
         if model.capture_ratio is not None:
             bins = bins * model.capture_ratio
-        return np.maximum(shape, MIN_SKY_SHAPE) / (open_ground_weights() @ bins)
+        return np.maximum(shape, tol.min_scale) / (open_ground_weights() @ bins)
 
     def update_sun(self, sun: SunState) -> None:
         """Rebuild the coefficient maps for a sun state (its panorama terms added when missing)."""

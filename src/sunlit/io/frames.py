@@ -118,14 +118,3 @@ class FrameReader:
             self._cache.pop(next(iter(self._cache)))
         return got
 
-
-def read_frame_codes(frame, video: Path | None = None) -> tuple[NDArray[np.float32], bool]:
-    """(Transitional: prepare's and the report's first frame; :class:`FrameSource` replaces it.)"""
-    if frame.file is not None:
-        if frame.file.suffix.lower() in HDR_SUFFIXES:
-            return read_hdr(frame.file), True
-        return read_ldr_codes(frame.file), False
-    for i, codes in enumerate(iter_video_codes(video)):
-        if i == frame.video_index:
-            return codes, False
-    raise ValueError(f"{video}: frame {frame.video_index} not found")
