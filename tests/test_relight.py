@@ -39,7 +39,7 @@ def setup():
     # Lambertian open ground at the capture: rho/pi * (E_sky + Pd n.l), n.l = sqrt(3)/2
     radiance[known] = ALBEDO / np.pi * (E_SKY + SUN_IRRADIANCE * np.sqrt(3) / 2)
     radiance[surface & ~known] = rng.uniform(0.5, 2.0, (int((surface & ~known).sum()), 3))   # not Lambertian
-    return dict(rl=Relighter(light, radiance), light=light, radiance=radiance, surface=surface, known=known)
+    return dict(rl=Relighter(light, prep, radiance), light=light, radiance=radiance, surface=surface, known=known)
 
 
 def _at_sun(rl: Relighter, light: LightModel, sun) -> Relighter:

@@ -207,7 +207,7 @@ class Runner:
             env = self.scene.envmap
             radiance, _, _ = replace_sun(env.radiance, ~self.prep.envmap.surface, self.prep.sun_dir_capture,
                                          heading_deg=env.heading_deg)
-            self._relighter = Relighter(self.light, radiance, heading_deg=env.heading_deg)
+            self._relighter = Relighter(self.light, self.prep, radiance, heading_deg=env.heading_deg)
         return self._relighter
 
     def relit_panorama(self, sun_dir: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.float32]:

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from .conventions import equirect_directions
 from .lighting import LightModel, LinearLight, SunState
+from .prepare import Prepared
 from .sky import cie_relative, open_ground_weights
 from .tolerances import tol
 
@@ -36,14 +37,16 @@ class Relighter:
     Parameters
     ----------
     light : LightModel
+        The run's (its sky model and the panorama's terms per sun state).
+    prep : Prepared
+        The panorama's maps, and the sun's direction and irradiance at capture.
     radiance : (H, 2H, 3) float32
         The captured panorama with the sun's disc replaced (``prepare.replace_sun``).
     heading_deg : float
     """
 
-    def __init__(self, light: LightModel, radiance: NDArray, *, heading_deg: float = 0.0):
+    def __init__(self, light: LightModel, prep: Prepared, radiance: NDArray, *, heading_deg: float = 0.0):
         self.light = light
-        prep = light.prep
         view = prep.envmap
         self.shape = view.depth.shape
         self.surface = np.isfinite(view.depth)
@@ -56,7 +59,7 @@ class Relighter:
         self.sky_capture = light.capture_sky_irradiance()            # panorama units
         cap = light.terms(prep.sun_dir_capture, views=("envmap",))["envmap"]
         pa0, pd0 = self.sky_capture, prep.sun_irradiance
-        self._capture_irradiance = (cap.ambient * pa0 + cap.direct * pd0).astype(np.float32)
+        self._capture_irradiance = cap.at(pa0, pd0).astype(np.float32)
         self._sky_shape_capture = self._sky_shape(prep.sun_dir_capture)
         # (pixels, 6): A then D per pixel; the maps' two parts are (H, 2H, 3) views of it
         self._packed = np.zeros((self.shape[0] * self.shape[1], 6), np.float32)
