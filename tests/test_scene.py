@@ -100,6 +100,8 @@ CASES = {
         "scene.toml", "estimation.filter_strength"),
     "unknown prepare option": (lambda b: edit_toml(b, "[truth]", "[prepare]\nrays = 16\n\n[truth]"),
                                "scene.toml", "prepare.rays"),
+    "unknown tone curve": (lambda b: edit_toml(b, 'transfer = "srgb"', 'transfer = "log-c"'),
+                           "scene.toml", "camera.transfer"),
 }
 
 

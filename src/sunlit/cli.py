@@ -1,4 +1,4 @@
-"""Command line: ``sunlit prepare|estimate|run|view|eval|demo|bench``.
+"""Command line: ``sunlit prepare|estimate|run|view|eval|demo|bench|calibrate``.
 
 Exit codes: 0 success, 2 bad input (one line naming the file and key, no
 traceback), 1 internal error.
@@ -15,6 +15,7 @@ from pathlib import Path
 
 from . import __version__
 from .bench import bench_estimate, bench_prepare, bench_run
+from .calibrate import calibrate, read_pairs, write_pose
 from .evaluate import run_eval, summary_lines
 from .linalg import single_threaded_blas
 from .options import EstimationOptions, add_cli_flags, apply_cli_flags
@@ -140,6 +141,32 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return bench(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small)
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    scene = load_scene(args.scene)
+    camera = scene.camera.camera
+    pairs = read_pairs(Path(args.points), camera)
+    calib = calibrate(camera, pairs, fit_fov=args.fit_fov, fit_distortion=args.fit_distortion,
+                      path=Path(args.points))
+    if args.write:
+        write_pose(scene.file, calib)
+    if args.json:
+        print(json.dumps(calib.record()))
+        return 0
+    fmt = ", ".join
+    print(f"camera from {len(pairs.uv)} pairs: {len(calib.inliers)} inliers, RMS {calib.rms_px:.2f} px")
+    print(f"  position = [{fmt(f'{x:.4f}' for x in calib.camera.position)}]  (+- {calib.position_sd_m:.3f} m)")
+    print(f"  look_at  = [{fmt(f'{x:.4f}' for x in calib.look_at)}]")
+    print(f"  up       = [{fmt(f'{x:.5f}' for x in calib.up)}]")
+    print(f"  fov_deg  = {calib.fov_deg:.3f}" + (f"  (+- {calib.fov_sd_deg:.3f})" if "fov" in calib.fitted
+                                               else " (the scene's)"))
+    if "k1k2" in calib.fitted:
+        print(f"  k1, k2   = {calib.camera.distortion[0]:.5g}, {calib.camera.distortion[1]:.5g}")
+    if calib.outliers:
+        print(f"  outliers (CSV data rows, 0-based): {fmt(str(k) for k in calib.outliers)}")
+    print(f"  written to {scene.file}" if args.write else "  (--write puts it into scene.toml)")
+    return 0
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     try:
         from .viewer import serve
@@ -193,6 +220,19 @@ def build_parser() -> argparse.ArgumentParser:
                     "(else the viewer estimates the sequence in the background)")
     sv.add_argument("--quiet", action="store_true", help="no progress bars")
     sv.set_defaults(func=cmd_view)
+
+    sc = sub.add_parser("calibrate", help="the camera's pose (and with --fit-fov its field of view) from 2D-3D point "
+                        "pairs clicked in a frame and on the model; robust to gross outliers")
+    sc.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
+    sc.add_argument("--points", required=True, metavar="PAIRS.csv",
+                    help="columns u,v,x,y,z: pixels (pixel centres at +0.5, SPEC §3) and world ENU metres")
+    sc.add_argument("--fit-fov", action="store_true", help="fit the field of view too")
+    sc.add_argument("--fit-distortion", action="store_true", help="fit the radial distortion k1, k2 too "
+                    "(20 or more pairs reaching the image's corners)")
+    sc.add_argument("--write", action="store_true", help="put the pose into scene.toml, keeping its comments")
+    sc.add_argument("--json", action="store_true", help="print one JSON object (position, look_at, up, fov_deg, "
+                    "rms_px, inliers, outliers)")
+    sc.set_defaults(func=cmd_calibrate)
 
     sd = sub.add_parser("demo", help="prepare and run the bundled sample scene end to end (statue composited into "
                         "a Mitsuba time-lapse) and say where the video, CSV and plots are")

@@ -32,6 +32,7 @@ from scipy.spatial import cKDTree
 
 from .geometry import RayCaster
 from .lighting import LinearLight, SunState
+from .tolerances import tol
 from .transfer import SKY_BINS_COLS, SKY_BINS_ROWS, Nodes, sky_bin_index, upper_bins
 
 # irradiance convolution per band (Ramamoorthi & Hanrahan 2001, eq. 8)
@@ -119,13 +120,13 @@ class ProbeGrid:
     def contains(self, points: NDArray) -> NDArray[np.bool_]:
         lo, hi = self.bounds
         p = np.asarray(points, dtype=np.float64)
-        return np.all((p >= lo - 1e-9) & (p <= hi + 1e-9), axis=-1)
+        return np.all((p >= lo - tol.grid_slack) & (p <= hi + tol.grid_slack), axis=-1)
 
     def weights(self, points: NDArray) -> sp.csr_matrix:
         """Trilinear interpolation weights, (N, P) sparse; points outside are clamped to the grid."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         u = (p - self.origin) / self.spacing
-        u = np.clip(u, 0.0, self.cells - 1e-9)
+        u = np.clip(u, 0.0, self.cells - tol.grid_slack)
         cell = np.floor(u).astype(np.int64)
         refined = self.refined[cell[:, 0], cell[:, 1], cell[:, 2]]
         # lattice units (half a coarse cell): fine cells in refined coarse cells, coarse elsewhere
@@ -152,7 +153,7 @@ def build_grid(bounds: NDArray, spacing: float, caster: RayCaster | None, *,
                refine: bool = True) -> ProbeGrid:
     """A bi-level probe grid over ``bounds`` (2, 3): coarse ``spacing``, cells with geometry halved."""
     lo, hi = np.asarray(bounds, dtype=np.float64)
-    cells = np.maximum(1, np.ceil((hi - lo) / spacing - 1e-9)).astype(np.int64)
+    cells = np.maximum(1, np.ceil((hi - lo) / spacing - tol.grid_slack)).astype(np.int64)
     refined = np.zeros(tuple(cells), bool)
     if refine and caster is not None:
         refined = _cells_with_geometry(caster, lo, spacing, cells)

@@ -258,11 +258,11 @@ def _camera(t: dict, f: Path, root: Path) -> CameraSetup:
         camera = make_camera(w, h, position, look_at, up, distortion=dist, **kwargs)
     except ValueError as exc:
         raise InputError(f, "camera.look_at", str(exc)) from None
-    transfer_spec = expect_string(t.get("transfer", "srgb"), f, "camera.tone_curve")
+    transfer_spec = expect_string(t.get("transfer", "srgb"), f, "camera.transfer")
     try:
         transfer = parse_tone_curve(transfer_spec, root)
     except ValueError as exc:
-        raise InputError(f, "camera.tone_curve", str(exc)) from None
+        raise InputError(f, "camera.transfer", str(exc)) from None
     mask = None
     if "diffuse_mask" in t:
         mask = _mask(root, t["diffuse_mask"], f, "camera.diffuse_mask", (h, w))

@@ -253,7 +253,7 @@ def object_samples(camera: Camera, combined: RayCaster, n_scene_faces: int, plac
     vn = placed.vertex_normals
     normal = (1.0 - bary.sum(axis=1))[:, None] * vn[faces[:, 0]] + bary[:, :1] * vn[faces[:, 1]] \
         + bary[:, 1:] * vn[faces[:, 2]]
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), tol.tiny)
     view = pos - camera.position
     geo = placed.mesh.face_normals()[tri]
     flip = np.einsum("ij,ij->i", geo, view) > 0            # seen from behind (open meshes): turn around

@@ -82,6 +82,9 @@ class Tolerances:
         Added to the scale of a frame's high-passed log luminance before it is
         divided by it, so that a featureless frame gives zeros (natural-log
         units).
+    grid_slack
+        A point within this of a probe grid's faces counts as inside it, and
+        a grid's cell count is rounded with this slack (metres, or cells).
     """
 
     ray_offset_m: float = 2e-3
@@ -107,6 +110,7 @@ class Tolerances:
     parallel_sin: float = 1e-9
     undistort_convergence: float = 1e-12
     min_structure_scale: float = 1e-6
+    grid_slack: float = 1e-9
 
 
 tol = Tolerances()

@@ -80,7 +80,7 @@ def _wls(g: list, k: int) -> list[tuple[float, ...]]:
         return out
     for (saa,), (sad,), (sdd,), (sya,), (syd,), (syy,) in g:
         det = saa * sdd - sad * sad
-        if det > tol.singular_rel * max(saa * sdd, 1e-300):
+        if det > tol.singular_rel * max(saa * sdd, 1e-300):     # 1e-300: a product of tiny sums is not 0
             xa, xd = (sdd * sya - sad * syd) / det, (saa * syd - sad * sya) / det
             if xa >= 0 and xd >= 0:
                 out.append((_finite(xa), _finite(xd)))
