@@ -70,3 +70,27 @@ def test_bench_estimate_and_run_smoke(tmp_path):
     assert e["derivation_samples_used_median"] >= 0.9 * e["derivation_samples"]
     assert r["frames"]["sun_move"] >= 3 and r["frames"]["sun_move_new_basis"] >= 2
     assert r["medians"]["sun_move_new_basis_ms"] > 0 and r["sun_move_mean_over_a_basis_ms"] > 0
+
+
+def test_out_naming_a_file_is_exit_2_before_any_work(bundle_copy, tmp_path, capsys):
+    target = tmp_path / "results.txt"
+    target.write_text("mine")
+    assert main(["estimate", str(bundle_copy), "--out", str(target), "--quiet"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "results.txt" in err[0] and "--out" in err[0] and "is a file" in err[0]
+    assert target.read_text() == "mine" and not (bundle_copy / ".sunlit").exists()
+
+
+def test_resume_into_another_scenes_outputs_is_exit_2(bundle_copy, tmp_path, capsys):
+    """--resume into a folder holding another sequence's rows used to keep them silently."""
+    import json
+
+    out = tmp_path / "out"
+    out.mkdir()
+    row = {"frame": 0, "time": "2019-03-01T09:00:00+01:00", "ambient_r": 0.1, "ambient_g": 0.1, "ambient_b": 0.1,
+           "direct_r": 1.0, "direct_g": 1.0, "direct_b": 1.0, "status": "ok"}
+    (out / "estimates.jsonl").write_text(json.dumps(row) + "\n")
+    assert main(["estimate", str(bundle_copy), "--out", str(out), "--resume", "--quiet"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "estimates.jsonl" in err[0] and "--resume" in err[0] and "another sequence" in err[0]
+    assert not (bundle_copy / ".sunlit").exists()            # nothing was prepared

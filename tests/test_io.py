@@ -125,3 +125,19 @@ def test_video_writer_tags_bt709_and_round_trips(tmp_path):
     first = next(iter_video_codes(tmp_path / "v.mp4"))
     np.testing.assert_allclose(first[16, 8], [0.8, 0.2, 0.1], atol=3 / 255)
     np.testing.assert_allclose(first[16, 40], [0.1, 0.5, 0.9], atol=3 / 255)
+
+
+def test_a_video_stopped_before_its_first_frame_writes_no_file(tmp_path):
+    """Ctrl-C before the first frame used to leave a 0-byte composite.mp4; an earlier video stays."""
+    from sunlit.io.video import VideoWriter, probe_video
+
+    path = tmp_path / "composite.mp4"
+    with pytest.raises(KeyboardInterrupt):
+        with VideoWriter(path, 8.0):
+            raise KeyboardInterrupt
+    assert not path.exists() and not list(tmp_path.iterdir())
+    with VideoWriter(path, 8.0) as w:
+        w.write(np.zeros((16, 16, 3), np.float32))
+    with VideoWriter(path, 8.0):
+        pass
+    assert probe_video(path).frame_count == 1

@@ -53,6 +53,16 @@ def _nan_envmap(b: Path) -> None:
     write_exr(b / "envmap.exr", img)
 
 
+def _latin1_comment(b: Path) -> None:
+    p = b / "scene.toml"
+    p.write_bytes(p.read_bytes().replace(b"# Rendered", "# Gård, rendered".encode("latin-1"), 1))
+
+
+def _truncated_envmap(b: Path) -> None:
+    p = b / "envmap.exr"
+    p.write_bytes(p.read_bytes()[:20000])
+
+
 def _empty_mesh(b: Path) -> None:
     (b / "empty.obj").write_text("# no faces\nv 0 0 0\nv 1 0 0\n")
     edit_toml(b, 'mesh = "geometry.ply"', 'mesh = "empty.obj"')
@@ -102,6 +112,9 @@ CASES = {
                                "scene.toml", "prepare.rays"),
     "unknown tone curve": (lambda b: edit_toml(b, 'transfer = "srgb"', 'transfer = "log-c"'),
                            "scene.toml", "camera.transfer"),
+    # the first hour of a new user (issue #12): each was a traceback or several lines
+    "a Latin-1 byte in scene.toml": (_latin1_comment, "scene.toml", "not UTF-8"),
+    "a truncated EXR": (_truncated_envmap, "envmap.exr", "envmap.image"),
 }
 
 

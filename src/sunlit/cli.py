@@ -19,7 +19,7 @@ from .calibrate import calibrate, read_pairs, write_pose
 from .evaluate import run_eval, summary_lines
 from .linalg import single_threaded_blas
 from .options import EstimationOptions, add_cli_flags, apply_cli_flags
-from .pipeline import run_estimate, run_run
+from .pipeline import output_folder, run_estimate, run_run
 from .prepare import Prepared, default_cache_dir, prepare
 from .scene import Scene, bundled_scene, load_scene
 from .validate import InputError
@@ -79,7 +79,7 @@ def _print_estimate_summary(rows: list[dict], out: Path) -> None:
 
 def cmd_estimate(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)
-    out = Path(args.out)
+    out = output_folder(args.out)
     rows = run_estimate(scene, out, cache_dir=Path(args.cache) if args.cache else None,
                         albedo_path=args.albedo, options=_estimation_options(scene, args),
                         progress=not args.quiet, resume=args.resume)
@@ -89,7 +89,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)
-    out = Path(args.out)
+    out = output_folder(args.out)
     if not scene.objects:
         print("sunlit run: the scene has no [[objects]]: the composite is the input sequence", file=sys.stderr)
     rows = run_run(scene, out, cache_dir=Path(args.cache) if args.cache else None, albedo_path=args.albedo,
@@ -104,7 +104,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)
-    out = Path(args.out)
+    out = output_folder(args.out)
     result = run_eval(scene, out, cache_dir=Path(args.cache) if args.cache else None, albedo_path=args.albedo,
                       options=_estimation_options(scene, args), progress=not args.quiet)
     print("\n".join(summary_lines(result)))
@@ -115,7 +115,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     scene = load_scene(bundled_scene())
-    out = Path(args.out)
+    out = output_folder(args.out)
     cache_dir = out / "prepared"
     prep, reused = prepare(scene, cache_dir=cache_dir, force=args.force, progress=not args.quiet)
     _print_prepare_summary(scene, prep, cache_dir, reused)

@@ -14,7 +14,7 @@ import numpy as np
 
 from .io.atomic import write_text
 from .io.images import read_hdr, read_ldr_codes
-from .pipeline import composite_path, read_estimates, run_estimate, run_run
+from .pipeline import composite_path, output_folder, read_estimates, run_estimate, run_run
 from .prepare import prepare
 from .report import plot_estimates
 from .scene import Scene
@@ -181,7 +181,7 @@ def run_eval(scene: Scene, out_dir: Path, *, cache_dir: Path | None = None, mode
     """Evaluate the estimates in ``out_dir`` (running them first when missing); write ``eval.json``."""
     if scene.truth_path is None:
         raise InputError(scene.file, "truth", "sunlit eval needs a [truth] file")
-    out_dir = Path(out_dir)
+    out_dir = output_folder(out_dir)
     truth = json.loads(scene.truth_path.read_text())
     want_composites = bool(truth.get("composites")) and bool(scene.objects)
     have_composites = (out_dir / "composite").is_dir() and any((out_dir / "composite").glob("*.png"))

@@ -335,25 +335,56 @@ def _record_shift(rec: FrameEstimate, reg: Registration | None) -> None:
         else (np.nan, np.nan)
 
 
-def _resume_rows(est: Estimator, out_dir: Path, n_frames: int) -> list[dict]:
-    """Rows already in ``out_dir/estimates.jsonl``; the estimator continues from the last of them."""
-    rows = [r for r in read_estimates(out_dir) if r["frame"] < n_frames]
-    if rows:
-        last = rows[-1]
-        stops = last.get("exposure_stops")
-        scale = 2.0 ** stops if isinstance(stops, (int, float)) and not math.isnan(stops) else 1.0
-        pa, pd = (x / scale for x in _light_of(last))
-        if np.all(np.isfinite(pa)):
-            est.state.ambient, est.state.direct = pa, pd
-            with np.errstate(divide="ignore", invalid="ignore"):
-                r = pd / pa
-            est.state.ratio = np.where(np.isfinite(r), r, est.state.ratio)
+def _resume_rows(scene: Scene, out_dir: Path) -> list[dict]:
+    """Rows already in ``out_dir/estimates.jsonl`` that a resumed run keeps.
+
+    Raises
+    ------
+    InputError
+        When the rows are not this scene's frames (another scene's output folder): a frame
+        whose time differs from this scene's frame of the same index.
+    """
+    frames = scene.frames.frames
+    rows = [r for r in read_estimates(out_dir) if r["frame"] < len(frames)]
+    for r in rows:
+        here = frames[int(r["frame"])].time.isoformat()
+        if r.get("time") != here:
+            raise InputError(out_dir / "estimates.jsonl", "--resume", f"holds another sequence's estimates "
+                             f"(frame {r['frame']} at {r.get('time')}, this scene's at {here}): give another --out")
     return rows
+
+
+def _continue_from(est: Estimator, rows: list[dict]) -> None:
+    """The estimator's state after the last of a resumed run's rows."""
+    if not rows:
+        return
+    last = rows[-1]
+    stops = last.get("exposure_stops")
+    scale = 2.0 ** stops if isinstance(stops, (int, float)) and not math.isnan(stops) else 1.0
+    pa, pd = (x / scale for x in _light_of(last))
+    if np.all(np.isfinite(pa)):
+        est.state.ambient, est.state.direct = pa, pd
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = pd / pa
+        est.state.ratio = np.where(np.isfinite(r), r, est.state.ratio)
 
 
 def _light_of(row: dict) -> tuple[NDArray, NDArray]:
     return (np.array([row[f"ambient_{c}"] for c in "rgb"], float),
             np.array([row[f"direct_{c}"] for c in "rgb"], float))
+
+
+def output_folder(out_dir: str | Path) -> Path:
+    """``--out DIR``, made when missing; a file there, or a folder that cannot be made, is an
+    :class:`InputError` before any work starts."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(out_dir, "--out", "is a file, not a folder: give a folder for the outputs")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(out_dir, "--out", f"cannot make the folder: {exc.strerror}") from None
+    return out_dir
 
 
 def composite_path(out_dir: Path, index: int) -> Path:
@@ -405,17 +436,17 @@ def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: b
     from them, not re-estimated) and the estimator continues from the last.
     An interrupted run (Ctrl-C) still closes a valid MP4 of the frames done.
     """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = output_folder(out_dir)
     albedo = load_albedo_override(scene, albedo_path) if albedo_path else None   # bad input first
+    rows: list[dict] = []
+    if resume and (out_dir / "estimates.jsonl").is_file():
+        rows = _resume_rows(scene, out_dir)
     if runner is None:
         runner = Runner(scene, cache_dir=cache_dir, model=model, albedo=albedo, options=options,
                         progress=progress, composite=composite)
     for w in runner.warnings:
         print(f"warning: {w}", file=sys.stderr)
-    rows: list[dict] = []
-    if resume and (out_dir / "estimates.jsonl").is_file():
-        rows = _resume_rows(runner.estimator, out_dir, len(scene.frames.frames))
+    _continue_from(runner.estimator, rows)
     try:
         _run_frames(runner, out_dir, rows, composite=composite, save_frames=save_frames,
                     reconstruction=reconstruction, progress=progress)

@@ -423,8 +423,15 @@ def load_scene(path: str | Path) -> Scene:
     if not f.is_file():
         raise InputError(f, None, "scene file not found")
     root = f.parent.resolve()
+    data = f.read_bytes()
     try:
-        raw = tomllib.loads(f.read_text())
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:      # TOML is UTF-8 (a Latin-1 or Windows-1252 editor writes otherwise)
+        line = data[:exc.start].count(b"\n") + 1
+        raise InputError(f, None, f"not UTF-8 (TOML files must be): byte 0x{data[exc.start]:02x} on line {line}; "
+                         "save the file as UTF-8") from None
+    try:
+        raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f, None, f"invalid TOML: {exc}") from None
     reject_unknown(raw, set(SECTIONS), f, "")

@@ -6,9 +6,13 @@ linear float32 by their transfer function and encoded back the same way.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import OpenEXR
@@ -50,13 +54,38 @@ def read_hdr(path: str | Path) -> NDArray[np.float32]:
     raise ValueError(f"{path}: not an HDR image (expected {', '.join(HDR_SUFFIXES)})")
 
 
+@contextlib.contextmanager
+def _native_output(into: list[str]) -> Iterator[None]:
+    """Hold what a C library writes to the process's stdout and stderr (fds 1, 2) and put its lines in
+    ``into``: OpenEXR prints a line per damaged chunk, and a warning, before it raises."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 1)
+        os.dup2(held.fileno(), 2)
+        try:
+            yield
+        finally:
+            for fd, old in zip((1, 2), saved):
+                os.dup2(old, fd)
+                os.close(old)
+            held.seek(0)
+            into.extend(line for line in held.read().decode("utf-8", "replace").splitlines() if line.strip())
+
+
 def _read_exr(path: Path) -> NDArray[np.float32]:
+    said: list[str] = []
     try:
-        with OpenEXR.File(str(path), separate_channels=True) as exr:
+        with _native_output(said), OpenEXR.File(str(path), separate_channels=True) as exr:
             channels = exr.parts[0].channels
             names = {name.split(".")[-1]: ch.pixels for name, ch in channels.items()}
-    except Exception as exc:  # OpenEXR raises bare RuntimeError/OSError
-        raise ValueError(f"cannot decode OpenEXR image {path}: {exc}") from exc
+    except Exception as exc:  # OpenEXR raises bare RuntimeError/OSError (or worse) after its own messages
+        errors = [line for line in said if "EXR_ERR" in line] or said
+        why = errors[-1].split(": ", 1)[-1] if errors else str(exc)
+        raise ValueError(f"cannot decode the OpenEXR image (truncated or damaged? {why})") from None
+    for line in said:                      # a file that decoded: its warnings, if any, go on as they were
+        print(line, file=sys.stderr)
     if all(k in names for k in "RGB"):
         rgb = [names[k] for k in "RGB"]
     elif "Y" in names:

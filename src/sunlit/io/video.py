@@ -70,13 +70,18 @@ def iter_video_codes(path: str | Path) -> Iterator[NDArray[np.float32]]:
             yield rgb.astype(np.float32) / np.float32(255.0)
 
 
+class _NoFrames(Exception):
+    """A video closed before its first frame (discards the temporary file)."""
+
+
 class VideoWriter:
     """H.264 MP4, yuv420p, BT.709 limited range, tagged (SPEC §3).
 
     ``with VideoWriter(path, fps) as w: w.write(codes)`` with code values in
     [0, 1] or uint8, (H, W, 3) RGB. Written to a temporary file and renamed
     on close, so a failed run never leaves a broken file behind; a run the
-    user interrupts (Ctrl-C) keeps a valid video of the frames written.
+    user interrupts (Ctrl-C) keeps a valid video of the frames written, and
+    one stopped before its first frame writes no file at all.
     """
 
     def __init__(self, path: str | Path, fps: float, *, crf: int = 18):
@@ -125,7 +130,10 @@ class VideoWriter:
             self._container.close()
         finally:
             ctx, self._ctx = self._ctx, None
-            if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
+            if self._stream is None:
+                # not one frame: no file (an empty MP4 plays nowhere), and an earlier video stays as it was
+                ctx.__exit__(_NoFrames, _NoFrames(), None)
+            elif exc_type is None or issubclass(exc_type, KeyboardInterrupt):
                 # finished, or stopped by the user: the frames written so far make a valid video
                 ctx.__exit__(None, None, None)
             else:

@@ -13,6 +13,7 @@ from ..conventions import camera_rays, equirect_directions
 from ..geometry import RayCaster
 from ..progress import Steps
 from ..scene import Scene
+from ..validate import InputError
 from ..transfer import LightTransport, Nodes
 from .albedo import inverse_gi
 from .cache import cache_is_current, cache_key, default_cache_dir, load_prepared, save_prepared
@@ -104,6 +105,8 @@ def prepare(scene: Scene, *, cache_dir: Path | None = None, force: bool = False,
         True when the cache was current and nothing was computed.
     """
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(scene)
+    if cache_dir.exists() and not cache_dir.is_dir():
+        raise InputError(cache_dir, "--cache", "is a file, not a folder: give a folder for the prepare cache")
     key = cache_key(scene)
     if not force and cache_is_current(cache_dir, key):
         prep = load_prepared(cache_dir)
