@@ -168,3 +168,31 @@ def test_unknown_section_and_missing_section(bundle_copy):
     (bundle_copy / "scene.toml").write_text(re.sub(r"\[camera\].*?\n\n", "", text, flags=re.S))
     with pytest.raises(InputError, match="camera: missing required section"):
         load_scene(bundle_copy)
+
+
+def test_the_scene_templates_load(courtyard, tmp_path):
+    """examples/templates: the stills template as it is, the video one beside a clip of the right size;
+    every commented-out key, uncommented, is a key sunlit accepts."""
+    import re
+
+    templates = courtyard.parent / "templates"
+    stills = load_scene(templates / "stills.toml")
+    assert len(stills.frames.frames) == 36 and stills.objects[0].scale == 1.0
+    text = (templates / "video.toml").read_text().replace('"../courtyard/', f'"{courtyard}/')
+    (tmp_path / "video.toml").write_text(text)
+    _write_video(tmp_path / "clip.mp4", 3)
+    video = load_scene(tmp_path / "video.toml")
+    assert len(video.frames.frames) == 3 and video.frames.video.name == "clip.mp4"
+    # the optional keys shown commented out are real keys: uncommented, the file still loads
+    lines = (templates / "stills.toml").read_text().replace('"../courtyard/', f'"{courtyard}/').splitlines()
+    keys = re.compile(r"^# ([a-z_0-9]+) = ")
+    out = []
+    for line in lines:
+        m = keys.match(line)
+        if m and m.group(1) not in ("fx", "fy", "cx", "cy", "count", "file", "sun_irradiance"):
+            line = line[2:]
+        out.append(line)
+    (tmp_path / "all.toml").write_text("\n".join(out).replace("# [probes]", "[probes]").replace("# [prepare]", "[prepare]")
+                                      .replace("# [estimation]", "[estimation]"))
+    everything = load_scene(tmp_path / "all.toml")
+    assert everything.camera.camera.distortion[0] == 0.0 and everything.probes["spacing_m"] == 1.0

@@ -236,13 +236,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     sd = sub.add_parser("demo", help="prepare and run the bundled sample scene end to end (statue composited into "
                         "a Mitsuba time-lapse) and say where the video, CSV and plots are")
-    sd.add_argument("--out", default="sunlit-demo", metavar="DIR")
-    sd.add_argument("--force", action="store_true")
-    sd.add_argument("--quiet", action="store_true")
+    sd.add_argument("--out", default="sunlit-demo", metavar="DIR", help="output folder (default sunlit-demo)")
+    sd.add_argument("--force", action="store_true", help="prepare again even when DIR/prepared is current")
+    sd.add_argument("--quiet", action="store_true", help="no progress bars")
     sd.set_defaults(func=cmd_demo)
 
     sb = sub.add_parser("bench", help="speed benchmarks (median of repeats)")
-    sb.add_argument("stage", choices=("prepare", "estimate", "run"))
+    sb.add_argument("stage", choices=("prepare", "estimate", "run"), help="prepare: the offline stage on a synthetic "
+                    "site; estimate: per-frame estimation at 640x480; run: the whole per-frame loop on the courtyard")
     sb.add_argument("--repeats", type=int, default=3, help="repeats of the timed runs (median reported)")
     sb.add_argument("--out", metavar="FILE", help="write the results as JSON")
     sb.add_argument("--small", action="store_true", help="a quick, small configuration (for smoke tests)")
