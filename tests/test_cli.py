@@ -5,7 +5,7 @@ import pytest
 
 from sunlit.cli import build_parser, main
 
-COMMANDS = ["prepare", "estimate", "run", "view", "eval", "demo", "bench", "calibrate"]
+COMMANDS = ["prepare", "estimate", "run", "view", "eval", "demo", "bench", "calibrate", "init"]
 
 
 @pytest.mark.parametrize("command", COMMANDS)

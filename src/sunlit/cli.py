@@ -1,4 +1,4 @@
-"""Command line: ``sunlit prepare|estimate|run|view|eval|demo|bench|calibrate``.
+"""Command line: ``sunlit prepare|estimate|run|view|eval|demo|bench|calibrate|init``.
 
 Exit codes: 0 success, 2 bad input (one line naming the file and key, no
 traceback), 1 internal error.
@@ -17,6 +17,7 @@ from . import __version__
 from .bench import bench_estimate, bench_prepare, bench_run
 from .calibrate import calibrate, read_pairs, write_pose
 from .evaluate import run_eval, summary_lines
+from .init import init_bundle
 from .linalg import single_threaded_blas
 from .options import EstimationOptions, add_cli_flags, apply_cli_flags
 from .pipeline import output_folder, run_estimate, run_run
@@ -167,6 +168,32 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _vector(text: str) -> list[float]:
+    """``X,Y,Z`` of a flag as three numbers (argparse reports a bad one as exit 2)."""
+    parts = [float(x) for x in text.split(",")]
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z (three numbers), got {text!r}")
+    return parts
+
+
+def cmd_init(args: argparse.Namespace) -> int:
+    found = init_bundle(Path(args.dir), force=args.force, mesh=args.mesh, panorama=args.panorama, video=args.video,
+                        latitude=args.latitude, longitude=args.longitude, elevation_m=args.elevation_m,
+                        timezone=args.timezone, envmap_position=args.envmap_position, captured_at=args.captured_at,
+                        position=args.camera_position, look_at=args.look_at, fov_deg=args.fov_deg,
+                        start=args.start, interval_s=args.interval_s)
+    for p in found.written:
+        print(f"wrote {p}")
+    if found.missing:
+        print("still missing (marked TODO in scene.toml):")
+        for m in found.missing:
+            print(f"  {m}")
+        print("then: sunlit prepare " + args.dir)
+    else:
+        print(f"complete: sunlit prepare {args.dir}, then sunlit run {args.dir} --out OUT")
+    return 0
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     try:
         from .viewer import serve
@@ -233,6 +260,26 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--json", action="store_true", help="print one JSON object (position, look_at, up, fov_deg, "
                     "rms_px, inliers, outliers)")
     sc.set_defaults(func=cmd_calibrate)
+
+    si = sub.add_parser("init", help="write a commented scene.toml from the files in DIR (mesh, HDR panorama, "
+                        "frames or a video, masks) and say what is still missing")
+    si.add_argument("dir", help="the folder holding the files")
+    si.add_argument("--mesh", metavar="FILE", help="the site's mesh (default: the largest mesh file in DIR)")
+    si.add_argument("--panorama", metavar="FILE", help="the HDR panorama (default: the 2:1 EXR/HDR in DIR)")
+    si.add_argument("--video", metavar="FILE", help="the camera's video (default: stills, else a video in DIR)")
+    si.add_argument("--latitude", type=float, help="degrees north (default: the frames' EXIF GPS)")
+    si.add_argument("--longitude", type=float, help="degrees east (default: the frames' EXIF GPS)")
+    si.add_argument("--elevation-m", type=float, help="metres above sea level")
+    si.add_argument("--timezone", help="IANA time zone of naive times, e.g. Europe/Copenhagen")
+    si.add_argument("--envmap-position", type=_vector, metavar="X,Y,Z", help="where the panorama was taken, ENU m")
+    si.add_argument("--captured-at", metavar="TIME", help="when the panorama was taken (ISO 8601)")
+    si.add_argument("--camera-position", type=_vector, metavar="X,Y,Z", help="the camera's position, ENU m")
+    si.add_argument("--look-at", type=_vector, metavar="X,Y,Z", help="a point the camera looks at, ENU m (--look-at=-1,2,3 when it starts with a minus)")
+    si.add_argument("--fov-deg", type=float, help="horizontal field of view (default: EXIF FocalLengthIn35mmFilm)")
+    si.add_argument("--start", metavar="TIME", help="a video's first frame time (default: its creation_time)")
+    si.add_argument("--interval-s", type=float, help="seconds between a video's frames (default: 1 / its rate)")
+    si.add_argument("--force", action="store_true", help="replace an existing scene.toml")
+    si.set_defaults(func=cmd_init)
 
     sd = sub.add_parser("demo", help="prepare and run the bundled sample scene end to end (statue composited into "
                         "a Mitsuba time-lapse) and say where the video, CSV and plots are")

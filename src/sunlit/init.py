@@ -1,0 +1,320 @@
+"""``sunlit init DIR``: a commented ``scene.toml`` from the files a user has (SPEC §13).
+
+It looks in ``DIR`` for the site's mesh, the HDR panorama, the frames (stills
+or one video) and the diffuse masks, reads what the files themselves say
+(image sizes; frame times from a ``file,time`` CSV, else from EXIF
+``DateTimeOriginal`` with ``OffsetTimeOriginal``, else a video's
+``creation_time``; the site's position from EXIF GPS; the field of view from
+EXIF ``FocalLengthIn35mmFilm``), takes the rest from flags, and writes every
+key with what it means. What it could not find is written commented out,
+marked ``TODO``, and listed on the command line.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from .io.atomic import write_text
+from .io.images import HDR_SUFFIXES, LDR_SUFFIXES, image_size, read_hdr
+from .io.meshes import MESH_SUFFIXES, load_mesh
+from .validate import InputError
+
+VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".avi", ".m4v", ".webm")
+EXIF_IFD, GPS_IFD = 0x8769, 0x8825
+DATETIME_ORIGINAL, OFFSET_TIME_ORIGINAL, FOCAL_35MM = 36867, 36881, 41989
+
+
+@dataclass
+class Found:
+    """What ``init`` knows of a bundle: each key's value (or None) and the comment it gets."""
+
+    values: dict[tuple[str, str], Any] = field(default_factory=dict)
+    notes: dict[tuple[str, str], str] = field(default_factory=dict)
+    missing: list[str] = field(default_factory=list)
+    written: list[Path] = field(default_factory=list)
+
+    def set(self, section: str, key: str, value: Any, note: str) -> None:
+        self.values[(section, key)] = value
+        self.notes[(section, key)] = note
+        if value is None:
+            self.missing.append(f"[{section}] {key}: {note}")
+
+
+def _files(folder: Path, suffixes: tuple[str, ...]) -> list[Path]:
+    return sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in suffixes
+                  and not any(part.startswith(".") for part in p.relative_to(folder).parts))
+
+
+def _rel(folder: Path, p: Path) -> str:
+    return p.relative_to(folder).as_posix()
+
+
+def _exif(path: Path) -> tuple[dict, dict, dict]:
+    """(main IFD, Exif IFD, GPS IFD) of an image; empty where it has none."""
+    try:
+        with Image.open(path) as im:
+            exif = im.getexif()
+            return dict(exif), dict(exif.get_ifd(EXIF_IFD)), dict(exif.get_ifd(GPS_IFD))
+    except Exception:            # no EXIF, or an unreadable image: nothing to learn from it
+        return {}, {}, {}
+
+
+def exif_time(path: Path) -> str | None:
+    """``DateTimeOriginal`` of an image as ISO 8601 (with ``OffsetTimeOriginal`` when recorded)."""
+    _, ex, _ = _exif(path)
+    raw = ex.get(DATETIME_ORIGINAL)
+    if not raw:
+        return None
+    try:
+        t = datetime.strptime(str(raw).strip(), "%Y:%m:%d %H:%M:%S")
+    except ValueError:
+        return None
+    offset = str(ex.get(OFFSET_TIME_ORIGINAL) or "").strip()
+    return t.isoformat() + (offset if offset[:1] in "+-" else "")
+
+
+def exif_gps(path: Path) -> tuple[float, float, float | None] | None:
+    """(latitude, longitude, altitude) in degrees and metres from an image's EXIF GPS."""
+    _, _, gps = _exif(path)
+    try:
+        lat = sum(float(x) / 60 ** k for k, x in enumerate(gps[2])) * (-1 if gps.get(1) == "S" else 1)
+        lon = sum(float(x) / 60 ** k for k, x in enumerate(gps[4])) * (-1 if gps.get(3) == "W" else 1)
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        return None
+    alt = float(gps[6]) if 6 in gps else None
+    return lat, lon, alt
+
+
+def exif_fov(path: Path, width: int, height: int) -> float | None:
+    """The horizontal field of view from EXIF ``FocalLengthIn35mmFilm`` (36 mm across the long side)."""
+    _, ex, _ = _exif(path)
+    f35 = ex.get(FOCAL_35MM)
+    if not f35:
+        return None
+    across = 36.0 if width >= height else 36.0 * width / height
+    return math.degrees(2.0 * math.atan(across / (2.0 * float(f35))))
+
+
+def _video_start(path: Path) -> tuple[str | None, float | None, tuple[int, int]]:
+    """A video's ``creation_time`` (ISO 8601), its frame interval (s) and its size."""
+    import av   # heavy: only a video bundle needs it
+
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        created = c.metadata.get("creation_time") or s.metadata.get("creation_time")
+        rate = float(s.average_rate) if s.average_rate else None
+        size = (s.codec_context.width, s.codec_context.height)
+    if created:
+        created = created.replace("Z", "+00:00")
+    return created, (1.0 / rate if rate else None), size
+
+
+# ---------------------------------------------------------------- the sections
+
+
+def _site(found: Found, args: dict, frames: list[Path]) -> None:
+    gps = next((g for g in (exif_gps(p) for p in frames[:3]) if g), None)
+    for key, i, what in (("latitude", 0, "degrees north"), ("longitude", 1, "degrees east")):
+        value = args.get(key) if args.get(key) is not None else (gps[i] if gps else None)
+        note = what + (" (from the frames' EXIF GPS)" if args.get(key) is None and gps else "")
+        found.set("site", key, value, note if value is not None else f"{what}: TODO (--{key})")
+    elev = args.get("elevation_m") if args.get("elevation_m") is not None else (gps[2] if gps else None)
+    found.set("site", "elevation_m", elev if elev is not None else 0.0, "metres above sea level (refraction)")
+    found.set("site", "timezone", args.get("timezone") or None,
+              "IANA time zone of naive times" if args.get("timezone") else "IANA time zone, e.g. Europe/Copenhagen: "
+              "TODO (--timezone) unless every time has a UTC offset")
+    if found.values[("site", "timezone")] is None:
+        found.missing.pop()                      # optional when the times carry offsets
+        found.values.pop(("site", "timezone"))
+
+
+def _geometry(found: Found, folder: Path, args: dict) -> list[Path]:
+    """The site mesh (``--mesh``, else the mesh of the largest extent: a site is larger than the
+    objects placed in it); the other meshes are returned as objects."""
+    meshes = _files(folder, MESH_SUFFIXES)
+    site = folder / args["mesh"] if args.get("mesh") else (max(meshes, key=_extent) if meshes else None)
+    found.set("geometry", "mesh", _rel(folder, site) if site else None,
+              "the static site, world ENU metres" if site else "the site's mesh (OBJ, PLY, glTF): TODO")
+    return [m for m in meshes if m != site]
+
+
+def _extent(path: Path) -> float:
+    """A mesh's bounding-box diagonal (metres); 0 for one that cannot be read."""
+    try:
+        v = load_mesh(path).vertices
+    except ValueError:
+        return 0.0
+    return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))) if len(v) else 0.0
+
+
+def _envmap(found: Found, folder: Path, args: dict) -> Path | None:
+    panos = [p for p in _files(folder, HDR_SUFFIXES) if _is_panorama(p)]
+    pano = folder / args["panorama"] if args.get("panorama") else (panos[0] if panos else None)
+    found.set("envmap", "image", _rel(folder, pano) if pano else None,
+              "the HDR panorama, equirectangular 2:1" if pano else "the HDR panorama (EXR): TODO (sunlit hdr makes one)")
+    found.set("envmap", "position", args.get("envmap_position"),
+              "where the panorama was taken, ENU metres" if args.get("envmap_position") is not None
+              else "where the panorama was taken, ENU metres: TODO (--envmap-position)")
+    found.set("envmap", "captured_at", args.get("captured_at"),
+              "when the panorama was taken" if args.get("captured_at")
+              else "when the panorama was taken, ISO 8601: TODO (--captured-at)")
+    return pano
+
+
+def _is_panorama(p: Path) -> bool:
+    try:
+        h, w = read_hdr(p).shape[:2]
+    except ValueError:
+        return False
+    return w == 2 * h
+
+
+def _masks(found: Found, folder: Path, camera_size: tuple[int, int] | None, pano: Path | None) -> None:
+    pano_size = None
+    if pano is not None:
+        h, w = read_hdr(pano).shape[:2]
+        pano_size = (w, h)
+    for m in _files(folder, (".png",)):
+        if "mask" not in m.stem.lower() and "diffuse" not in m.stem.lower():
+            continue
+        size = image_size(m)
+        if size == pano_size:
+            found.set("envmap", "diffuse_mask", _rel(folder, m), "white = matte surface sunlit may sample")
+        elif size == camera_size:
+            found.set("camera", "diffuse_mask", _rel(folder, m), "white = matte surface sunlit may sample")
+
+
+def _frames(found: Found, folder: Path, args: dict, pano: Path | None) -> tuple[list[Path], tuple[int, int] | None]:
+    """Stills (with their times) or a video: the [frames] keys; the stills and the camera's size."""
+    videos = _files(folder, VIDEO_SUFFIXES)
+    stills = [p for p in _files(folder, LDR_SUFFIXES) if "mask" not in p.stem.lower()
+              and "diffuse" not in p.stem.lower() and p != pano]
+    if args.get("video") or (videos and not stills):
+        video = folder / args["video"] if args.get("video") else videos[0]
+        created, interval, size = _video_start(video)
+        found.set("frames", "video", _rel(folder, video), "the camera's video")
+        start = args.get("start") or created
+        found.set("frames", "start", start, "the time of the first frame" + (" (the video's creation_time)"
+                  if start and not args.get("start") else "") if start else "the first frame's time: TODO (--start)")
+        found.set("frames", "interval_s", args.get("interval_s") or interval, "seconds between frames")
+        return [], size
+    if not stills:
+        found.set("frames", "images", None, "the camera's frames (stills or a video): TODO")
+        return [], None
+    # the folder (and suffix) holding the most stills is the camera's; their commonest size its size
+    where = Counter((p.parent, p.suffix.lower()) for p in stills).most_common(1)[0][0]
+    stills = [p for p in stills if (p.parent, p.suffix.lower()) == where]
+    size = Counter(image_size(p) for p in stills).most_common(1)[0][0]
+    if any(image_size(p) != size for p in stills):
+        found.missing.append(f"[frames] images: the stills in {_rel(folder, where[0]) or '.'} differ in size")
+    pattern = (Path(_rel(folder, where[0])) / f"*{where[1]}").as_posix() if where[0] != folder else f"*{where[1]}"
+    found.set("frames", "images", pattern, "the stills (a glob)")
+    found.set("frames", "timestamps", _timestamps(found, folder, stills), "CSV file,time[,exposure]; frames in its order")
+    return stills, size
+
+
+def _timestamps(found: Found, folder: Path, stills: list[Path]) -> str | None:
+    """A ``file,time`` CSV already there, else ``frames.csv`` written from the stills' EXIF times."""
+    for c in _files(folder, (".csv",)):
+        with open(c, newline="") as fh:
+            header = next(csv.reader(fh), [])
+        if {"file", "time"} <= {h.strip() for h in header}:
+            return _rel(folder, c)
+    times = [exif_time(p) for p in stills]
+    if not all(times):
+        found.missing.append(f"[frames] timestamps: {sum(t is None for t in times)} of {len(stills)} stills carry "
+                             "no EXIF DateTimeOriginal: write frames.csv (columns file,time) yourself")
+        return None
+    out = folder / "frames.csv"
+    write_text(out, "file,time\n" + "".join(f"{_rel(folder, p)},{t}\n" for p, t in zip(stills, times)))
+    found.written.append(out)
+    return _rel(folder, out)
+
+
+def _camera(found: Found, args: dict, stills: list[Path], size: tuple[int, int] | None) -> None:
+    found.set("camera", "width", size[0] if size else None, "the frames' size in pixels")
+    found.set("camera", "height", size[1] if size else None, "")
+    fov = args.get("fov_deg") or (exif_fov(stills[0], *size) if stills else None)
+    found.set("camera", "fov_deg", fov, "horizontal field of view, degrees" if fov else
+              "horizontal field of view: TODO (--fov-deg, or sunlit calibrate --fit-fov)")
+    for key, what in (("position", "the camera's optical centre"), ("look_at", "a point it looks at")):
+        value = args.get(key)
+        found.set("camera", key, value, f"{what}, ENU metres" if value is not None
+                  else f"{what}, ENU metres: TODO (sunlit calibrate finds it from point pairs)")
+    found.set("camera", "up", [0.0, 0.0, 1.0], "the image's up direction")
+    found.set("camera", "transfer", "srgb", "tone curve: srgb, linear, gamma:<g> or a response-curve file")
+
+
+# ---------------------------------------------------------------- writing
+
+SECTIONS = ("site", "geometry", "envmap", "camera", "frames")
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, float):
+        return repr(round(value, 6))
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return json.dumps(value)
+
+
+def render(found: Found, objects: list[str]) -> str:
+    """The commented ``scene.toml``."""
+    lines = ["# Written by sunlit init: every key with what it means. Keys marked TODO are still needed;",
+             "# examples/templates/stills.toml lists every key sunlit accepts.", ""]
+    for sec in SECTIONS:
+        lines.append(f"[{sec}]")
+        for (s, key), value in found.values.items():
+            if s != sec:
+                continue
+            note = found.notes[(s, key)]
+            line = f"{key} = {_toml(value)}" if value is not None else f"# {key} = "
+            lines.append(f"{line:<44}# {note}" if note else line)
+        lines.append("")
+    for obj in objects:
+        lines += ["# [[objects]]                              # a virtual object: TODO place it (then uncomment)",
+                  f'# mesh = "{obj}"', "# position = [0.0, 0.0, 0.0]", "# rotation_deg = [0.0, 0.0, 0.0]",
+                  "# scale = 1.0", ""]
+    return "\n".join(lines)
+
+
+def init_bundle(folder: Path, *, force: bool = False, **args: Any) -> Found:
+    """Write ``folder/scene.toml`` from the files there and ``args`` (the command's flags).
+
+    Raises
+    ------
+    InputError
+        When ``folder`` is not a folder, or holds a ``scene.toml`` and ``force`` is not given.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(folder, None, "not a folder: give the folder that holds the mesh, panorama and frames")
+    target = folder / "scene.toml"
+    if target.exists() and not force:
+        raise InputError(target, None, "exists: sunlit init does not overwrite it (--force to replace it)")
+    found = Found()
+    objects = _geometry(found, folder, args)
+    pano = _envmap(found, folder, args)
+    stills, size = _frames(found, folder, args, pano)
+    _site(found, args, stills)
+    _camera(found, args, stills, size)
+    _masks(found, folder, size, pano)
+    order = {s: i for i, s in enumerate(SECTIONS)}
+    found.values = dict(sorted(found.values.items(), key=lambda kv: order[kv[0][0]]))
+    found.missing.sort(key=lambda m: order.get(m[1:].split("]")[0], len(order)))
+    write_text(target, render(found, [_rel(folder, o) for o in objects]))
+    found.written.append(target)
+    return found
+
+
+__all__ = ["init_bundle", "render", "exif_time", "exif_gps", "exif_fov", "Found"]

@@ -1,0 +1,75 @@
+"""sunlit init (SPEC §13): a scene.toml from a folder of files. The courtyard's own files, with
+the values its scene.toml holds given as flags, must make a bundle that sunlit runs."""
+
+import shutil
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sunlit.cli import main
+from sunlit.init import exif_time, init_bundle
+from sunlit.scene import load_scene
+from sunlit.validate import InputError
+
+FILES = ["geometry.ply", "statue.ply", "envmap.exr", "envmap_diffuse.png", "camera_diffuse.png", "frames.csv"]
+FLAGS = ["--latitude", "57.0488", "--longitude", "9.9217", "--timezone", "Europe/Copenhagen",
+         "--envmap-position", "1.5,6.0,1.6", "--captured-at", "2005-05-27T16:30:00+02:00",
+         "--camera-position", "10,17,4.5", "--look-at=-0.5,3,0.8", "--fov-deg", "62"]
+
+
+@pytest.fixture
+def files(courtyard, tmp_path):
+    """The courtyard's files without its scene.toml."""
+    d = tmp_path / "site"
+    d.mkdir()
+    for f in FILES:
+        shutil.copy(courtyard / f, d / f)
+    shutil.copytree(courtyard / "frames", d / "frames")
+    return d
+
+
+def test_init_finds_the_files_and_lists_what_is_missing(files, capsys):
+    assert main(["init", str(files)]) == 0
+    out = capsys.readouterr().out
+    text = (files / "scene.toml").read_text()
+    assert 'mesh = "geometry.ply"' in text and '# mesh = "statue.ply"' in text     # the site: the largest extent
+    assert 'image = "envmap.exr"' in text and 'images = "frames/*.png"' in text and 'timestamps = "frames.csv"' in text
+    assert 'diffuse_mask = "envmap_diffuse.png"' in text and 'diffuse_mask = "camera_diffuse.png"' in text
+    for key in ("[site] latitude", "[envmap] position", "[envmap] captured_at", "[camera] position",
+                "[camera] look_at", "[camera] fov_deg"):
+        assert key in out
+    assert main(["init", str(files)]) == 2                      # no overwrite without --force
+
+
+@pytest.mark.slow
+def test_init_on_the_courtyards_files_makes_a_bundle_sunlit_runs(files, tmp_path, capsys):
+    assert main(["init", str(files), *FLAGS]) == 0
+    assert "complete" in capsys.readouterr().out
+    scene = load_scene(files)
+    assert len(scene.frames.frames) == 36 and scene.camera.diffuse_mask is not None
+    assert main(["run", str(files), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    assert (tmp_path / "out" / "composite.mp4").stat().st_size > 10_000
+
+
+def test_frame_times_from_exif(tmp_path):
+    """JPEG stills with EXIF DateTimeOriginal and OffsetTimeOriginal and no CSV: init writes frames.csv."""
+    d = tmp_path / "cam"
+    (d / "shots").mkdir(parents=True)
+    for k in range(3):
+        exif = Image.Exif()
+        ifd = exif.get_ifd(0x8769)
+        ifd[36867] = f"2024:06:21 12:0{k}:30"
+        ifd[36881] = "+02:00"
+        Image.fromarray(np.full((60, 80, 3), 90 + k, np.uint8)).save(d / "shots" / f"img{k}.jpg", exif=exif)
+    assert exif_time(d / "shots" / "img1.jpg") == "2024-06-21T12:01:30+02:00"
+    found = init_bundle(d)
+    csv = (d / "frames.csv").read_text().splitlines()
+    assert csv == ["file,time", "shots/img0.jpg,2024-06-21T12:00:30+02:00", "shots/img1.jpg,2024-06-21T12:01:30+02:00",
+                   "shots/img2.jpg,2024-06-21T12:02:30+02:00"]
+    assert found.values[("camera", "width")] == 80 and found.values[("frames", "images")] == "shots/*.jpg"
+
+
+def test_init_needs_a_folder(tmp_path):
+    with pytest.raises(InputError, match="not a folder"):
+        init_bundle(tmp_path / "nowhere")
