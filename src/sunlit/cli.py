@@ -204,6 +204,43 @@ def cmd_view(args: argparse.Namespace) -> int:
                  out_dir=Path(args.out) if args.out else None, progress=not args.quiet)
 
 
+def _add_calibrate(sub: argparse._SubParsersAction) -> None:
+    sc = sub.add_parser("calibrate", help="the camera's pose (and with --fit-fov its field of view) from 2D-3D point "
+                        "pairs clicked in a frame and on the model; robust to gross outliers")
+    sc.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
+    sc.add_argument("--points", required=True, metavar="PAIRS.csv",
+                    help="columns u,v,x,y,z: pixels (pixel centres at +0.5, SPEC §3) and world ENU metres")
+    sc.add_argument("--fit-fov", action="store_true", help="fit the field of view too")
+    sc.add_argument("--fit-distortion", action="store_true", help="fit the radial distortion k1, k2 too "
+                    "(20 or more pairs reaching the image's corners)")
+    sc.add_argument("--write", action="store_true", help="put the pose into scene.toml, keeping its comments")
+    sc.add_argument("--json", action="store_true", help="print one JSON object (position, look_at, up, fov_deg, "
+                    "rms_px, inliers, outliers)")
+    sc.set_defaults(func=cmd_calibrate)
+
+
+def _add_init(sub: argparse._SubParsersAction) -> None:
+    si = sub.add_parser("init", help="write a commented scene.toml from the files in DIR (mesh, HDR panorama, "
+                        "frames or a video, masks) and say what is still missing")
+    si.add_argument("dir", help="the folder holding the files")
+    si.add_argument("--mesh", metavar="FILE", help="the site's mesh (default: the largest mesh file in DIR)")
+    si.add_argument("--panorama", metavar="FILE", help="the HDR panorama (default: the 2:1 EXR/HDR in DIR)")
+    si.add_argument("--video", metavar="FILE", help="the camera's video (default: stills, else a video in DIR)")
+    si.add_argument("--latitude", type=float, help="degrees north (default: the frames' EXIF GPS)")
+    si.add_argument("--longitude", type=float, help="degrees east (default: the frames' EXIF GPS)")
+    si.add_argument("--elevation-m", type=float, help="metres above sea level")
+    si.add_argument("--timezone", help="IANA time zone of naive times, e.g. Europe/Copenhagen")
+    si.add_argument("--envmap-position", type=_vector, metavar="X,Y,Z", help="where the panorama was taken, ENU m")
+    si.add_argument("--captured-at", metavar="TIME", help="when the panorama was taken (ISO 8601)")
+    si.add_argument("--camera-position", type=_vector, metavar="X,Y,Z", help="the camera's position, ENU m")
+    si.add_argument("--look-at", type=_vector, metavar="X,Y,Z", help="a point the camera looks at, ENU m (--look-at=-1,2,3 when it starts with a minus)")
+    si.add_argument("--fov-deg", type=float, help="horizontal field of view (default: EXIF FocalLengthIn35mmFilm)")
+    si.add_argument("--start", metavar="TIME", help="a video's first frame time (default: its creation_time)")
+    si.add_argument("--interval-s", type=float, help="seconds between a video's frames (default: 1 / its rate)")
+    si.add_argument("--force", action="store_true", help="replace an existing scene.toml")
+    si.set_defaults(func=cmd_init)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sunlit", description="Keep an outdoor scene's lighting up to date "
                                 "from a camera and light virtual objects with it.")
@@ -248,38 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--quiet", action="store_true", help="no progress bars")
     sv.set_defaults(func=cmd_view)
 
-    sc = sub.add_parser("calibrate", help="the camera's pose (and with --fit-fov its field of view) from 2D-3D point "
-                        "pairs clicked in a frame and on the model; robust to gross outliers")
-    sc.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
-    sc.add_argument("--points", required=True, metavar="PAIRS.csv",
-                    help="columns u,v,x,y,z: pixels (pixel centres at +0.5, SPEC §3) and world ENU metres")
-    sc.add_argument("--fit-fov", action="store_true", help="fit the field of view too")
-    sc.add_argument("--fit-distortion", action="store_true", help="fit the radial distortion k1, k2 too "
-                    "(20 or more pairs reaching the image's corners)")
-    sc.add_argument("--write", action="store_true", help="put the pose into scene.toml, keeping its comments")
-    sc.add_argument("--json", action="store_true", help="print one JSON object (position, look_at, up, fov_deg, "
-                    "rms_px, inliers, outliers)")
-    sc.set_defaults(func=cmd_calibrate)
-
-    si = sub.add_parser("init", help="write a commented scene.toml from the files in DIR (mesh, HDR panorama, "
-                        "frames or a video, masks) and say what is still missing")
-    si.add_argument("dir", help="the folder holding the files")
-    si.add_argument("--mesh", metavar="FILE", help="the site's mesh (default: the largest mesh file in DIR)")
-    si.add_argument("--panorama", metavar="FILE", help="the HDR panorama (default: the 2:1 EXR/HDR in DIR)")
-    si.add_argument("--video", metavar="FILE", help="the camera's video (default: stills, else a video in DIR)")
-    si.add_argument("--latitude", type=float, help="degrees north (default: the frames' EXIF GPS)")
-    si.add_argument("--longitude", type=float, help="degrees east (default: the frames' EXIF GPS)")
-    si.add_argument("--elevation-m", type=float, help="metres above sea level")
-    si.add_argument("--timezone", help="IANA time zone of naive times, e.g. Europe/Copenhagen")
-    si.add_argument("--envmap-position", type=_vector, metavar="X,Y,Z", help="where the panorama was taken, ENU m")
-    si.add_argument("--captured-at", metavar="TIME", help="when the panorama was taken (ISO 8601)")
-    si.add_argument("--camera-position", type=_vector, metavar="X,Y,Z", help="the camera's position, ENU m")
-    si.add_argument("--look-at", type=_vector, metavar="X,Y,Z", help="a point the camera looks at, ENU m (--look-at=-1,2,3 when it starts with a minus)")
-    si.add_argument("--fov-deg", type=float, help="horizontal field of view (default: EXIF FocalLengthIn35mmFilm)")
-    si.add_argument("--start", metavar="TIME", help="a video's first frame time (default: its creation_time)")
-    si.add_argument("--interval-s", type=float, help="seconds between a video's frames (default: 1 / its rate)")
-    si.add_argument("--force", action="store_true", help="replace an existing scene.toml")
-    si.set_defaults(func=cmd_init)
+    _add_calibrate(sub)
+    _add_init(sub)
 
     sd = sub.add_parser("demo", help="prepare and run the bundled sample scene end to end (statue composited into "
                         "a Mitsuba time-lapse) and say where the video, CSV and plots are")
