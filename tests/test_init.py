@@ -73,3 +73,42 @@ def test_frame_times_from_exif(tmp_path):
 def test_init_needs_a_folder(tmp_path):
     with pytest.raises(InputError, match="not a folder"):
         init_bundle(tmp_path / "nowhere")
+
+
+def test_camera_style_names_a_mask_beside_them_and_naive_times(tmp_path):
+    """IMG_000k.JPG (upper case: scene.py's glob is case-sensitive) with a mask in the same folder and
+    EXIF times without an offset: the glob matches exactly the frames, the time zone is asked for."""
+    d = tmp_path / "cam"
+    d.mkdir()
+    for k in range(3):
+        exif = Image.Exif()
+        exif.get_ifd(0x8769)[36867] = f"2024:05:01 10:0{k}:00"
+        Image.fromarray(np.full((60, 80, 3), 90, np.uint8)).save(d / f"IMG_000{k}.JPG", exif=exif)
+    Image.fromarray(np.full((60, 80), 255, np.uint8)).save(d / "camera_mask.png")
+    found = init_bundle(d)
+    assert found.values[("frames", "images")] == "*.JPG"
+    assert found.values[("camera", "diffuse_mask")] == "camera_mask.png"
+    assert any(m.startswith("[site] timezone") for m in found.missing)
+    assert "# timezone = " in (d / "scene.toml").read_text()
+
+
+def test_calibrate_fills_in_the_pose_init_left_out(files, courtyard, capsys):
+    """init without the camera's pose and fov, then calibrate --fit-fov --write: a bundle that loads,
+    with the courtyard's camera."""
+    import sys
+
+    sys.path.insert(0, str(courtyard.parents[1] / "tests"))
+    from test_calibrate import _pairs, _write_csv
+
+    flags = [f for f in FLAGS[:10]]          # site, panorama: no camera pose, no fov
+    assert main(["init", str(files), *flags]) == 0
+    true = load_scene(courtyard)
+    csv = _write_csv(files / "pairs.csv", _pairs(true))
+    assert main(["calibrate", str(files), "--points", str(csv), "--fit-fov", "--write"]) == 0
+    out = capsys.readouterr().out
+    assert "outliers (CSV data rows, 0-based): 3, 11" in out
+    cam = load_scene(files).camera.camera
+    np.testing.assert_allclose(cam.position, true.camera.camera.position, atol=0.05)
+    assert abs(cam.fx - true.camera.camera.fx) / true.camera.camera.fx < 0.01
+    text = (files / "scene.toml").read_text()
+    assert "# Written by sunlit init" in text and "\n\n[frames]" in text    # comments and layout kept

@@ -141,3 +141,28 @@ def test_a_video_stopped_before_its_first_frame_writes_no_file(tmp_path):
     with VideoWriter(path, 8.0):
         pass
     assert probe_video(path).frame_count == 1
+
+
+def test_a_video_whose_closing_fails_leaves_no_broken_file(tmp_path, monkeypatch):
+    """Disk full (or the encoder failing) while the MP4 is finished: an earlier good video stays."""
+    from sunlit.io.video import VideoWriter, probe_video
+
+    path = tmp_path / "composite.mp4"
+    with VideoWriter(path, 8.0) as w:
+        w.write(np.zeros((16, 16, 3), np.float32))
+    writer = VideoWriter(path, 8.0)
+    with pytest.raises(OSError):
+        with writer:
+            writer.write(np.ones((16, 16, 3), np.float32))
+            real = writer._container
+
+            class Full:
+                def __getattr__(self, name):
+                    return getattr(real, name)
+
+                def close(self):
+                    real.close()
+                    raise OSError(28, "No space left on device")
+
+            writer._container = Full()
+    assert probe_video(path).frame_count == 1 and len(list(tmp_path.iterdir())) == 1

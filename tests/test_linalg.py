@@ -60,12 +60,25 @@ def test_threaded_product_against_dense(parallel, rng):
 
 
 def test_many_matrices_in_turn_each_get_their_own_product(parallel, rng):
-    """More matrices than the block cache holds, each used twice: no matrix is given another's blocks."""
-    mats = [_random_csr(rng, 30 + k, 20, 0.2) for k in range(linalg._CACHED_SPLITS + 5)]
+    """Many matrices, each used twice: no matrix is given another's blocks."""
+    mats = [_random_csr(rng, 30 + k, 20, 0.2) for k in range(40)]
     x = rng.random(20).astype(np.float32)
     for _ in range(2):
         for m in mats:
             np.testing.assert_array_equal(matmul(m, x), m @ x)
+
+
+def test_the_row_blocks_go_with_their_matrix(parallel, rng):
+    """The blocks live on the matrix: a dropped matrix (a light model the viewer replaced) frees them."""
+    import gc
+    import weakref
+
+    m = _random_csr(rng, 60, 20, 0.2)
+    matmul(m, np.ones(20, np.float32))
+    data = weakref.ref(m._sunlit_row_blocks[3][0][2])
+    del m
+    gc.collect()
+    assert data() is None
 
 
 def test_a_matrix_changed_in_place_gives_its_new_product(parallel, rng):

@@ -25,6 +25,7 @@ solution to the perspective-n-point problem. ECCV.
 from __future__ import annotations
 
 import csv
+import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -34,8 +35,8 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from .conventions import Camera, project
-from .validate import InputError
+from .conventions import Camera, make_camera, project
+from .validate import InputError, expect_number
 
 MIN_PAIRS = 6
 OUTLIER_PX = 4.0           # a pair further than this from its reprojection (pixels) is an outlier ...
@@ -329,6 +330,39 @@ def calibrate(camera: Camera, pairs: Pairs, *, fit_fov: bool = False, fit_distor
                        pairs.rows[~inliers].tolist(), fitted, position_sd, fov_sd)
 
 
+def scene_camera(scene: Path, *, fit_fov: bool = False) -> tuple[Camera, Path]:
+    """The camera a calibration starts from, read from ``scene``'s ``[camera]`` alone: its size, its
+    intrinsics and distortion; the pose may be missing (what ``sunlit init`` leaves for calibration).
+
+    Returns the camera (its pose a placeholder) and the scene file.
+
+    Raises
+    ------
+    InputError
+        On a missing file, size, or field of view (``fov_deg`` or ``fx, fy, cx, cy``) when it is not
+        fitted.
+    """
+    scene = Path(scene)
+    f = scene if scene.suffix == ".toml" and not scene.is_dir() else scene / "scene.toml"
+    if not f.is_file():
+        raise InputError(f, None, "scene file not found")
+    try:
+        cam = tomllib.loads(f.read_text(encoding="utf-8")).get("camera")
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f, None, f"cannot read the scene file: {exc}") from None
+    if not isinstance(cam, dict):
+        raise InputError(f, "camera", "missing [camera] table")
+    size = [int(expect_number(cam.get(k), f, f"camera.{k}", integer=True, positive=True)) for k in ("width", "height")]
+    dist = [float(expect_number(cam.get(k, 0.0), f, f"camera.{k}")) for k in ("k1", "k2", "p1", "p2")]
+    if all(k in cam for k in ("fx", "fy", "cx", "cy")):
+        intr = {k: float(expect_number(cam[k], f, f"camera.{k}")) for k in ("fx", "fy", "cx", "cy")}
+    elif "fov_deg" in cam or fit_fov:
+        intr = {"fov_deg": float(expect_number(cam.get("fov_deg", 60.0), f, "camera.fov_deg", lo=1e-3, hi=179.0))}
+    else:
+        raise InputError(f, "camera.fov_deg", "missing: give fov_deg (or fx, fy, cx, cy), or calibrate with --fit-fov")
+    return make_camera(*size, [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], distortion=dist, **intr), f
+
+
 def write_pose(scene_file: Path, calib: Calibration) -> None:
     """Put the calibrated pose (and the fitted intrinsics) into ``scene_file``'s ``[camera]``,
     keeping every comment and the rest of the file as it is (tomlkit), atomically."""
@@ -341,10 +375,14 @@ def write_pose(scene_file: Path, calib: Calibration) -> None:
     for key, value in (("position", calib.camera.position), ("look_at", calib.look_at), ("up", calib.up)):
         cam[key] = [round(float(x), 6) for x in value]
     if "fov" in calib.fitted:
-        if "fov_deg" in cam:
-            cam["fov_deg"] = round(calib.fov_deg, 6)
-        else:
+        if "fx" in cam:                     # intrinsics given: the principal point stays, the focal length moves
             cam["fx"], cam["fy"] = round(calib.camera.fx, 4), round(calib.camera.fy, 4)
+        else:
+            cam["fov_deg"] = round(calib.fov_deg, 6)
     if "k1k2" in calib.fitted:
         cam["k1"], cam["k2"] = round(float(calib.camera.distortion[0]), 8), round(float(calib.camera.distortion[1]), 8)
-    write_text(Path(scene_file), tomlkit.dumps(doc))
+    written = {"position", "look_at", "up", "fov_deg", "fx", "fy", "k1", "k2"} & set(cam)
+    # sunlit init's commented-out placeholders of the keys now written go
+    text = "\n".join(line for line in tomlkit.dumps(doc).split("\n")
+                     if not (line.startswith("# ") and "TODO" in line and line[2:].split(" =")[0] in written))
+    write_text(Path(scene_file), text)

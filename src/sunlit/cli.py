@@ -15,7 +15,7 @@ from pathlib import Path
 
 from . import __version__
 from .bench import bench_estimate, bench_prepare, bench_run
-from .calibrate import calibrate, read_pairs, write_pose
+from .calibrate import calibrate, read_pairs, scene_camera, write_pose
 from .evaluate import run_eval, summary_lines
 from .init import init_bundle
 from .linalg import single_threaded_blas
@@ -143,13 +143,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    scene = load_scene(args.scene)
-    camera = scene.camera.camera
+    camera, scene_file = scene_camera(Path(args.scene), fit_fov=args.fit_fov)   # the pose may still be missing
     pairs = read_pairs(Path(args.points), camera)
     calib = calibrate(camera, pairs, fit_fov=args.fit_fov, fit_distortion=args.fit_distortion,
                       path=Path(args.points))
     if args.write:
-        write_pose(scene.file, calib)
+        write_pose(scene_file, calib)
     if args.json:
         print(json.dumps(calib.record()))
         return 0
@@ -164,7 +163,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"  k1, k2   = {calib.camera.distortion[0]:.5g}, {calib.camera.distortion[1]:.5g}")
     if calib.outliers:
         print(f"  outliers (CSV data rows, 0-based): {fmt(str(k) for k in calib.outliers)}")
-    print(f"  written to {scene.file}" if args.write else "  (--write puts it into scene.toml)")
+    print(f"  written to {scene_file}" if args.write else "  (--write puts it into scene.toml)")
     return 0
 
 

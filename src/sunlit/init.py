@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -109,11 +110,14 @@ def _video_start(path: Path) -> tuple[str | None, float | None, tuple[int, int]]
     """A video's ``creation_time`` (ISO 8601), its frame interval (s) and its size."""
     import av   # heavy: only a video bundle needs it
 
-    with av.open(str(path)) as c:
-        s = c.streams.video[0]
-        created = c.metadata.get("creation_time") or s.metadata.get("creation_time")
-        rate = float(s.average_rate) if s.average_rate else None
-        size = (s.codec_context.width, s.codec_context.height)
+    try:
+        with av.open(str(path)) as c:
+            s = c.streams.video[0]
+            created = c.metadata.get("creation_time") or s.metadata.get("creation_time")
+            rate = float(s.average_rate) if s.average_rate else None
+            size = (s.codec_context.width, s.codec_context.height)
+    except (av.error.FFmpegError, IndexError) as exc:
+        raise InputError(path, "frames.video", f"cannot read the video: {exc}") from None
     if created:
         created = created.replace("Z", "+00:00")
     return created, (1.0 / rate if rate else None), size
@@ -132,10 +136,7 @@ def _site(found: Found, args: dict, frames: list[Path]) -> None:
     found.set("site", "elevation_m", elev if elev is not None else 0.0, "metres above sea level (refraction)")
     found.set("site", "timezone", args.get("timezone") or None,
               "IANA time zone of naive times" if args.get("timezone") else "IANA time zone, e.g. Europe/Copenhagen: "
-              "TODO (--timezone) unless every time has a UTC offset")
-    if found.values[("site", "timezone")] is None:
-        found.missing.pop()                      # optional when the times carry offsets
-        found.values.pop(("site", "timezone"))
+              "TODO (--timezone): some times have no UTC offset")
 
 
 def _geometry(found: Found, folder: Path, args: dict) -> list[Path]:
@@ -211,24 +212,45 @@ def _frames(found: Found, folder: Path, args: dict, pano: Path | None) -> tuple[
     if not stills:
         found.set("frames", "images", None, "the camera's frames (stills or a video): TODO")
         return [], None
-    # the folder (and suffix) holding the most stills is the camera's; their commonest size its size
-    where = Counter((p.parent, p.suffix.lower()) for p in stills).most_common(1)[0][0]
-    stills = [p for p in stills if (p.parent, p.suffix.lower()) == where]
+    # the folder (and suffix, as written) holding the most stills is the camera's; their commonest size its size
+    where = Counter((p.parent, p.suffix) for p in stills).most_common(1)[0][0]
+    stills = [p for p in stills if (p.parent, p.suffix) == where]
     size = Counter(image_size(p) for p in stills).most_common(1)[0][0]
     if any(image_size(p) != size for p in stills):
         found.missing.append(f"[frames] images: the stills in {_rel(folder, where[0]) or '.'} differ in size")
-    pattern = (Path(_rel(folder, where[0])) / f"*{where[1]}").as_posix() if where[0] != folder else f"*{where[1]}"
+    pattern = _glob_of(folder, stills)
+    if pattern is None:
+        found.set("frames", "images", None, f"the stills share {_rel(folder, where[0]) or 'the folder'} with other "
+                  "images no glob leaves out: TODO put the frames in a folder of their own")
+        return stills, size
     found.set("frames", "images", pattern, "the stills (a glob)")
-    found.set("frames", "timestamps", _timestamps(found, folder, stills), "CSV file,time[,exposure]; frames in its order")
+    times = _timestamps(found, folder, stills)
+    if times is not None:
+        found.set("frames", "timestamps", times, "CSV file,time[,exposure]; frames in its order")
     return stills, size
+
+
+def _glob_of(folder: Path, stills: list[Path]) -> str | None:
+    """A glob (case as written: scene.py's glob is case-sensitive) that matches exactly ``stills``:
+    ``*.ext`` in their folder, else their common name prefix; None when no such glob does."""
+    parent, suffix = stills[0].parent, stills[0].suffix
+    prefix = os.path.commonprefix([p.name for p in stills])
+    for name in (f"*{suffix}", f"{prefix}*{suffix}"):
+        if set(parent.glob(name)) == set(stills):
+            return (Path(_rel(folder, parent)) / name).as_posix() if parent != folder else name
+    return None
 
 
 def _timestamps(found: Found, folder: Path, stills: list[Path]) -> str | None:
     """A ``file,time`` CSV already there, else ``frames.csv`` written from the stills' EXIF times."""
+    names = {_rel(folder, p) for p in stills}
     for c in _files(folder, (".csv",)):
-        with open(c, newline="") as fh:
-            header = next(csv.reader(fh), [])
-        if {"file", "time"} <= {h.strip() for h in header}:
+        try:
+            with open(c, newline="", encoding="utf-8-sig") as fh:
+                rows = list(csv.DictReader(fh))
+        except (UnicodeDecodeError, csv.Error):
+            continue                          # not a timestamps CSV
+        if rows and {"file", "time"} <= set(rows[0]) and {r["file"] for r in rows} == names:
             return _rel(folder, c)
     times = [exif_time(p) for p in stills]
     if not all(times):
@@ -253,6 +275,23 @@ def _camera(found: Found, args: dict, stills: list[Path], size: tuple[int, int] 
                   else f"{what}, ENU metres: TODO (sunlit calibrate finds it from point pairs)")
     found.set("camera", "up", [0.0, 0.0, 1.0], "the image's up direction")
     found.set("camera", "transfer", "srgb", "tone curve: srgb, linear, gamma:<g> or a response-curve file")
+
+
+def _has_offset(t: str) -> bool:
+    try:
+        return datetime.fromisoformat(t).tzinfo is not None
+    except ValueError:
+        return False
+
+
+def _times(found: Found, folder: Path) -> list[str]:
+    """Every time the bundle will hold: the panorama's, a video's start, the timestamps CSV's."""
+    times = [found.values.get(("envmap", "captured_at")), found.values.get(("frames", "start"))]
+    csv_path = found.values.get(("frames", "timestamps"))
+    if csv_path:
+        with open(folder / csv_path, newline="", encoding="utf-8-sig") as fh:
+            times += [r["time"] for r in csv.DictReader(fh)]
+    return [t for t in times if t]
 
 
 # ---------------------------------------------------------------- writing
@@ -307,6 +346,9 @@ def init_bundle(folder: Path, *, force: bool = False, **args: Any) -> Found:
     pano = _envmap(found, folder, args)
     stills, size = _frames(found, folder, args, pano)
     _site(found, args, stills)
+    if found.values[("site", "timezone")] is None and all(_has_offset(t) for t in _times(found, folder)):
+        found.missing.pop(found.missing.index(next(m for m in found.missing if m.startswith("[site] timezone"))))
+        found.values.pop(("site", "timezone"))     # every time carries its offset: no zone needed
     _camera(found, args, stills, size)
     _masks(found, folder, size, pano)
     order = {s: i for i, s in enumerate(SECTIONS)}

@@ -11,7 +11,6 @@ memory bandwidth is the limit). Results are the same numbers as
 from __future__ import annotations
 
 import os
-from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -19,10 +18,8 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 PARALLEL_MIN_WORK = 2_000_000   # non-zeros x columns below which one thread is faster than handing out
-_CACHED_SPLITS = 32             # matrices whose row blocks are kept (least recently used dropped)
 
 _pool: ThreadPoolExecutor | None = None
-_splits: OrderedDict[int, tuple] = OrderedDict()   # id -> (matrix, its data, its indices, row blocks)
 
 
 def single_threaded_blas() -> None:
@@ -49,11 +46,10 @@ def _workers() -> int:
 
 def _blocks(matrix: sp.csr_matrix, n: int) -> list[tuple[int, int, sp.csr_matrix]]:
     """Row blocks of ``matrix`` balanced by non-zeros, as views of its arrays (a value changed in
-    place is seen by every block); kept while the matrix keeps the same arrays."""
-    key = id(matrix)
-    hit = _splits.get(key)
-    if hit is not None and hit[0] is matrix and hit[1] is matrix.data and hit[2] is matrix.indices:
-        _splits.move_to_end(key)
+    place is seen by every block); kept on the matrix itself (they go with it) while it keeps the
+    same arrays."""
+    hit = getattr(matrix, "_sunlit_row_blocks", None)
+    if hit is not None and hit[0] == n and hit[1] is matrix.data and hit[2] is matrix.indices:
         return hit[3]
     indptr = matrix.indptr
     bounds = np.searchsorted(indptr, np.linspace(0, matrix.nnz, n + 1)[1:-1])
@@ -66,9 +62,7 @@ def _blocks(matrix: sp.csr_matrix, n: int) -> list[tuple[int, int, sp.csr_matrix
             view.data, view.indices = matrix.data[lo:hi], matrix.indices[lo:hi]
             view.indptr = (indptr[a:b + 1] - lo).astype(indptr.dtype)
             blocks.append((a, b, view))
-    _splits[key] = (matrix, matrix.data, matrix.indices, blocks)   # held: the id is not reused while cached
-    while len(_splits) > _CACHED_SPLITS:
-        _splits.popitem(last=False)
+    matrix._sunlit_row_blocks = (n, matrix.data, matrix.indices, blocks)
     return blocks
 
 

@@ -245,8 +245,8 @@ class Runner:
             rec.recon_mean_levels, rec.recon_std_levels = m, s
         else:
             rec.recon_mean_levels = rec.recon_std_levels = np.nan
-        if not good:
-            return rec, None
+        if not good:              # unreadable: nothing; no estimate yet: the frame as it is (no light to shade with)
+            return rec, codes
         return rec, self.composite(codes, sun, rec.ambient, rec.direct, aligned=aligned, registration=reg)
 
     def composite(self, codes: NDArray, sun: NDArray, ambient: NDArray, direct: NDArray, *,
@@ -356,9 +356,10 @@ def _resume_rows(scene: Scene, out_dir: Path) -> list[dict]:
 
 def _continue_from(est: Estimator, rows: list[dict]) -> None:
     """The estimator's state after the last of a resumed run's rows."""
-    if not rows:
+    known = [r for r in rows if np.all(np.isfinite(_light_of(r)[0]))]
+    if not known:
         return
-    last = rows[-1]
+    last = known[-1]                         # the last row with a light (an unreadable one has none)
     stops = last.get("exposure_stops")
     scale = 2.0 ** stops if isinstance(stops, (int, float)) and not math.isnan(stops) else 1.0
     pa, pd = (x / scale for x in _light_of(last))
@@ -472,7 +473,7 @@ def _run_frames(runner: Runner, out_dir: Path, rows: list[dict], *, composite: b
         for frame, codes, error in frame_source(scene):
             sun = runner.suns[frame.index]
             if frame.index in done:
-                out_codes = None
+                out_codes = codes
                 pa, pd = _light_of(done[frame.index])
                 if composite and codes is not None and np.all(np.isfinite(pa)):
                     out_codes = runner.composite(codes, sun, pa, pd)

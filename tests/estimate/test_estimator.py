@@ -91,3 +91,30 @@ def test_the_record_defines_the_estimate_files_columns(synthetic):
     assert row["frame"] == 4 and row["time"] == "2005-05-27T14:00:00+00:00" and row["status"] == "ok"
     assert row["sun_elevation_deg"] == pytest.approx(40.0) and row["sun_azimuth_deg"] == pytest.approx(180.0)
     assert row["ambient_g"] == rec.ambient[1] and row["exposure_stops"] is None   # not the estimator's to set
+
+
+def test_estimates_file_with_a_last_line_cut_short_reads_the_rest(tmp_path):
+    """A run killed while writing a row leaves half a line: --resume reads the rows before it."""
+    import json
+
+    from sunlit.estimate.record import read_estimates
+
+    good = {"frame": 0, "time": "2005-05-27T13:00:00+02:00", "ambient_r": 0.1, "residual": None}
+    (tmp_path / "estimates.jsonl").write_text(json.dumps(good) + "\n" + '{"frame": 1, "ti')
+    rows = read_estimates(tmp_path)
+    assert len(rows) == 1 and rows[0]["frame"] == 0 and np.isnan(rows[0]["residual"])
+    (tmp_path / "estimates.jsonl").write_text('{"frame": 1, "ti\n' + json.dumps(good) + "\n")
+    with pytest.raises(json.JSONDecodeError):                 # a damaged row in the middle is not skipped
+        read_estimates(tmp_path)
+
+
+def test_a_resumed_run_continues_from_the_last_row_with_a_light(synthetic):
+    from sunlit.pipeline import _continue_from
+
+    est = _estimator(synthetic)
+    rows = [{f"{k}_{c}": v for k, v in (("ambient", 0.2), ("direct", 2.0)) for c in "rgb"},
+            {f"{k}_{c}": np.nan for k in ("ambient", "direct") for c in "rgb"}]   # the last frame unreadable
+    rows[0]["exposure_stops"] = 1.0
+    _continue_from(est, rows)
+    np.testing.assert_allclose(est.state.ambient, 0.1)        # in exposure-normalised units
+    np.testing.assert_allclose(est.state.ratio, 10.0)

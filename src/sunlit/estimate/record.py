@@ -137,8 +137,13 @@ def write_estimates(rows: list[dict], out_dir: Path) -> None:
 def read_estimates(out_dir: Path) -> list[dict]:
     """Rows of ``estimates.jsonl`` (NaN restored where JSON holds null)."""
     rows = []
-    for line in (Path(out_dir) / "estimates.jsonl").read_text().splitlines():
-        if line.strip():
+    lines = [line for line in (Path(out_dir) / "estimates.jsonl").read_text().splitlines() if line.strip()]
+    for n, line in enumerate(lines):
+        try:
             r = json.loads(line)
-            rows.append({k: (np.nan if v is None and k not in ("advice",) else v) for k, v in r.items()})
+        except json.JSONDecodeError:
+            if n == len(lines) - 1:          # a last line cut short (the run was killed while writing it)
+                break
+            raise
+        rows.append({k: (np.nan if v is None and k not in ("advice",) else v) for k, v in r.items()})
     return rows

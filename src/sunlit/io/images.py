@@ -58,9 +58,14 @@ def read_hdr(path: str | Path) -> NDArray[np.float32]:
 def _native_output(into: list[str]) -> Iterator[None]:
     """Hold what a C library writes to the process's stdout and stderr (fds 1, 2) and put its lines in
     ``into``: OpenEXR prints a line per damaged chunk, and a warning, before it raises."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    saved = [os.dup(1), os.dup(2)]
+    for stream in (sys.stdout, sys.stderr):
+        if stream is not None:
+            stream.flush()
+    try:
+        saved = [os.dup(1), os.dup(2)]
+    except OSError:                          # a closed stdout or stderr: nothing to hold back
+        yield
+        return
     with tempfile.TemporaryFile() as held:
         os.dup2(held.fileno(), 1)
         os.dup2(held.fileno(), 2)

@@ -123,14 +123,19 @@ class VideoWriter:
             self._container.mux(packet)
 
     def __exit__(self, exc_type, exc, tb):
+        closed = False
         try:
             if self._stream is not None:
                 for packet in self._stream.encode():
                     self._container.mux(packet)
             self._container.close()
+            closed = True
         finally:
             ctx, self._ctx = self._ctx, None
-            if self._stream is None:
+            if not closed:
+                # the encoder or the disk failed while finishing: no broken file over an earlier good one
+                ctx.__exit__(_NoFrames, _NoFrames(), None)
+            elif self._stream is None:
                 # not one frame: no file (an empty MP4 plays nowhere), and an earlier video stays as it was
                 ctx.__exit__(_NoFrames, _NoFrames(), None)
             elif exc_type is None or issubclass(exc_type, KeyboardInterrupt):
