@@ -322,6 +322,9 @@ def calibrate(camera: Camera, pairs: Pairs, *, fit_fov: bool = False, fit_distor
         fitted += ("k1k2",)
         params = _refine(camera, pairs, np.concatenate([params, camera.distortion[:2]]), fitted, inliers, path)
         inliers, rms = _classify(camera, pairs, params, fitted)
+    if inliers.sum() < MIN_PAIRS:
+        raise InputError(path, "points", f"only {int(inliers.sum())} pairs agree with the refined camera within "
+                         f"{OUTLIER_PX:g} px: at least {MIN_PAIRS} are needed (check the pairs)")
     cam = _camera_of(camera, params, fitted)
     distance = float(np.mean(np.linalg.norm(pairs.xyz[inliers] - cam.position, axis=1)))
     look_at = cam.position + cam.rotation[:, 2] * distance
