@@ -79,6 +79,7 @@ class Envmap:
     heading_deg: float
     diffuse_mask: NDArray[np.bool_] | None
     sun_irradiance: NDArray[np.float64] | None
+    heading_auto: bool = False       # heading_deg = "auto": prepare finds it (and sets heading_deg)
 
     @property
     def height(self) -> int:
@@ -223,14 +224,15 @@ def _envmap(t: dict, f: Path, root: Path, site: Site) -> Envmap:
         raise InputError(path, "envmap.image", "radiance must be non-negative")
     position = expect_vector(_need(t, "position", f, "envmap"), f, "envmap.position")
     captured = _time(_need(t, "captured_at", f, "envmap"), f, "envmap.captured_at", site)
-    heading = float(expect_number(t.get("heading_deg", 0.0), f, "envmap.heading_deg"))
+    auto = t.get("heading_deg") == "auto"
+    heading = 0.0 if auto else float(expect_number(t.get("heading_deg", 0.0), f, "envmap.heading_deg"))
     mask = None
     if "diffuse_mask" in t:
         mask = _mask(root, t["diffuse_mask"], f, "envmap.diffuse_mask", (h, w))
     sun = None
     if "sun_irradiance" in t:
         sun = expect_vector(t["sun_irradiance"], f, "envmap.sun_irradiance", lo=0.0)
-    return Envmap(path, radiance, position, captured, heading, mask, sun)
+    return Envmap(path, radiance, position, captured, heading, mask, sun, heading_auto=auto)
 
 
 def _camera(t: dict, f: Path, root: Path) -> CameraSetup:

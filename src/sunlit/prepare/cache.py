@@ -108,6 +108,8 @@ def _record(prep: Prepared, key: str, seconds: dict[str, float], maps_dir: Path)
         "sun_irradiance_method": prep.sun_irradiance_source,
         "sun_irradiance_spread": prep.info.get("sun_measurement", {}).get("sun_irradiance_spread"),
         "pose_correction": prep.info.get("pose_correction"),
+        "heading_deg": prep.info.get("heading", {}).get("heading_deg"),
+        "heading_uncertainty_deg": prep.info.get("heading", {}).get("heading_uncertainty_deg"),
         "sun_direction_capture": [float(x) for x in prep.sun_dir_capture],
         "seconds": seconds,
         "info": prep.info,

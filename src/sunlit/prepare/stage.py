@@ -13,12 +13,14 @@ from ..conventions import camera_rays, equirect_directions
 from ..geometry import RayCaster
 from ..progress import Steps
 from ..scene import Scene
+from ..solar import sun_direction
 from ..validate import InputError
 from ..transfer import LightTransport, Nodes
 from .albedo import inverse_gi
 from .cache import cache_is_current, cache_key, default_cache_dir, load_prepared, save_prepared
 from .camera_pose import camera_of, refine_camera
 from .capture import CaptureSky, capture_sky, sun_at_capture
+from .heading import HeadingNotFound, find_heading
 from .checks import prepare_warnings
 from .maps import camera_maps, panorama_maps
 from .prepared import Prepared
@@ -38,6 +40,19 @@ def run_prepare(scene: Scene, *, caster: RayCaster | None = None, steps: Steps |
     if caster is None:
         with steps.step("ray-casting scene"):
             caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
+    if envmap.heading_auto:
+        with steps.step("panorama heading"):
+            sun_dir = sun_direction([envmap.captured_at], scene.site.latitude, scene.site.longitude,
+                                    scene.site.elevation_m)[0]
+            try:
+                found = find_heading(envmap, caster, sun_dir)
+            except HeadingNotFound as exc:
+                raise InputError(scene.file, "envmap.heading_deg", f'"auto": {exc}; give the heading in degrees '
+                                 "(the azimuth of the panorama's centre column)") from None
+            envmap.heading_deg = found.heading_deg      # every later step (and stage) uses the found heading
+        heading = dict(found.record(), source="auto")
+    else:
+        heading = {"heading_deg": envmap.heading_deg, "heading_uncertainty_deg": None, "source": "given"}
     camera, pose = scene.camera.camera, None
     if scene.camera.refine_pose:
         with steps.step("camera pose against the first frame"):
@@ -62,6 +77,7 @@ def run_prepare(scene: Scene, *, caster: RayCaster | None = None, steps: Steps |
         cam_maps = camera_maps(caster, envmap, camera, env, cam, cam_node, sun, transfers["camera"], capture, albedo)
     warnings = prepare_warnings(scene, ~env.surface, sun.direction, albedo.sun, cam_maps.from_panorama, pose)
     info = _info(nodes, capture, albedo.sun, warnings, cam_maps.from_panorama, caster, transfers, pose)
+    info["heading"] = heading
     return Prepared(env_maps, cam_maps.maps, nodes, albedo.nodes, capture.node_measured, sun.nodes.astype(np.float32),
                     transfers, capture.sky_bins, capture.sky_bins_seen, sun.direction, albedo.sun.irradiance,
                     albedo.sun.method, info, camera_rotation=camera.rotation, sun_pixels=_sun_pixels(albedo.sun))
@@ -111,6 +127,8 @@ def prepare(scene: Scene, *, cache_dir: Path | None = None, force: bool = False,
     if not force and cache_is_current(cache_dir, key):
         prep = load_prepared(cache_dir)
         scene.camera.camera = camera_of(scene, prep)
+        if scene.envmap.heading_auto:
+            scene.envmap.heading_deg = float(prep.info["heading"]["heading_deg"])
         return prep, True
     steps = Steps(enabled=progress)
     if caster is None:
