@@ -25,7 +25,6 @@ solution to the perspective-n-point problem. ECCV.
 from __future__ import annotations
 
 import csv
-import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -36,7 +35,8 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from .conventions import Camera, make_camera, project
-from .validate import InputError, expect_number
+from .scene import camera_intrinsics, read_scene_file
+from .validate import InputError
 
 MIN_PAIRS = 6
 OUTLIER_PX = 4.0           # a pair further than this from its reprojection (pixels) is an outlier ...
@@ -239,8 +239,9 @@ def _uncertainty(camera: Camera, pairs: Pairs, params: NDArray, fitted: tuple[st
     jac = np.stack([(_residuals(camera, sub, params + np.eye(len(params))[k] * steps[k], fitted) - base) / steps[k]
                     for k in range(len(params))], axis=1)
     cov = max(rms, 0.1) ** 2 * np.linalg.pinv(jac.T @ jac)
-    pos = np.stack([(_camera_of(camera, params + np.eye(len(params))[k] * steps[k], fitted).position
-                     - _camera_of(camera, params, fitted).position) / steps[k] for k in range(len(params))], axis=1)
+    here = _camera_of(camera, params, fitted).position
+    pos = np.stack([(_camera_of(camera, params + np.eye(len(params))[k] * steps[k], fitted).position - here)
+                    / steps[k] for k in range(len(params))], axis=1)
     position_sd = float(np.sqrt(np.max(np.diag(pos @ cov @ pos.T))))
     fov_sd = 0.0
     if "fov" in fitted:
@@ -345,25 +346,13 @@ def scene_camera(scene: Path, *, fit_fov: bool = False) -> tuple[Camera, Path]:
         On a missing file, size, or field of view (``fov_deg`` or ``fx, fy, cx, cy``) when it is not
         fitted.
     """
-    scene = Path(scene)
-    f = scene if scene.suffix == ".toml" and not scene.is_dir() else scene / "scene.toml"
-    if not f.is_file():
-        raise InputError(f, None, "scene file not found")
-    try:
-        cam = tomllib.loads(f.read_text(encoding="utf-8")).get("camera")
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f, None, f"cannot read the scene file: {exc}") from None
+    f, raw = read_scene_file(scene)
+    cam = raw.get("camera")
     if not isinstance(cam, dict):
         raise InputError(f, "camera", "missing [camera] table")
-    size = [int(expect_number(cam.get(k), f, f"camera.{k}", integer=True, positive=True)) for k in ("width", "height")]
-    dist = [float(expect_number(cam.get(k, 0.0), f, f"camera.{k}")) for k in ("k1", "k2", "p1", "p2")]
-    if all(k in cam for k in ("fx", "fy", "cx", "cy")):
-        intr = {k: float(expect_number(cam[k], f, f"camera.{k}")) for k in ("fx", "fy", "cx", "cy")}
-    elif "fov_deg" in cam or fit_fov:
-        intr = {"fov_deg": float(expect_number(cam.get("fov_deg", 60.0), f, "camera.fov_deg", lo=1e-3, hi=179.0))}
-    else:
-        raise InputError(f, "camera.fov_deg", "missing: give fov_deg (or fx, fy, cx, cy), or calibrate with --fit-fov")
-    return make_camera(*size, [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], distortion=dist, **intr), f
+    w, h, intrinsics, dist = camera_intrinsics(cam, f, default_fov_deg=60.0 if fit_fov else None,
+                                               missing_hint=", or calibrate with --fit-fov")
+    return make_camera(w, h, [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], distortion=dist, **intrinsics), f
 
 
 def write_pose(scene_file: Path, calib: Calibration) -> None:

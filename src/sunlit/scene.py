@@ -225,6 +225,8 @@ def _envmap(t: dict, f: Path, root: Path, site: Site) -> Envmap:
     position = expect_vector(_need(t, "position", f, "envmap"), f, "envmap.position")
     captured = _time(_need(t, "captured_at", f, "envmap"), f, "envmap.captured_at", site)
     auto = t.get("heading_deg") == "auto"
+    if isinstance(t.get("heading_deg"), str) and not auto:
+        raise InputError(f, "envmap.heading_deg", f'expected degrees or "auto", got {t["heading_deg"]!r}')
     heading = 0.0 if auto else float(expect_number(t.get("heading_deg", 0.0), f, "envmap.heading_deg"))
     mask = None
     if "diffuse_mask" in t:
@@ -235,12 +237,13 @@ def _envmap(t: dict, f: Path, root: Path, site: Site) -> Envmap:
     return Envmap(path, radiance, position, captured, heading, mask, sun, heading_auto=auto)
 
 
-def _camera(t: dict, f: Path, root: Path) -> CameraSetup:
+def camera_intrinsics(t: dict, f: Path, *, default_fov_deg: float | None = None, missing_hint: str = ""
+                      ) -> tuple[int, int, dict[str, Any], list[float]]:
+    """``[camera]``'s size, intrinsics (``fov_deg`` or ``fx, fy, cx, cy``, as ``make_camera``'s keywords)
+    and distortion ``k1, k2, p1, p2``, checked. ``default_fov_deg``: taken when neither is given
+    (a calibration that fits the field of view); else that is an error, ``missing_hint`` added."""
     w = expect_number(_need(t, "width", f, "camera"), f, "camera.width", integer=True, positive=True)
     h = expect_number(_need(t, "height", f, "camera"), f, "camera.height", integer=True, positive=True)
-    position = expect_vector(_need(t, "position", f, "camera"), f, "camera.position")
-    look_at = expect_vector(_need(t, "look_at", f, "camera"), f, "camera.look_at")
-    up = expect_vector(t.get("up", [0.0, 0.0, 1.0]), f, "camera.up")
     has_fov = "fov_deg" in t
     intr = [k for k in ("fx", "fy", "cx", "cy") if k in t]
     if has_fov and intr:
@@ -251,11 +254,21 @@ def _camera(t: dict, f: Path, root: Path) -> CameraSetup:
     elif len(intr) == 4:
         for k in intr:
             kwargs[k] = expect_number(t[k], f, f"camera.{k}", positive=k in ("fx", "fy"))
+    elif not intr and default_fov_deg is not None:
+        kwargs["fov_deg"] = default_fov_deg
     else:
         missing = [k for k in ("fx", "fy", "cx", "cy") if k not in t]
         raise InputError(f, "camera.fov_deg" if not intr else f"camera.{missing[0]}",
-                         "missing: give fov_deg or all of fx, fy, cx, cy")
+                         "missing: give fov_deg or all of fx, fy, cx, cy" + missing_hint)
     dist = [float(expect_number(t.get(k, 0.0), f, f"camera.{k}")) for k in ("k1", "k2", "p1", "p2")]
+    return int(w), int(h), kwargs, dist
+
+
+def _camera(t: dict, f: Path, root: Path) -> CameraSetup:
+    w, h, kwargs, dist = camera_intrinsics(t, f)
+    position = expect_vector(_need(t, "position", f, "camera"), f, "camera.position")
+    look_at = expect_vector(_need(t, "look_at", f, "camera"), f, "camera.look_at")
+    up = expect_vector(t.get("up", [0.0, 0.0, 1.0]), f, "camera.up")
     try:
         camera = make_camera(w, h, position, look_at, up, distortion=dist, **kwargs)
     except ValueError as exc:
@@ -408,6 +421,32 @@ def _probes(t: dict, f: Path) -> dict[str, Any]:
     return out
 
 
+def read_scene_file(path: str | Path) -> tuple[Path, dict[str, Any]]:
+    """The scene file of ``path`` (a bundle folder or the ``.toml`` itself) and its TOML, not yet
+    validated.
+
+    Raises
+    ------
+    InputError
+        When the file is missing, not UTF-8 or not TOML.
+    """
+    path = Path(path)
+    f = path if (path.suffix == ".toml" and not path.is_dir()) else path / SCENE_FILE
+    if not f.is_file():
+        raise InputError(f, None, "scene file not found")
+    data = f.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:      # TOML is UTF-8 (a Latin-1 or Windows-1252 editor writes otherwise)
+        line = data[:exc.start].count(b"\n") + 1
+        raise InputError(f, None, f"not UTF-8 (TOML files must be): byte 0x{data[exc.start]:02x} on line {line}; "
+                         "save the file as UTF-8") from None
+    try:
+        return f, tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f, None, f"invalid TOML: {exc}") from None
+
+
 def load_scene(path: str | Path) -> Scene:
     """Parse and validate a scene bundle.
 
@@ -420,22 +459,8 @@ def load_scene(path: str | Path) -> Scene:
     InputError
         For any problem, naming the file and key (SPEC §4).
     """
-    path = Path(path)
-    f = path if (path.suffix == ".toml" and not path.is_dir()) else path / SCENE_FILE
-    if not f.is_file():
-        raise InputError(f, None, "scene file not found")
+    f, raw = read_scene_file(path)
     root = f.parent.resolve()
-    data = f.read_bytes()
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:      # TOML is UTF-8 (a Latin-1 or Windows-1252 editor writes otherwise)
-        line = data[:exc.start].count(b"\n") + 1
-        raise InputError(f, None, f"not UTF-8 (TOML files must be): byte 0x{data[exc.start]:02x} on line {line}; "
-                         "save the file as UTF-8") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f, None, f"invalid TOML: {exc}") from None
     reject_unknown(raw, set(SECTIONS), f, "")
     for sec in REQUIRED_SECTIONS:
         if sec not in raw:
