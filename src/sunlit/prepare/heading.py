@@ -84,24 +84,19 @@ def sky_start(envmap: Envmap, caster: RayCaster, sun_dir: NDArray) -> float | No
     return float((az_sun - az_seen + 180.0) % 360.0 - 180.0)
 
 
-def shadow_contrast(envmap: Envmap, caster: RayCaster, sun_dir: NDArray, heading_deg: float) -> float:
+def shadow_contrast(envmap: Envmap, caster: RayCaster, sun_dir: NDArray, heading_deg: float,
+                    shared: tuple[NDArray, NDArray] | None = None) -> float:
     """The score of a heading: the median step of log luminance from predicted-shadowed to
-    predicted-lit pixels inside tiles on one plane, weighted by the smaller class's count."""
-    h, w = envmap.radiance.shape[:2]
-    v = view_hits(caster, envmap.position, equirect_directions(h, heading_deg))
-    lit = np.zeros((h, w), bool)
-    lit[v.surface] = sun_visibility(caster, v.points, v.normals, sun_dir) > tol.sunlit
-    log_lum = np.log(np.maximum(envmap.radiance @ np.array([0.2126, 0.7152, 0.0722]), tol.tiny))
-    size = max(2, h // TILE_ROWS)
-    rows, cols = np.mgrid[0:h, 0:w]
-    n = np.zeros((h, w, 3))
-    n[v.surface] = v.normals
-    plane = np.round(n * 2.0).astype(np.int64) + 2                    # normals quantised: one key per plane
-    key = ((rows // size) * (w // size + 1) + cols // size) * 125 + plane[..., 0] * 25 + plane[..., 1] * 5 \
-        + plane[..., 2]
-    keys, values, classes = key[v.surface], log_lum[v.surface], lit[v.surface]
+    predicted-lit pixels inside tiles on one plane, weighted by the smaller class's count.
+    ``shared``: the panorama's log luminance and each pixel's tile (:func:`_tiled_log_luminance`),
+    when a scan already has them."""
+    log_lum, tile = shared if shared is not None else _tiled_log_luminance(envmap)
+    v = view_hits(caster, envmap.position, equirect_directions(envmap.height, heading_deg))
+    lit = sun_visibility(caster, v.points, v.normals, sun_dir) > tol.sunlit
+    plane = np.round(v.normals * 2.0).astype(np.int64) + 2          # normals quantised: one key per plane
+    keys = tile[v.surface] * 125 + plane[:, 0] * 25 + plane[:, 1] * 5 + plane[:, 2]
     order = np.argsort(keys, kind="stable")
-    keys, values, classes = keys[order], values[order], classes[order]
+    keys, values, classes = keys[order], log_lum[v.surface][order], lit[order]
     starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
     total = weight = 0.0
     for a, b in zip(starts, np.r_[starts[1:], len(keys)]):
@@ -113,6 +108,16 @@ def shadow_contrast(envmap: Envmap, caster: RayCaster, sun_dir: NDArray, heading
     return total / weight if weight else -np.inf
 
 
+def _tiled_log_luminance(envmap: Envmap) -> tuple[NDArray, NDArray]:
+    """The panorama's log luminance (H, W) and each pixel's tile index (H, W): what every candidate
+    heading of a scan shares."""
+    h, w = envmap.radiance.shape[:2]
+    log_lum = np.log(np.maximum(envmap.radiance @ np.array([0.2126, 0.7152, 0.0722]), tol.tiny))
+    size = max(2, h // TILE_ROWS)
+    rows, cols = np.mgrid[0:h, 0:w]
+    return log_lum, (rows // size) * (w // size + 1) + cols // size
+
+
 def find_heading(envmap: Envmap, caster: RayCaster, sun_dir: NDArray) -> Heading:
     """The panorama's heading (see the module's text). ``sun_dir``: the solar model's at capture."""
     start = sky_start(envmap, caster, sun_dir)
@@ -120,10 +125,11 @@ def find_heading(envmap: Envmap, caster: RayCaster, sun_dir: NDArray) -> Heading
         coarse = np.arange(-180.0, 180.0, COARSE_STEP_DEG)
     else:
         coarse = start + np.arange(-COARSE_SPAN_DEG, COARSE_SPAN_DEG + 1e-9, COARSE_STEP_DEG)
-    scores = np.array([shadow_contrast(envmap, caster, sun_dir, h) for h in coarse])
+    shared = _tiled_log_luminance(envmap)
+    scores = np.array([shadow_contrast(envmap, caster, sun_dir, h, shared) for h in coarse])
     best = float(coarse[int(np.argmax(scores))])
     fine = best + np.arange(-1.5 * COARSE_STEP_DEG, 1.5 * COARSE_STEP_DEG + 1e-9, FINE_STEP_DEG)
-    fine_scores = np.array([shadow_contrast(envmap, caster, sun_dir, h) for h in fine])
+    fine_scores = np.array([shadow_contrast(envmap, caster, sun_dir, h, shared) for h in fine])
     k = int(np.argmax(fine_scores))
     if not np.isfinite(fine_scores[k]):
         raise HeadingNotFound("the panorama shows no surface with both sun and shadow on it at any heading")
