@@ -158,9 +158,11 @@ def _extent(path: Path) -> float:
     return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))) if len(v) else 0.0
 
 
-def _envmap(found: Found, folder: Path, args: dict) -> Path | None:
-    panos = [p for p in _files(folder, HDR_SUFFIXES) if _is_panorama(p)]
-    pano = folder / args["panorama"] if args.get("panorama") else (panos[0] if panos else None)
+def _envmap(found: Found, folder: Path, args: dict) -> tuple[Path | None, tuple[int, int] | None]:
+    """The [envmap] keys; the panorama and its size (``--panorama``, else the first 2:1 HDR image)."""
+    sizes = {p: _hdr_size(p) for p in ([folder / args["panorama"]] if args.get("panorama")
+                                       else _files(folder, HDR_SUFFIXES))}
+    pano = next((p for p, size in sizes.items() if args.get("panorama") or (size and size[0] == 2 * size[1])), None)
     found.set("envmap", "image", _rel(folder, pano) if pano else None,
               "the HDR panorama, equirectangular 2:1" if pano else "the HDR panorama (EXR): TODO (sunlit hdr makes one)")
     found.set("envmap", "position", args.get("envmap_position"),
@@ -169,22 +171,19 @@ def _envmap(found: Found, folder: Path, args: dict) -> Path | None:
     found.set("envmap", "captured_at", args.get("captured_at"),
               "when the panorama was taken" if args.get("captured_at")
               else "when the panorama was taken, ISO 8601: TODO (--captured-at)")
-    return pano
+    return pano, sizes.get(pano)
 
 
-def _is_panorama(p: Path) -> bool:
+def _hdr_size(p: Path) -> tuple[int, int] | None:
+    """(width, height) of an HDR image; None when it cannot be read."""
     try:
         h, w = read_hdr(p).shape[:2]
     except ValueError:
-        return False
-    return w == 2 * h
+        return None
+    return w, h
 
 
-def _masks(found: Found, folder: Path, camera_size: tuple[int, int] | None, pano: Path | None) -> None:
-    pano_size = None
-    if pano is not None:
-        h, w = read_hdr(pano).shape[:2]
-        pano_size = (w, h)
+def _masks(found: Found, folder: Path, camera_size: tuple[int, int] | None, pano_size: tuple[int, int] | None) -> None:
     for m in _files(folder, (".png",)):
         if "mask" not in m.stem.lower() and "diffuse" not in m.stem.lower():
             continue
@@ -343,14 +342,14 @@ def init_bundle(folder: Path, *, force: bool = False, **args: Any) -> Found:
         raise InputError(target, None, "exists: sunlit init does not overwrite it (--force to replace it)")
     found = Found()
     objects = _geometry(found, folder, args)
-    pano = _envmap(found, folder, args)
+    pano, pano_size = _envmap(found, folder, args)
     stills, size = _frames(found, folder, args, pano)
     _site(found, args, stills)
     if found.values[("site", "timezone")] is None and all(_has_offset(t) for t in _times(found, folder)):
         found.missing.pop(found.missing.index(next(m for m in found.missing if m.startswith("[site] timezone"))))
         found.values.pop(("site", "timezone"))     # every time carries its offset: no zone needed
     _camera(found, args, stills, size)
-    _masks(found, folder, size, pano)
+    _masks(found, folder, size, pano_size)
     order = {s: i for i, s in enumerate(SECTIONS)}
     found.values = dict(sorted(found.values.items(), key=lambda kv: order[kv[0][0]]))
     found.missing.sort(key=lambda m: order.get(m[1:].split("]")[0], len(order)))

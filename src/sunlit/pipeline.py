@@ -223,7 +223,7 @@ class Runner:
         compositor reads their sets)."""
         state = self.sun.at(sun_dir)
         comp = self.compositor
-        if comp is not None and (comp.sun_dir is None or comp.sun_dir is not state.sun_dir):
+        if comp is not None and comp.sun_dir is not state.sun_dir:     # a new state, or a new compositor (None)
             if state.nodes is None:                  # objects placed after the state was made
                 state = self.sun.at(sun_dir, force=True)
             self.probes.update_sun(state)
