@@ -144,11 +144,11 @@ def read_pairs(path: Path, camera: Camera) -> Pairs:
     if not np.all(np.isfinite(values)):
         raise InputError(path, "points", f"row {int(np.argmax(~np.isfinite(values).all(axis=1)))}: not finite")
     pairs = Pairs(values[:, :2], values[:, 2:], np.arange(len(values)))
-    _check_pairs(pairs, camera, path)
+    check_pairs(pairs, camera, path)
     return pairs
 
 
-def _check_pairs(pairs: Pairs, camera: Camera, path: Path) -> None:
+def check_pairs(pairs: Pairs, camera: Camera, path: Path) -> None:
     n = len(pairs.uv)
     if n < MIN_PAIRS:
         raise InputError(path, "points", f"{n} pair(s): at least {MIN_PAIRS} are needed to fix a camera")

@@ -3,6 +3,7 @@
 - :mod:`.controls`: the side panel's widgets (the ``[estimation]`` knobs made from the options schema),
 - :mod:`.scene3d`: the 3D scene (geometry, frustum, sun, probes, object gizmos),
 - :mod:`.panels`: the pictures and texts shown,
+- :mod:`.calibrate_panel`: the Calibrate folder (2D-3D pairs clicked, the camera solved, the residuals),
 - :mod:`.worker`: the job queue, the playback and the background sweep.
 
 One worker thread does all the computing, in order, so the page never sees a
@@ -31,6 +32,7 @@ import viser
 from ..pipeline import Runner, frame_reader, read_estimates, sun_at
 from ..scene import Scene
 from ..validate import InputError
+from .calibrate_panel import CalibratePanel
 from .controls import Actions, Controls
 from .panels import envmap_picture, files_text, frame_picture, placement_text, status_text
 from .scene3d import Scene3D
@@ -96,6 +98,9 @@ class Viewer:
                                  files=files_text(scene, self.runner))
         self.view3d = Scene3D(self.server, scene, self.runner, on_moved=self._gizmo_moved,
                               show_probes=bool(self.controls.show_probes.value))
+        self.calibration = CalibratePanel(self.server, scene.camera.camera, self.runner.caster, self.view3d.frustum,
+                                          scene.file, show_on_frustum=self.view3d.show_frame,
+                                          marker_m=self.view3d.radius * 0.012)
         self.knobs = self.controls.knobs           # label (the scene.toml key) -> widget
         self.placement = self.controls.placement
         self.gizmos = self.view3d.gizmos
@@ -218,7 +223,7 @@ class Viewer:
             return
         img = frame_picture(self.scene, self.current, bool(self.controls.show_samples.value))
         self.controls.composite_image.image = img
-        self.view3d.show_frame(img)
+        self.calibration.show_frame(self.current["codes"], img)   # the frustum: img, or the pairs while picking
 
     def _show_plot(self) -> None:
         k = self.current["index"] if self.current is not None else None
