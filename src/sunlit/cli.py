@@ -1,4 +1,4 @@
-"""Command line: ``sunlit prepare|estimate|run|view|eval|demo|bench|calibrate|init``.
+"""Command line: ``sunlit prepare|estimate|run|view|eval|demo|bench|calibrate|hdr|init``.
 
 Exit codes: 0 success, 2 bad input (one line naming the file and key, no
 traceback), 1 internal error.
@@ -16,6 +16,7 @@ from pathlib import Path
 from . import __version__
 from .bench import bench_estimate, bench_prepare, bench_run
 from .calibrate import calibrate, read_pairs, scene_camera, write_pose
+from .hdr import make_hdr, parse_exposures
 from .evaluate import run_eval, summary_lines
 from .init import init_bundle
 from .linalg import single_threaded_blas
@@ -167,6 +168,30 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_hdr(args: argparse.Namespace) -> int:
+    exposures = parse_exposures(args.exposures) if args.exposures else None
+    report = make_hdr(Path(args.out), [Path(p) for p in args.images], exposures, align=not args.no_align)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    shots = report["shots"]
+    print(f"wrote {report['out']} ({report['width']}x{report['height']}, linear, in the frame of "
+          f"{report['reference']}) from {len(shots)} shots")
+    for s in shots:
+        moved = "not registered: kept its neighbour's shift" if not s["registered"] else \
+            f"moved {s['shift_px'][0]:+.2f}, {s['shift_px'][1]:+.2f} px"
+        dev = s["median_log_deviation"]
+        print(f"  {Path(s['file']).name}: {s['exposure_s']:.6g} s, {moved}, " + (
+            "no usable pixel (clipped or black throughout)" if dev is None
+            else f"median deviation from the merge {100 * dev:.1f} %"))
+    if report["clipped_pixels"]:
+        print(f"  {report['clipped_pixels']} pixels clipped in every shot (the sun?): set to the peak "
+              f"{report['clipped_value']:.4g} so prepare treats them as clipped; mask in {report['clipped_mask']}")
+    if report["dark_pixels"]:
+        print(f"  {report['dark_pixels']} pixels black in every shot: taken from the longest, noisy")
+    return 0
+
+
 def _vector(text: str) -> list[float]:
     """``X,Y,Z`` of a flag as three numbers (argparse reports a bad one as exit 2)."""
     parts = [float(x) for x in text.split(",")]
@@ -216,6 +241,19 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
     sc.add_argument("--json", action="store_true", help="print one JSON object (position, look_at, up, fov_deg, "
                     "rms_px, inliers, outliers)")
     sc.set_defaults(func=cmd_calibrate)
+
+
+def _add_hdr(sub: argparse._SubParsersAction) -> None:
+    sh = sub.add_parser("hdr", help="a linear HDR panorama (EXR) from bracketed 8-bit shots: camera response "
+                        "recovered, hand-held shots aligned, pixels clipped in every shot flagged")
+    sh.add_argument("out", metavar="OUT.exr", help="the EXR to write (the clipped pixels' mask goes beside it, "
+                    "OUT_clipped.png)")
+    sh.add_argument("images", nargs="+", metavar="IMAGE", help="the shots, JPEG or PNG, 8-bit, any order")
+    sh.add_argument("--exposures", metavar="T1,T2,...", help="exposure times in seconds, in the images' order "
+                    "(numbers or fractions like 1/250; default: each image's EXIF ExposureTime)")
+    sh.add_argument("--no-align", action="store_true", help="the shots are already aligned (a tripod)")
+    sh.add_argument("--json", action="store_true", help="print one JSON object (shots, shifts, response, clipped)")
+    sh.set_defaults(func=cmd_hdr)
 
 
 def _add_init(sub: argparse._SubParsersAction) -> None:
@@ -285,6 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     sv.set_defaults(func=cmd_view)
 
     _add_calibrate(sub)
+    _add_hdr(sub)
     _add_init(sub)
 
     sd = sub.add_parser("demo", help="prepare and run the bundled sample scene end to end (statue composited into "
