@@ -245,6 +245,18 @@ def test_composite_metrics_against_closed_form_psnr(tmp_path, rng):
     assert m["median"]["min_psnr_region"] == pytest.approx(36.08960378211985, abs=1e-9)
     assert composite_metrics(scene, tmp_path / "out", {}) is None
     assert composite_metrics(scene, tmp_path / "elsewhere", {"composites": ["truth.png"]}) is None
+    # the error split: an object over [10:14, 10:14] whose outline runs through row 10 (half covered)
+    coverage = np.zeros((32, 32))
+    coverage[10:14, 10:14] = 1.0
+    coverage[10, 10:14] = 0.5
+    split = composite_metrics(scene, tmp_path / "out", {"composites": ["truth.png"]}, coverage)["error_split"]
+    silhouette = 3 * 6                                  # rows 9..11, columns 9..14
+    obj = 2 * 4                                         # rows 12..13, columns 10..13
+    shadow = 164 - silhouette - obj                     # the rest of the changed region
+    assert {k: v["pixels"] for k, v in split.items()} == {"object": obj, "silhouette": silhouette,
+                                                          "shadow": shadow, "elsewhere": 1024 - 164}
+    for k, v in split.items():                          # 4 levels everywhere: the shares are pixel shares
+        assert v["rms_levels"] == pytest.approx(4.0) and v["share"] == pytest.approx(v["pixels"] / 1024)
 
 
 def test_summary_lines_format_the_medians():

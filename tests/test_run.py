@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
-from sunlit.evaluate import composite_metrics
+from sunlit.evaluate import composite_metrics, object_coverage
 from sunlit.io.images import read_ldr_codes
 from sunlit.io.video import probe_video
 from sunlit.pipeline import Runner, composite_path, run_run
@@ -27,16 +27,23 @@ def run_out(courtyard, cache, tmp_path_factory):
 def test_composites_match_the_path_tracer(courtyard, run_out):
     out, rows = run_out
     truth = json.loads((courtyard / "truth.json").read_text())
-    m = composite_metrics(load_scene(courtyard), out, truth)
+    scene = load_scene(courtyard)
+    m = composite_metrics(scene, out, truth, object_coverage(scene))
     med = m["median"]
     print(f"composite, changed region: PSNR {med['sunlit']['psnr_region']:.2f} dB "
           f"(do nothing {med['baseline']['psnr_region']:.2f} dB), SSIM {med['sunlit']['ssim_region']:.4f} "
           f"({med['baseline']['ssim_region']:.4f}); worst frame {med['min_psnr_region']:.2f} dB; "
           f"frame PSNR {med['sunlit']['psnr_frame']:.2f} ({med['baseline']['psnr_frame']:.2f}) dB")
+    split = m["error_split"]
+    print("squared error by region: " + "; ".join(f"{k} {v['share']:.0%} (RMS {v['rms_levels']:.2f} levels)"
+                                                   for k, v in split.items()))
     assert m["frames"] == 36
-    assert med["sunlit"]["psnr_region"] >= 30.0
+    # issue #17's bars (measured: 43.4 dB, worst 38.6 dB, object interior 4.77 levels; the truth's own
+    # Monte Carlo noise on the statue is ~2.4 levels RMS, against a 16384-sample render of frame 18)
+    assert med["sunlit"]["psnr_region"] >= 38.0
+    assert med["min_psnr_region"] >= 35.0          # cloud and car frames included
+    assert split["object"]["rms_levels"] <= 5.0
     assert med["sunlit"]["psnr_region"] >= med["baseline"]["psnr_region"] + 10.0
-    assert med["min_psnr_region"] >= 30.0          # cloud and car frames included
     assert med["sunlit"]["ssim_region"] > med["baseline"]["ssim_region"]
 
 

@@ -3,8 +3,7 @@
 import numpy as np
 
 from sunlit.io.meshes import Mesh
-from sunlit.shade import ambient_occlusion, place_objects, rotation_matrix
-from sunlit.geometry import RayCaster
+from sunlit.shade import place_objects, rotation_matrix
 
 
 def test_rotation_is_about_world_x_then_y_then_z():
@@ -49,14 +48,6 @@ def test_vertex_normals_are_smooth_where_shared_and_sharp_where_not():
     n = Mesh(np.asarray(s.vertices), np.asarray(s.faces)).vertex_normals()
     radial = s.vertices / np.linalg.norm(s.vertices, axis=1, keepdims=True)
     assert np.min(np.einsum("ij,ij->i", n, radial)) > 0.999
-
-
-def test_ambient_occlusion_of_a_point_under_a_wide_roof_and_in_the_open():
-    roof = Mesh(np.array([[-50, -50, 1], [50, -50, 1], [50, 50, 1], [-50, 50, 1]], float),
-                np.array([[0, 1, 2], [0, 2, 3]]))
-    caster = RayCaster(roof.vertices, roof.faces)
-    ao = ambient_occlusion(caster, np.array([[0, 0, 0.0], [0, 0, 2.0]]), np.array([[0, 0, 1.0], [0, 0, 1.0]]))
-    assert ao[0] < 0.01 and ao[1] > 0.99
 
 
 def test_relit_panorama_is_linear_in_the_light_and_keeps_the_capture(courtyard):

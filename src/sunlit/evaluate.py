@@ -141,13 +141,63 @@ def changed_region(truth_composite: np.ndarray, plain: np.ndarray) -> np.ndarray
     return cv2.dilate(diff.astype(np.uint8), kernel).astype(bool)
 
 
-def composite_metrics(scene: Scene, out_dir: Path, truth: dict) -> dict[str, Any] | None:
+SPLIT_REGIONS = ("object", "silhouette", "shadow", "elsewhere")
+
+
+def object_coverage(scene: Scene) -> np.ndarray | None:
+    """How much of each camera pixel the placed objects cover, (H, W) in [0, 1], real geometry in front
+    of them taken into account (the compositor's own camera samples: 4x4 in edge pixels); None without
+    objects. Geometry only, no shading: the regions of :func:`error_regions` come from it."""
+    from .geometry import RayCaster
+    from .shade import object_samples, place_objects
+
+    placed = place_objects(scene.objects)
+    if placed is None:
+        return None
+    cam = scene.camera.camera
+    sv, sf = scene.mesh.vertices, scene.mesh.faces
+    combined = RayCaster(np.concatenate([sv, placed.mesh.vertices]), np.concatenate([sf, placed.mesh.faces + len(sv)]))
+    return object_samples(cam, combined, len(sf), placed).coverage.reshape(cam.height, cam.width)
+
+
+def error_regions(coverage: np.ndarray, changed: np.ndarray) -> dict[str, np.ndarray]:
+    """The four disjoint regions a composite's error is split over, each (H, W) bool:
+
+    - ``silhouette``: the pixels an object's outline crosses (coverage strictly between 0 and 1) and
+      their 8 neighbours, where edge filtering decides;
+    - ``object``: the rest of the object's pixels (fully covered), its shading;
+    - ``shadow``: the rest of the changed region (SPEC §9), the object's effect on the scene: its
+      shadow, the sky and bounce light it takes away, the light it sends back;
+    - ``elsewhere``: every other pixel (what should have stayed the input frame).
+    """
+    import cv2
+
+    edge = (coverage > 0) & (coverage < 1)
+    silhouette = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    obj = (coverage > 0) & ~silhouette
+    shadow = changed & ~silhouette & ~obj
+    return {"object": obj, "silhouette": silhouette, "shadow": shadow, "elsewhere": ~(obj | silhouette | shadow)}
+
+
+def error_split(sse: dict[str, float], pixels: dict[str, int]) -> dict[str, dict[str, float | int | None]]:
+    """Per region, pooled over frames: its share of the squared error, its RMS (8-bit levels), its pixels."""
+    total = sum(sse.values())
+    return {k: {"share": sse[k] / total if total > 0 else 0.0,
+                "rms_levels": float(np.sqrt(sse[k] / (3 * pixels[k]))) if pixels[k] else None,
+                "pixels": int(pixels[k])} for k in SPLIT_REGIONS}
+
+
+def composite_metrics(scene: Scene, out_dir: Path, truth: dict, coverage: np.ndarray | None = None
+                      ) -> dict[str, Any] | None:
     """PSNR and SSIM of ``DIR/composite/NNNN.png`` against the truth composites, over the frame and the
-    changed region, and the same for the do-nothing baseline (the plain frame)."""
+    changed region, and the same for the do-nothing baseline (the plain frame); with the objects'
+    ``coverage`` (:func:`object_coverage`) the squared error split over :func:`error_regions`."""
     files = truth.get("composites")
     if not files:
         return None
     per_frame = []
+    sse = dict.fromkeys(SPLIT_REGIONS, 0.0)
+    counts = dict.fromkeys(SPLIT_REGIONS, 0)
     for i, (rel, frame) in enumerate(zip(files, scene.frames.frames)):
         ours_path = composite_path(out_dir, i)
         if not ours_path.is_file() or frame.file is None:
@@ -162,6 +212,11 @@ def composite_metrics(scene: Scene, out_dir: Path, truth: dict) -> dict[str, Any
             rec[name] = {"psnr_frame": psnr(img, t), "ssim_frame": float(smap.mean()),
                          "psnr_region": psnr(img, t, region) if region.any() else None,
                          "ssim_region": float(smap[region].mean()) if region.any() else None}
+        if coverage is not None:
+            sq = ((ours - t) ** 2).sum(axis=2)
+            for name, where in error_regions(coverage, region).items():
+                sse[name] += float(sq[where].sum())
+                counts[name] += int(where.sum())
         per_frame.append(rec)
     if not per_frame:
         return None
@@ -172,7 +227,10 @@ def composite_metrics(scene: Scene, out_dir: Path, truth: dict) -> dict[str, Any
     summary = {who: {k: med(who, k) for k in ("psnr_frame", "ssim_frame", "psnr_region", "ssim_region")}
                for who in ("sunlit", "baseline")}
     summary["min_psnr_region"] = float(np.nanmin([r["sunlit"]["psnr_region"] or np.nan for r in per_frame]))
-    return {"frames": len(per_frame), "median": summary, "per_frame": per_frame}
+    out = {"frames": len(per_frame), "median": summary, "per_frame": per_frame}
+    if coverage is not None:
+        out["error_split"] = error_split(sse, counts)
+    return out
 
 
 def run_eval(scene: Scene, out_dir: Path, *, cache_dir: Path | None = None, model: str | None = None,
@@ -195,7 +253,7 @@ def run_eval(scene: Scene, out_dir: Path, *, cache_dir: Path | None = None, mode
     prep, _ = prepare(scene, cache_dir=cache_dir, progress=progress)
     result = {"scene": str(scene.root), "light": light_metrics(rows, truth.get("frames", [])),
               "albedo": albedo_metrics(scene, prep, truth)}
-    comp = composite_metrics(scene, out_dir, truth)
+    comp = composite_metrics(scene, out_dir, truth, object_coverage(scene) if truth.get("composites") else None)
     if comp is not None:
         result["composite"] = comp
     write_text(out_dir / "eval.json", json.dumps(result, indent=1) + "\n")
@@ -232,4 +290,8 @@ def summary_lines(result: dict) -> list[str]:
                      f"SSIM {m['sunlit']['ssim_region']:.4f} ({m['baseline']['ssim_region']:.4f}); whole frame PSNR "
                      f"{m['sunlit']['psnr_frame']:.2f} dB ({m['baseline']['psnr_frame']:.2f} dB); "
                      f"worst frame's region {m['min_psnr_region']:.2f} dB")
+        split = comp.get("error_split")
+        if split:
+            lines.append("  squared error by region (share, RMS levels): " + "; ".join(
+                f"{k} {v['share']:.0%}, {v['rms_levels']:.2f}" for k, v in split.items() if v["rms_levels"] is not None))
     return lines

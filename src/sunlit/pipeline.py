@@ -191,7 +191,7 @@ class Runner:
         with self.steps.step("objects: pixels, occlusion"):
             self.compositor = Compositor(scene.camera.camera, self.prep.camera, self.prep.nodes, self.caster,
                                          self.placed, self.probes, capture_ratio=self.light.capture_ratio(),
-                                         seed=scene.prepare.seed)
+                                         node_albedo=self.prep.node_albedo, seed=scene.prepare.seed)
         self.placement_warnings += unseen_object_warnings(self.placed, scene.camera.camera, self.compositor.coverage)
         self.sun.nodes = True
 

@@ -39,13 +39,15 @@ from .io.images import ToneCurve
 from .io.meshes import Mesh
 from .lighting import LinearLight, SunState
 from .linalg import matmul
+from .object_light import SMOOTH_RADIUS, HemisphereRays, ObjectLight, gather_rays, smoothing_matrix
 from .prepare import ViewMaps
 from .probes import Probes
 from .tolerances import tol
 from .transfer import Nodes, sky_bin_index, upper_bins
 
-EDGE_SAMPLES = 4            # per axis: 4x4 samples in edge pixels
-AO_RAYS = 64
+EDGE_SAMPLES = 4            # per axis: 4x4 samples in edge pixels (the silhouette, creases, parts overlapping)
+CREASE_DEG = 30.0           # an object's face normal turning by more than this to the next pixel's is a crease
+DEPTH_STEP = 0.05           # ... and its depth jumping by more than this share of itself, an overlap
 CONTACT_RAYS = 64
 CONTACT_REACH = 1.5         # contact occlusion is cast for points within this many object radii
 CONTACT_ALBEDO_GROUPS = 3   # objects with at most this many albedos fold their contact light per albedo
@@ -82,6 +84,8 @@ class PlacedObjects:
     object_of_face : (F,) int64
     bounds : (2, 3) float64
         Axis-aligned box of all objects.
+    face_roughness, face_metallic : (F,) float64
+        glTF metallic-roughness per face; roughness NaN where the object is Lambertian.
     """
 
     mesh: Mesh
@@ -90,6 +94,8 @@ class PlacedObjects:
     object_of_face: NDArray[np.int64]
     bounds: NDArray[np.float64]
     per_object_bounds: list[NDArray[np.float64]] = field(default_factory=list)
+    face_roughness: NDArray[np.float64] | None = None
+    face_metallic: NDArray[np.float64] | None = None
 
     @property
     def centre(self) -> NDArray[np.float64]:
@@ -132,8 +138,11 @@ def place_objects(objects: list, overrides: dict[int, dict] | None = None) -> Pl
         boxes.append(np.stack([v.min(axis=0), v.max(axis=0)]))
         off += len(v)
     v = np.concatenate(verts)
+    owner_of = np.concatenate(owner)
+    rough = np.array([np.nan if getattr(o, "roughness", None) is None else o.roughness for o in objects])[owner_of]
+    metal = np.array([getattr(o, "metallic", 0.0) for o in objects], np.float64)[owner_of]
     return PlacedObjects(Mesh(v, np.concatenate(faces)), np.concatenate(normals), np.concatenate(albedo),
-                         np.concatenate(owner), np.stack([v.min(axis=0), v.max(axis=0)]), boxes)
+                         owner_of, np.stack([v.min(axis=0), v.max(axis=0)]), boxes, rough, metal)
 
 
 def placement_warnings(placed: PlacedObjects, scene_caster: RayCaster, probe_bounds: NDArray | None) -> list[str]:
@@ -228,7 +237,7 @@ def object_samples(camera: Camera, combined: RayCaster, n_scene_faces: int, plac
     grid = on_obj.reshape(uu.shape)
     g8 = grid.astype(np.uint8)
     kernel = np.ones((3, 3), np.uint8)
-    edge = (cv2.dilate(g8, kernel) != cv2.erode(g8, kernel))
+    edge = (cv2.dilate(g8, kernel) != cv2.erode(g8, kernel)) | _inner_edges(centre_hit, grid, placed, n_scene_faces)
     interior = grid & ~edge
     # interior: the centre sample; edges: EDGE_SAMPLES^2 stratified samples
     sub = _sample_grid(EDGE_SAMPLES)
@@ -249,18 +258,45 @@ def object_samples(camera: Camera, combined: RayCaster, n_scene_faces: int, plac
     tri = np.concatenate([hit_i["triangle"], hit_e["triangle"]]) - n_scene_faces
     bary = np.concatenate([hit_i["bary"], hit_e["bary"]]).astype(np.float64)
     pos = np.concatenate([hit_i["pos"], hit_e["pos"]])
+    np.add.at(coverage, pixel, weight)
+    return ObjectSamples(pixel, weight, pos, shading_normals(camera, placed, tri, bary, pos),
+                         placed.face_albedo[tri], coverage, np.flatnonzero(coverage > 0))
+
+
+def shading_normals(camera: Camera, placed: PlacedObjects, tri: NDArray, bary: NDArray, pos: NDArray) -> NDArray:
+    """The objects' interpolated vertex normals at camera hits (triangle ``tri`` of the objects, barycentric
+    ``bary``), turned to the camera where a face is seen from behind (open meshes)."""
     faces = placed.mesh.faces[tri]
     vn = placed.vertex_normals
+    bary = np.asarray(bary, np.float64)
     normal = (1.0 - bary.sum(axis=1))[:, None] * vn[faces[:, 0]] + bary[:, :1] * vn[faces[:, 1]] \
         + bary[:, 1:] * vn[faces[:, 2]]
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), tol.tiny)
-    view = pos - camera.position
-    geo = placed.mesh.face_normals()[tri]
-    flip = np.einsum("ij,ij->i", geo, view) > 0            # seen from behind (open meshes): turn around
+    flip = np.einsum("ij,ij->i", placed.mesh.face_normals()[tri], pos - camera.position) > 0
     normal[flip] *= -1.0
-    np.add.at(coverage, pixel, weight)
-    return ObjectSamples(pixel, weight, pos, normal, placed.face_albedo[tri], coverage,
-                         np.flatnonzero(coverage > 0))
+    return normal
+
+
+def _inner_edges(hit: _PixelHits, grid: NDArray[np.bool_], placed: PlacedObjects,
+                 n_scene_faces: int) -> NDArray[np.bool_]:
+    """Object pixels with an edge inside the object's outline: a crease (the face normal turns by more
+    than ``CREASE_DEG`` to a neighbour's) or one part in front of another (the depth jumps by more
+    than ``DEPTH_STEP`` of itself): their centre sample alone would alias as a silhouette would."""
+    h, w = grid.shape
+    tri = np.where(grid.ravel(), hit.triangle - n_scene_faces, 0)
+    fn = placed.mesh.face_normals()[tri].reshape(h, w, 3)
+    depth = np.where(grid, hit.hits.distance.reshape(h, w), np.nan)
+    out = np.zeros((h, w), bool)
+    cos_crease = np.cos(np.radians(CREASE_DEG))
+    for dy, dx in ((0, 1), (1, 0)):
+        a = (slice(0, h - dy), slice(0, w - dx))
+        b = (slice(dy, h), slice(dx, w))
+        both = grid[a] & grid[b]
+        step = both & ((np.einsum("ijk,ijk->ij", fn[a], fn[b]) < cos_crease) |
+                       (np.abs(depth[a] - depth[b]) > DEPTH_STEP * np.fmin(depth[a], depth[b])))
+        out[a] |= step
+        out[b] |= step
+    return out
 
 
 @dataclass
@@ -283,18 +319,6 @@ def _cast_pixels(camera: Camera, caster: RayCaster, u: NDArray, v: NDArray) -> _
 def _subset(ph: _PixelHits, idx: NDArray) -> dict:
     pos = ph.origin + ph.direction[idx] * ph.hits.distance[idx, None]
     return {"triangle": ph.hits.triangle[idx], "bary": ph.hits.barycentric[idx], "pos": pos}
-
-
-def ambient_occlusion(objects_caster: RayCaster, points: NDArray, normals: NDArray, *, n_rays: int = AO_RAYS,
-                      seed: int = 0) -> NDArray[np.float64]:
-    """Cosine-weighted fraction of each point's hemisphere not blocked by the objects, (N,)."""
-    if len(points) == 0:
-        return np.zeros(0)
-    rng = np.random.default_rng(seed)
-    dirs = stratified_cosine_directions(normals, n_rays, rng).reshape(-1, 3)
-    origins = np.repeat(objects_caster.offset(points, normals), n_rays, axis=0)
-    blocked = objects_caster.occluded(origins, dirs)
-    return 1.0 - blocked.reshape(-1, n_rays).mean(axis=1)
 
 
 # ---------------------------------------------------------------- the compositor
@@ -325,7 +349,7 @@ class Compositor:
     """
 
     def __init__(self, camera: Camera, view: ViewMaps, nodes: Nodes, scene_caster: RayCaster, placed: PlacedObjects,
-                 probes: Probes, *, capture_ratio: NDArray, seed: int = 0):
+                 probes: Probes, *, capture_ratio: NDArray, node_albedo: NDArray, seed: int = 0):
         self.camera = camera
         self.placed = placed
         self.probes = probes
@@ -336,7 +360,7 @@ class Compositor:
         self.combined = RayCaster(np.concatenate([scene_caster.vertices, placed.mesh.vertices]),
                                   np.concatenate([scene_caster.faces, placed.mesh.faces + len(scene_caster.vertices)]))
         self.samples = object_samples(camera, self.combined, self.n_scene_faces, placed)
-        self._shading(seed)
+        self._shading(nodes, node_albedo, seed)
         # the scene's surface pixels near the objects get contact occlusion
         self.surface = np.isfinite(view.depth).ravel()
         self.surface_index = np.full(camera.width * camera.height, -1, np.int64)
@@ -354,21 +378,18 @@ class Compositor:
         self._rel2 = np.einsum("ij,ij->i", self._rel, self._rel)
         self.sun_dir: NDArray | None = None
 
-    def _shading(self, seed: int) -> None:
-        """Per object pixel: the probe interpolation, AO, SH basis and albedo of its samples folded
-        into one matrix per channel, and the samples' weights."""
-        s, probes = self.samples, self.probes
-        self.ao = ambient_occlusion(self.objects_caster, s.position, s.normal, seed=seed)
+    def _shading(self, nodes: Nodes, node_albedo: NDArray, seed: int) -> None:
+        """Per object sample, its gather rays through the scene's transfer (:mod:`sunlit.object_light`);
+        the samples' weights into their pixels."""
+        s, placed = self.samples, self.placed
+        rays = gather_rays(self.combined, self.n_scene_faces, nodes, placed.face_albedo, s.position, s.normal,
+                           seed=seed)
+        self._gather_back = _contact_folds(rays, self.probes)
+        self.light = ObjectLight(rays, smoothing_matrix(s.position, s.normal, SMOOTH_RADIUS * placed.radius),
+                                 node_albedo, self.objects_caster, self.scene_caster, placed.centre, placed.radius)
+        self._gather = rays
         self.object_pixels = s.pixels
         local = np.searchsorted(s.pixels, s.pixel)
-        op = probes.irradiance_operator(s.position, s.normal).tocoo()  # (S, P * 9): weights x SH basis
-        rows, cols = op.row, op.col
-        base = op.data * (s.weight * self.ao)[rows] / np.pi
-        self.shade_matrix = []
-        for c in range(3):
-            vals = base * s.albedo[rows, c]
-            self.shade_matrix.append(sp.csr_matrix((vals, (local[rows], cols)),
-                                                   shape=(len(s.pixels), len(probes.grid) * 9)))
         self.sample_to_pixel = sp.csr_matrix((s.weight / np.pi, (local, np.arange(len(s.pixel)))),
                                              shape=(len(s.pixels), len(s.pixel)))
         self.coverage = s.coverage[s.pixels]
@@ -379,9 +400,16 @@ class Compositor:
         """Sun-dependent parts: the objects' sun term, shadows and occlusion on the scene."""
         sun_dir = sun.sun_dir
         terms = sun.camera
-        self.object_direct = self._object_sun(sun_dir)
-        shadowed = self._shadowed(sun_dir, terms.sun_visibility)
-        ndl_bg = np.maximum(self._nrm[shadowed] @ sun_dir, 0.0)
+        object_direct = self._object_sun(sun_dir)
+        irr = self.light.irradiance(sun, LinearLight(*_back_light(self._gather, self._gather_back, self.probes, sun,
+                                                                  self.combined)))
+        albedo = self.samples.albedo.astype(np.float64)
+        self.object_light = LinearLight(np.asarray(self.sample_to_pixel @ (albedo * irr.ambient)),
+                                        np.asarray(self.sample_to_pixel @ (albedo * irr.direct)) + object_direct)
+        shadowed, blocked = self._shadowed(sun_dir, terms.sun_visibility)
+        # the sun a shadowed pixel loses: its share blocked (sub-pixel at the shadow's edge) x s x n.l
+        ndl_bg = blocked * terms.sun_visibility[self.surface_index[shadowed]] * \
+            np.maximum(self._nrm[shadowed] @ sun_dir, 0.0)
         (back_a, back_d), (lost_a, lost_d) = self._contact_light(sun)
         # per affected pixel: numerator coefficients (ambient', direct') and denominator (ambient, direct)
         affected = _union(shadowed, self.contact_pixels, len(self.surface))
@@ -412,29 +440,107 @@ class Compositor:
         self.sun_dir = sun_dir
 
     def _object_sun(self, sun_dir: NDArray) -> NDArray[np.float64]:
-        """The objects' pixels' sun term per unit Pd: n.l and exact visibility against scene and objects."""
+        """The objects' pixels' sun term per unit Pd: albedo x n.l x exact visibility against scene and
+        objects, averaged over each pixel's samples; where the objects' own shadow edge crosses a pixel
+        of one sample (its visibility differs from a neighbour's), over ``EDGE_SAMPLES^2`` of them."""
         s = self.samples
-        ndl = np.maximum(s.normal @ sun_dir, 0.0)
-        vis = np.zeros(len(s.position))
+        vis = self._sun_visible(s.position, s.normal, sun_dir)
+        out = np.asarray(self.sample_to_pixel @ (vis[:, None] * s.albedo))
+        h, w = self.camera.height, self.camera.width
+        whole = s.weight >= 1.0                                    # interior pixels: one sample, covered
+        single = np.searchsorted(s.pixels, s.pixel[whole])
+        if not len(single) or sun_dir[2] <= 0:
+            return out
+        centre = np.full(h * w, np.nan)
+        at = np.zeros(len(s.pixels))
+        np.add.at(at, np.searchsorted(s.pixels, s.pixel), (vis > 0).astype(float) * s.weight)
+        centre[s.pixels] = at
+        grid = centre.reshape(h, w)
+        lo = cv2.erode(np.nan_to_num(grid, nan=1.0).astype(np.float32), np.ones((3, 3), np.uint8))
+        hi = cv2.dilate(np.nan_to_num(grid, nan=0.0).astype(np.float32), np.ones((3, 3), np.uint8))
+        pix = s.pixels[single]
+        edge = single[(lo.ravel()[pix] < hi.ravel()[pix])]
+        if len(edge):
+            out[edge] = self._supersampled_sun(s.pixels[edge], sun_dir)
+        return out
+
+    def _sun_visible(self, pos: NDArray, nrm: NDArray, sun_dir: NDArray) -> NDArray[np.float64]:
+        """``max(0, n.l)`` where the sun reaches the point past scene and objects, else 0."""
+        ndl = np.maximum(nrm @ sun_dir, 0.0)
         lit = ndl > 0
         if sun_dir[2] > 0 and lit.any():
-            origins = self.combined.offset(s.position[lit], s.normal[lit])
-            vis[lit] = ~self.combined.occluded(origins, np.broadcast_to(sun_dir, (int(lit.sum()), 3)))
-        return np.asarray(self.sample_to_pixel @ ((ndl * vis)[:, None] * s.albedo))
+            origins = self.combined.offset(pos[lit], nrm[lit])
+            ndl[lit] *= ~self.combined.occluded(origins, np.broadcast_to(sun_dir, (int(lit.sum()), 3)))
+        else:
+            ndl[:] = 0.0
+        return ndl
 
-    def _shadowed(self, sun_dir: NDArray, sun_visibility: NDArray) -> NDArray[np.int64]:
-        """The scene's sunlit pixels (flat indices) whose sun the objects take away (s -> s')."""
+    def _supersampled_sun(self, pixels: NDArray[np.int64], sun_dir: NDArray) -> NDArray[np.float64]:
+        """The sun term (albedo/pi x n.l x V) of ``EDGE_SAMPLES^2`` sub-pixel points of each pixel, averaged
+        over those on an object (the pixel is covered: it held one sample on an object)."""
+        w = self.camera.width
+        sub = _sample_grid(EDGE_SAMPLES)
+        u = ((pixels % w)[:, None] + sub[None, :, 0]).ravel()
+        v = ((pixels // w)[:, None] + sub[None, :, 1]).ravel()
+        hits = _cast_pixels(self.camera, self.combined, u, v)
+        on = np.flatnonzero(hits.triangle >= self.n_scene_faces)
+        got = _subset(hits, on)
+        tri = got["triangle"] - self.n_scene_faces
+        nrm = shading_normals(self.camera, self.placed, tri, got["bary"], got["pos"])
+        term = self._sun_visible(got["pos"], nrm, sun_dir)[:, None] * self.placed.face_albedo[tri] / np.pi
+        owner = on // len(sub)
+        total = np.zeros((len(pixels), 3))
+        np.add.at(total, owner, term)
+        return total / np.maximum(np.bincount(owner, minlength=len(pixels)), 1)[:, None]
+
+    def _shadowed(self, sun_dir: NDArray, sun_visibility: NDArray) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """The scene's sunlit pixels (flat indices) whose sun the objects take away (s -> s'), and the share
+        of each pixel's area they take it from: 1 inside the shadow; on its edge (a pixel whose centre test
+        differs from a neighbour's) the share of ``EDGE_SAMPLES^2`` sub-pixel points of the scene, found by
+        the camera's own rays, that the objects hide from the sun (the box filter of the object's edges)."""
         surf_idx = np.flatnonzero(self.surface)
         cand = surf_idx[sun_visibility > tol.sunlit] if sun_dir[2] > 0 else np.zeros(0, np.int64)
         if len(cand):   # only points whose ray to the sun passes the objects' bounding sphere can lose it
             along = self._rel[cand] @ sun_dir
             r = self.placed.radius
             cand = cand[(self._rel2[cand] - along * along <= r * r) & (along <= r)]
-        shade = np.zeros(0, bool)
-        if len(cand):
-            org = self.objects_caster.offset(self._pos[cand], self._nrm[cand])
-            shade = self.objects_caster.occluded(org, np.broadcast_to(sun_dir, (len(cand), 3)))
-        return cand[shade]
+        if not len(cand):
+            return cand, np.zeros(0)
+        org = self.objects_caster.offset(self._pos[cand], self._nrm[cand])
+        shade = self.objects_caster.occluded(org, np.broadcast_to(sun_dir, (len(cand), 3)))
+        h, w = self.camera.height, self.camera.width
+        inside = np.zeros(h * w, np.uint8)
+        inside[cand[shade]] = 1
+        outside = np.zeros(h * w, np.uint8)
+        outside[cand[~shade]] = 1
+        k = np.ones((3, 3), np.uint8)
+        near_out = cv2.dilate(outside.reshape(h, w), k).ravel() > 0
+        near_in = cv2.dilate(inside.reshape(h, w), k).ravel() > 0
+        edge = (shade & near_out[cand]) | (~shade & near_in[cand])
+        share = shade.astype(np.float64)
+        if edge.any():
+            share[edge] = self._edge_share(cand[edge], sun_dir)
+        keep = share > 0
+        return cand[keep], share[keep]
+
+    def _edge_share(self, pixels: NDArray[np.int64], sun_dir: NDArray) -> NDArray[np.float64]:
+        """Per pixel, the share of its ``EDGE_SAMPLES^2`` sub-pixel scene points the objects hide from the sun
+        (a point the scene itself shades, or the sky, counts as not hidden)."""
+        w = self.camera.width
+        sub = _sample_grid(EDGE_SAMPLES)
+        u = ((pixels % w)[:, None] + sub[None, :, 0]).ravel()
+        v = ((pixels // w)[:, None] + sub[None, :, 1]).ravel()
+        hits = _cast_pixels(self.camera, self.scene_caster, u, v)
+        ok = hits.hits.hit
+        pos = hits.origin + hits.direction[ok] * hits.hits.distance[ok, None]
+        nrm = hits.hits.normal[ok].astype(np.float64)
+        nrm[np.einsum("ij,ij->i", nrm, hits.direction[ok]) > 0] *= -1.0       # the side the camera sees
+        hidden = np.zeros(len(u), bool)
+        facing = nrm @ sun_dir > 0
+        idx = np.flatnonzero(ok)[facing]
+        hidden[idx] = self.objects_caster.occluded(self.objects_caster.offset(pos[facing], nrm[facing]),
+                                                   np.broadcast_to(sun_dir, (len(idx), 3)))
+        return hidden.reshape(len(pixels), -1).mean(axis=1)
 
     def _contact_light(self, sun: SunState) -> tuple[tuple[NDArray, NDArray], tuple[NDArray, NDArray]]:
         """Per contact pixel, per unit Pa and Pd: the light the objects send back, and the light
@@ -445,22 +551,7 @@ class Compositor:
         nodes_ad = matmul(c.nodes, np.hstack([nodes.ambient, nodes.direct]))
         lost_a = np.pi * (c.sky @ sun.sky + nodes_ad[:, :3] + c.ground[:, None] * ground.ambient[None, :])
         lost_d = np.pi * (nodes_ad[:, 3:] + c.ground[:, None] * ground.direct[None, :])
-        n_coef = len(self.probes.grid) * 9
-        sh = self.probes.sh
-        probe_sets = np.hstack([sh.ambient.reshape(n_coef, 3), sh.direct.reshape(n_coef, 3)]).astype(np.float32)
-        back = np.zeros((len(self.contact_pixels), 6))
-        for columns, scale, m in self._contact_back:
-            back[:, columns] += matmul(m, probe_sets[:, columns]) * scale
-        back_a, back_d = back[:, :3], back[:, 3:]
-        # and the sun on the hits the sun reaches
-        sun_dir = sun.sun_dir
-        hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
-        hit_vis = np.zeros(len(hit_ndl))
-        hl = hit_ndl > 0
-        if sun_dir[2] > 0 and hl.any():
-            org = self.combined.offset(c.hit_position[hl], c.hit_normal[hl])
-            hit_vis[hl] = ~self.combined.occluded(org, np.broadcast_to(sun_dir, (int(hl.sum()), 3)))
-        back_d += c.hit_matrix @ (c.hit_albedo * (hit_ndl * hit_vis)[:, None])
+        back_a, back_d = _back_light(c, self._contact_back, self.probes, sun, self.combined)
         return (back_a, back_d), (lost_a, lost_d)
 
     # ---------------------------------------------------------- per frame
@@ -481,8 +572,7 @@ class Compositor:
             scale[ia] = np.where(den > tol.tiny, num / den, 1.0)
         bg = linear * scale
         # objects over it
-        coeff = self.probes.coefficients(pa, pd).reshape(len(self.probes.grid) * 9, 3)
-        obj = np.stack([self.shade_matrix[c] @ coeff[:, c] for c in range(3)], axis=1) + self.object_direct * pd
+        obj = self.object_light.at(pa, pd)
         bg[io] = bg[io] * (1.0 - self.coverage[:, None]) + obj
         encoded = tone_curve.encode(np.maximum(bg, 0.0))
         out[touched] = np.clip(encoded, 0.0, 1.0)
@@ -493,7 +583,30 @@ class Compositor:
         return self.samples.coverage.reshape(self.camera.height, self.camera.width)
 
 
-def _contact_folds(c: ContactRays, probes: Probes) -> list[tuple[NDArray, NDArray, sp.csr_matrix]]:
+def _back_light(c: ContactRays | HemisphereRays, folds: list, probes: Probes, sun: SunState,
+                combined: RayCaster) -> tuple[NDArray, NDArray]:
+    """What rays that end on an object bring back, per unit Pa and Pd, (N, 3) each (``pi`` times their mean
+    radiance): the hits' albedo times the probes' irradiance there (``folds``, :func:`_contact_folds`)
+    and times the sun where it reaches them."""
+    n_coef = len(probes.grid) * 9
+    sh = probes.sh
+    probe_sets = np.hstack([sh.ambient.reshape(n_coef, 3), sh.direct.reshape(n_coef, 3)]).astype(np.float32)
+    back = np.zeros((c.hit_matrix.shape[0], 6))
+    for columns, scale, m in folds:
+        back[:, columns] += matmul(m, probe_sets[:, columns]) * scale
+    back_a, back_d = back[:, :3], back[:, 3:]
+    sun_dir = sun.sun_dir
+    hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
+    hit_vis = np.zeros(len(hit_ndl))
+    hl = hit_ndl > 0
+    if sun_dir[2] > 0 and hl.any():
+        org = combined.offset(c.hit_position[hl], c.hit_normal[hl])
+        hit_vis[hl] = ~combined.occluded(org, np.broadcast_to(sun_dir, (int(hl.sum()), 3)))
+    back_d = back_d + c.hit_matrix @ (c.hit_albedo * (hit_ndl * hit_vis)[:, None])
+    return back_a, back_d
+
+
+def _contact_folds(c: ContactRays | HemisphereRays, probes: Probes) -> list[tuple[NDArray, NDArray, sp.csr_matrix]]:
     """Static (the hits do not move): the light the objects send back to each contact pixel is hit
     matrix x hit albedo x the probes' SH irradiance at the hits, folded into (contact pixels, probe
     coefficients) matrices that a sun move multiplies by the probe sets, instead of evaluating the
@@ -584,4 +697,4 @@ def _contact_rays(combined: RayCaster, scene: RayCaster, n_scene_faces: int, nod
 
 __all__ = ["rotation_matrix", "PlacedObjects", "place_objects", "placement_warnings", "unseen_object_warnings",
            "ObjectSamples",
-           "object_samples", "ambient_occlusion", "Compositor"]
+           "object_samples", "Compositor"]
