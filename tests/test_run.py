@@ -38,7 +38,7 @@ def test_composites_match_the_path_tracer(courtyard, run_out):
     print("squared error by region: " + "; ".join(f"{k} {v['share']:.0%} (RMS {v['rms_levels']:.2f} levels)"
                                                    for k, v in split.items()))
     assert m["frames"] == 36
-    # issue #17's bars (measured: 43.4 dB, worst 38.6 dB, object interior 4.77 levels; the truth's own
+    # issue #17's bars (measured: 43.8 dB, worst 38.7 dB, object interior 4.28 levels; the truth's own
     # Monte Carlo noise on the statue is ~2.4 levels RMS, against a 16384-sample render of frame 18)
     assert med["sunlit"]["psnr_region"] >= 38.0
     assert med["min_psnr_region"] >= 35.0          # cloud and car frames included

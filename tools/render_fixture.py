@@ -95,7 +95,7 @@ def placed_statue() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def build_scene(mi, parts, tex, sky_bmp, sun_dir, sun_irr, sensor, *, integrator=None, override=None, workdir: Path,
-                car=None, statue: bool = False):
+                car=None, statue: bool = False, statue_bsdf: dict | None = None):
     """A Mitsuba scene dict: every part as a PLY with UVs, textured diffuse or window BSDF."""
     scene = {"type": "scene", "integrator": integrator or {"type": "path", "max_depth": 8},
              "sensor": sensor,
@@ -129,7 +129,8 @@ def build_scene(mi, parts, tex, sky_bmp, sun_dir, sun_irr, sensor, *, integrator
             v, f, n = placed_statue()
             mitsuba_setup.write_ply_uv(ply, v, f, normals=n)
         scene["statue"] = {"type": "ply", "filename": str(ply), "face_normals": False,
-                           "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": STATUE["albedo"]}}}
+                           "bsdf": statue_bsdf or {"type": "diffuse",
+                                                   "reflectance": {"type": "rgb", "value": STATUE["albedo"]}}}
     return scene
 
 

@@ -200,7 +200,7 @@ def composite_metrics(scene: Scene, out_dir: Path, truth: dict, coverage: np.nda
     counts = dict.fromkeys(SPLIT_REGIONS, 0)
     for i, (rel, frame) in enumerate(zip(files, scene.frames.frames)):
         ours_path = composite_path(out_dir, i)
-        if not ours_path.is_file() or frame.file is None:
+        if rel is None or not ours_path.is_file() or frame.file is None:   # null: no truth for this frame
             continue
         t = np.rint(read_ldr_codes(scene.root / rel) * 255.0)
         plain = np.rint(read_ldr_codes(frame.file) * 255.0)

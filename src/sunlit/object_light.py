@@ -33,13 +33,16 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .geometry import RayCaster, stratified_cosine_directions
+from .geometry import RayCaster, stratified_cosine_directions, tangent_frames
 from .lighting import LinearLight, SunState
 from .linalg import matmul
+from .probes import Probes
 from .tolerances import tol
 from .transfer import Nodes, sky_bin_index, upper_bins
 
 GATHER_RAYS = 128           # per object sample
+CONTACT_RAYS = 64           # per background point near the objects
+CONTACT_ALBEDO_GROUPS = 3   # objects with at most this many albedos fold their back light per albedo
 SMOOTH_RADIUS = 0.02        # samples within this share of the objects' radius are averaged ...
 SMOOTH_COS = 0.9            # ... when their normals are within ~25 degrees of each other
 
@@ -73,6 +76,7 @@ class HemisphereRays:
     hit_position: NDArray[np.float64]
     hit_normal: NDArray[np.float64]
     hit_albedo: NDArray[np.float32]
+    hit_diffuse: NDArray | None = None  # the albedo that scatters the sun diffusely (a metal's is 0)
 
 
 @dataclass
@@ -93,13 +97,14 @@ class RayEnds:
     hit_position: NDArray[np.float64]
     hit_normal: NDArray[np.float64]
     hit_albedo: NDArray[np.float32]
+    hit_diffuse: NDArray
 
 
 def trace(combined: RayCaster, n_scene_faces: int, nodes: Nodes, face_albedo: NDArray, points: NDArray,
-          normals: NDArray, dirs: NDArray, owner: NDArray) -> RayEnds:
+          normals: NDArray, dirs: NDArray, owner: NDArray, face_diffuse: NDArray | None = None) -> RayEnds:
     """Cast rays ``dirs`` (R, 3) from ``points[owner]`` (moved off their surface along ``normals``) against
     the scene and the objects together (``combined``: scene faces first, then the objects', whose albedo
-    is ``face_albedo``)."""
+    is ``face_albedo`` and whose diffuse albedo ``face_diffuse``, default the same)."""
     up = upper_bins()
     up_index = np.cumsum(up) - 1
     origins = combined.offset(points, normals)[owner]
@@ -115,7 +120,8 @@ def trace(combined: RayCaster, n_scene_faces: int, nodes: Nodes, face_albedo: ND
     on_obj = np.flatnonzero(first.triangle >= n_scene_faces)
     return RayEnds(len(points), len(nodes), owner, miss[above], up_index[bins[above]], miss[~above], site[ok], node[ok],
                    site_pos[ok], site_nrm[ok], on_obj, origins[on_obj] + dirs[on_obj] * first.distance[on_obj, None],
-                   first.normal[on_obj].astype(np.float64), face_albedo[first.triangle[on_obj] - n_scene_faces])
+                   first.normal[on_obj].astype(np.float64), face_albedo[first.triangle[on_obj] - n_scene_faces],
+                   (face_albedo if face_diffuse is None else face_diffuse)[first.triangle[on_obj] - n_scene_faces])
 
 
 def weighted(ends: RayEnds, weight: NDArray) -> HemisphereRays:
@@ -130,16 +136,97 @@ def weighted(ends: RayEnds, weight: NDArray) -> HemisphereRays:
                           rows(ends.site, ends.site_node, ends.n_nodes),
                           rows(ends.site, np.arange(len(ends.site)), len(ends.site)), ends.site_position,
                           ends.site_normal, ends.site_node, rows(ends.hit, np.arange(len(ends.hit)), len(ends.hit)),
-                          ends.hit_position, ends.hit_normal, ends.hit_albedo)
+                          ends.hit_position, ends.hit_normal, ends.hit_albedo, ends.hit_diffuse)
 
 
 def gather_rays(combined: RayCaster, n_scene_faces: int, nodes: Nodes, face_albedo: NDArray, points: NDArray,
-                normals: NDArray, *, seed: int, n_rays: int = GATHER_RAYS) -> HemisphereRays:
-    """``n_rays`` stratified cosine rays from each point, each weighing ``1 / n_rays``."""
+                normals: NDArray, *, seed: int, n_rays: int = GATHER_RAYS, face_diffuse: NDArray | None = None,
+                geometric: NDArray | None = None) -> HemisphereRays:
+    """``n_rays`` stratified cosine rays about each point's shading normal, each weighing ``1 / n_rays``;
+    with the points' ``geometric`` (face) normals, a ray into the surface weighs 0 (no light comes from
+    inside an object: where a smooth normal tilts away from its face, part of its hemisphere is dark,
+    as in a path tracer) and the rays leave from off the face."""
+    dirs = stratified_cosine_directions(normals, n_rays, np.random.default_rng(seed)).reshape(-1, 3)
+    dirs = dirs.astype(np.float64)
+    owner = np.arange(len(dirs)) // n_rays
+    weight = np.full(len(dirs), 1.0 / n_rays)
+    off = normals
+    if geometric is not None:
+        outward = np.einsum("ij,ij->i", dirs, geometric[owner]) > 0
+        dirs, owner, weight, off = dirs[outward], owner[outward], weight[outward], geometric
+    ends = trace(combined, n_scene_faces, nodes, face_albedo, points, off, dirs, owner, face_diffuse)
+    return weighted(ends, weight)
+
+
+def contact_rays(combined: RayCaster, scene: RayCaster, n_scene_faces: int, nodes: Nodes, face_albedo: NDArray,
+                 points: NDArray, normals: NDArray, *, seed: int, n_rays: int = CONTACT_RAYS,
+                 face_diffuse: NDArray | None = None) -> HemisphereRays:
+    """Cosine rays from background points near the objects, those whose first hit is an object: that hit
+    (``hit_*``), and where the plain scene would have sent the ray (``sky``, ``ground``, ``nodes``: the
+    light the objects take away), each ray weighing ``1 / n_rays``."""
+    n = len(points)
     dirs = stratified_cosine_directions(normals, n_rays, np.random.default_rng(seed)).reshape(-1, 3)
     owner = np.arange(len(dirs)) // n_rays
-    ends = trace(combined, n_scene_faces, nodes, face_albedo, points, normals, dirs.astype(np.float64), owner)
-    return weighted(ends, np.full(len(dirs), 1.0 / n_rays))
+    first = trace(combined, n_scene_faces, nodes, face_albedo, points, normals, dirs.astype(np.float64), owner,
+                  face_diffuse)
+    blocked = first.hit
+    plain = trace(scene, scene.n_faces, nodes, face_albedo, points, normals, dirs[blocked].astype(np.float64),
+                  owner[blocked])
+    w = 1.0 / n_rays
+    rays = weighted(plain, np.full(len(blocked), w))
+    hit_m = sp.csr_matrix((np.full(len(blocked), w), (owner[blocked], np.arange(len(blocked)))),
+                          shape=(n, len(blocked)))
+    none = np.zeros(0, np.int64)
+    return HemisphereRays(rays.sky, rays.ground, rays.nodes, sp.csr_matrix((n, 0)), np.zeros((0, 3)),
+                          np.zeros((0, 3)), none, hit_m, first.hit_position, first.hit_normal, first.hit_albedo,
+                          first.hit_diffuse)
+
+
+def back_light(c: HemisphereRays, folds: list, probes: Probes, sun: SunState,
+               combined: RayCaster) -> tuple[NDArray, NDArray]:
+    """What rays that end on an object bring back, per unit Pa and Pd, (N, 3) each (``pi`` times their mean
+    radiance): the hits' albedo times the probes' irradiance there (``folds``, :func:`fold_back`: a
+    glossy hit taken as reflecting an even surround) and their diffuse albedo times the sun where it
+    reaches them (a metal's reflection of the sun goes one way, seldom along the ray)."""
+    n_coef = len(probes.grid) * 9
+    sh = probes.sh
+    probe_sets = np.hstack([sh.ambient.reshape(n_coef, 3), sh.direct.reshape(n_coef, 3)]).astype(np.float32)
+    back = np.zeros((c.hit_matrix.shape[0], 6))
+    for columns, scale, m in folds:
+        back[:, columns] += matmul(m, probe_sets[:, columns]) * scale
+    back_a, back_d = back[:, :3], back[:, 3:]
+    sun_dir = sun.sun_dir
+    hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
+    hit_vis = np.zeros(len(hit_ndl))
+    hl = hit_ndl > 0
+    if sun_dir[2] > 0 and hl.any():
+        org = combined.offset(c.hit_position[hl], c.hit_normal[hl])
+        hit_vis[hl] = ~combined.occluded(org, np.broadcast_to(sun_dir, (int(hl.sum()), 3)))
+    diffuse = c.hit_albedo if c.hit_diffuse is None else c.hit_diffuse    # a metal sends the sun one way only
+    back_d = back_d + c.hit_matrix @ (diffuse * (hit_ndl * hit_vis)[:, None])
+    return back_a, back_d
+
+
+def fold_back(c: HemisphereRays, probes: Probes) -> list[tuple[NDArray, NDArray, sp.csr_matrix]]:
+    """Static (the hits do not move): the light the objects send back along the rays is hit matrix x
+    hit albedo x the probes' SH irradiance at the hits, folded into (points, probe coefficients)
+    matrices that a sun move multiplies by the probe sets, instead of evaluating the irradiance at
+    every hit.
+
+    Each fold is (columns of the six Pa, Pd outputs it gives, their scale, matrix): objects of a
+    few albedos get one per albedo, all six columns in one pass scaled by the albedo; others one
+    per channel (its Pa and Pd columns) with the albedo inside. float32: a third less to read.
+    """
+    irr = probes.irradiance_operator(c.hit_position, c.hit_normal)
+    albedos, group = np.unique(c.hit_albedo, axis=0, return_inverse=True)
+    group = group.ravel()
+    if len(albedos) <= CONTACT_ALBEDO_GROUPS:
+        return [(np.arange(6), np.tile(a.astype(np.float64), 2),
+                 (c.hit_matrix[:, group == g] @ irr[group == g]).tocsr().astype(np.float32))
+                for g, a in enumerate(albedos)]
+    return [(np.array([k, 3 + k]), np.ones(2),
+             (c.hit_matrix @ sp.diags(c.hit_albedo[:, k].astype(np.float64)) @ irr)
+             .tocsr().astype(np.float32)) for k in range(3)]
 
 
 def smoothing_matrix(points: NDArray, normals: NDArray, radius: float) -> sp.csr_matrix:
@@ -220,4 +307,133 @@ class ObjectLight:
         return out
 
 
-__all__ = ["GATHER_RAYS", "HemisphereRays", "gather_rays", "smoothing_matrix", "ObjectLight"]
+
+
+# ---------------------------------------------------------------- glossy: glTF metallic-roughness, GGX
+
+SPECULAR_RAYS = 64          # per glossy sample, from the GGX lobe around the mirror direction
+DIELECTRIC_F0 = 0.04        # glTF: a non-metal's reflectance at normal incidence (IOR 1.5)
+
+
+def smith_g1(cos: NDArray, alpha: NDArray) -> NDArray:
+    """Smith's masking of GGX for a direction at ``cos`` to the normal."""
+    cos = np.clip(cos, 0.0, 1.0)
+    return 2.0 * cos / np.maximum(cos + np.sqrt(alpha ** 2 + (1.0 - alpha ** 2) * cos ** 2), tol.tiny)
+
+
+def ggx_lobe(normals: NDArray, views: NDArray, alpha: NDArray, n_rays: int, rng: np.random.Generator
+             ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """Directions sampled from GGX's distribution of visible normals (Heitz 2018), reflected: per sample
+    ``n_rays`` of them, (N * n_rays, 3), their owners, and the two weights whose sum ``F0 * wa + wb`` is
+    the estimator's weight ``F(v.h) G1(l) / n_rays`` with Schlick's ``F = F0 (1 - s) + s``,
+    ``s = (1 - v.h)^5``: a ray below the surface weighs 0."""
+    n = len(normals)
+    t, b = tangent_frames(normals)
+    v = np.stack([np.einsum("ij,ij->i", views, t), np.einsum("ij,ij->i", views, b),
+                  np.einsum("ij,ij->i", views, normals)], axis=1)
+    side = int(np.ceil(np.sqrt(n_rays)))
+    cells = (np.arange(n_rays) % side, np.arange(n_rays) // side)
+    u1 = ((cells[0][None, :] + rng.random((n, n_rays))) / side).ravel()
+    u2 = ((cells[1][None, :] + rng.random((n, n_rays))) / side).ravel()
+    a = np.repeat(alpha, n_rays)
+    vr = np.repeat(v, n_rays, axis=0)
+    vh = np.stack([a * vr[:, 0], a * vr[:, 1], np.maximum(vr[:, 2], 1e-4)], axis=1)
+    vh /= np.linalg.norm(vh, axis=1, keepdims=True)
+    lensq = vh[:, 0] ** 2 + vh[:, 1] ** 2
+    t1 = np.where(lensq[:, None] > 1e-12, np.stack([-vh[:, 1], vh[:, 0], np.zeros_like(lensq)], axis=1)
+                  / np.sqrt(np.maximum(lensq, 1e-12))[:, None], [[1.0, 0.0, 0.0]])
+    t2 = np.cross(vh, t1)
+    r, phi = np.sqrt(u1), 2.0 * np.pi * u2
+    p1, p2 = r * np.cos(phi), r * np.sin(phi)
+    s = 0.5 * (1.0 + vh[:, 2])
+    p2 = (1.0 - s) * np.sqrt(np.maximum(1.0 - p1 ** 2, 0.0)) + s * p2
+    nh = p1[:, None] * t1 + p2[:, None] * t2 + np.sqrt(np.maximum(1.0 - p1 ** 2 - p2 ** 2, 0.0))[:, None] * vh
+    h = np.stack([a * nh[:, 0], a * nh[:, 1], np.maximum(nh[:, 2], 1e-6)], axis=1)
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    vdh = np.einsum("ij,ij->i", vr, h)
+    lr = 2.0 * vdh[:, None] * h - vr
+    owner = np.repeat(np.arange(n), n_rays)
+    world = lr[:, :1] * t[owner] + lr[:, 1:2] * b[owner] + lr[:, 2:3] * normals[owner]
+    g = np.where(lr[:, 2] > 0, smith_g1(lr[:, 2], a), 0.0) / n_rays
+    sch = (1.0 - np.clip(vdh, 0.0, 1.0)) ** 5
+    return world, owner, g * (1.0 - sch), g * sch
+
+
+def sun_highlight(normals: NDArray, views: NDArray, alpha: NDArray, f0: NDArray, sun_dir: NDArray) -> NDArray:
+    """GGX's reflection of the sun per unit ``Pd``, radiance (N, 3): ``D G2 F / (4 n.v)`` (the ``n.l`` of
+    the irradiance cancels the BRDF's); visibility is the caller's."""
+    h = views + sun_dir
+    h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), tol.tiny)
+    ndh = np.clip(np.einsum("ij,ij->i", normals, h), 0.0, 1.0)
+    ndv = np.clip(np.einsum("ij,ij->i", normals, views), 1e-4, 1.0)
+    ndl = normals @ sun_dir
+    a2 = alpha ** 2
+    d = a2 / (np.pi * (ndh ** 2 * (a2 - 1.0) + 1.0) ** 2)
+    g2 = smith_g1(ndv, alpha) * smith_g1(ndl, alpha)
+    vdh = np.clip(np.einsum("ij,ij->i", views, h), 0.0, 1.0)
+    f = f0 + (1.0 - f0) * ((1.0 - vdh) ** 5)[:, None]
+    return np.where((ndl > 0)[:, None], (d * g2 / (4.0 * ndv))[:, None] * f, 0.0)
+
+
+def material(albedo: NDArray, roughness: NDArray, metallic: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """glTF metallic-roughness at samples: the diffuse albedo, ``F0`` and GGX ``alpha = roughness^2``.
+
+    Lambertian samples (roughness NaN) keep their albedo and get ``F0 = 0``. Glossy ones: diffuse
+    ``albedo (1 - metallic)``, ``F0 = mix(0.04, albedo, metallic)``. The diffuse lobe is not dimmed by
+    the specular one's Fresnel, as in Disney's principled BSDF and its descendants (Mitsuba's
+    ``principled``, Blender's); glTF's ``fresnel_mix`` dims it by ``1 - F``, at most 4 % here.
+    """
+    glossy = np.isfinite(roughness)
+    f0 = np.where(glossy[:, None], DIELECTRIC_F0 * (1.0 - metallic[:, None]) + albedo * metallic[:, None], 0.0)
+    diffuse = np.where(glossy[:, None], albedo * (1.0 - metallic[:, None]), albedo)
+    alpha = np.where(glossy, np.nan_to_num(roughness, nan=1.0) ** 2, np.nan)
+    return diffuse, f0, alpha
+
+
+
+class GlossySamples:
+    """The specular part of the glossy objects' samples: GGX rays through the scene's transfer (the sky,
+    the site's surfaces and the objects themselves as they reflect them, the objects' shadow on the site
+    taken off as for the diffuse gather) and the sun's highlight where the sun reaches the sample.
+
+    The estimator's weight is ``F0 * wa + wb`` per ray (:func:`ggx_lobe`), so each sample holds two
+    :class:`ObjectLight` of the same rays, one per weight, each per unit ``Pa`` and ``Pd``.
+    """
+
+    def __init__(self, index: NDArray, position: NDArray, normal: NDArray, views: NDArray, f0: NDArray,
+                 alpha: NDArray, parts: list[tuple[ObjectLight, HemisphereRays, list]]):
+        self.index, self.position, self.normal, self.views = index, position, normal, views
+        self.f0, self.alpha, self.parts = f0, alpha, parts
+
+    @classmethod
+    def build(cls, index: NDArray, position: NDArray, normal: NDArray, views: NDArray, f0: NDArray, alpha: NDArray,
+              geometric: NDArray, *, combined: RayCaster, n_scene_faces: int, nodes: Nodes, face_albedo: NDArray, probes: Probes,
+              light_args: dict, seed: int, n_rays: int = SPECULAR_RAYS,
+              face_diffuse: NDArray | None = None) -> GlossySamples | None:
+        """The glossy samples ``index`` (positions, shading normals, unit vectors to the camera, ``F0``,
+        alpha, face normals); None when there are none. ``light_args``: :class:`ObjectLight`'s other
+        arguments. Rays into the face weigh 0 (:func:`gather_rays`)."""
+        if not len(index):
+            return None
+        dirs, owner, wa, wb = ggx_lobe(normal, views, alpha, n_rays, np.random.default_rng(seed))
+        keep = np.flatnonzero((wa + wb > 0) & (np.einsum("ij,ij->i", dirs, geometric[owner]) > 0))
+        ends = trace(combined, n_scene_faces, nodes, face_albedo, position, geometric, dirs[keep], owner[keep],
+                     face_diffuse)
+        smooth = smoothing_matrix(position, normal, light_args["radius"] * SMOOTH_RADIUS)
+        parts = []
+        for w in (wa[keep], wb[keep]):
+            rays = weighted(ends, w / np.pi)              # ObjectLight's pi x mean: the estimator's sum itself
+            parts.append((ObjectLight(rays, smooth, **light_args), rays, fold_back(rays, probes)))
+        return cls(index, position, normal, views, f0, alpha, parts)
+
+    def radiance(self, sun: SunState, probes: Probes, combined: RayCaster, visible: NDArray) -> LinearLight:
+        """Each glossy sample's specular radiance toward the camera (n, 3) per unit ``Pa`` and ``Pd``;
+        ``visible``: whether the sun reaches each sample."""
+        la, lb = (light.irradiance(sun, LinearLight(*back_light(rays, folds, probes, sun, combined)))
+                  for light, rays, folds in self.parts)
+        highlight = sun_highlight(self.normal, self.views, self.alpha, self.f0, sun.sun_dir) * visible[:, None]
+        return LinearLight(self.f0 * la.ambient + lb.ambient, self.f0 * la.direct + lb.direct + highlight)
+
+
+__all__ = ["GATHER_RAYS", "HemisphereRays", "RayEnds", "trace", "weighted", "gather_rays", "contact_rays", "back_light",
+           "fold_back", "smoothing_matrix", "ObjectLight", "ggx_lobe", "sun_highlight", "material", "GlossySamples"]

@@ -39,7 +39,7 @@ SECTIONS = {
     "camera": {"width", "height", "fov_deg", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2",
                "position", "look_at", "up", "transfer", "diffuse_mask", "stabilize", "refine_pose"},
     "frames": {"video", "start", "interval_s", "count", "images", "timestamps"},
-    "objects": {"mesh", "position", "rotation_deg", "scale", "albedo"},
+    "objects": {"mesh", "position", "rotation_deg", "scale", "albedo", "roughness", "metallic"},
     "prepare": keys(PrepareOptions),
     "probes": {"bounds", "spacing_m"},
     "estimation": keys(EstimationOptions),
@@ -119,6 +119,9 @@ class Frames:
     fps: float | None = None
 
 
+MIN_ROUGHNESS = 0.05   # glTF roughness; below it a reflection is sharper than the sky bins and nodes resolve
+
+
 @dataclass
 class SceneObject:
     mesh_path: Path
@@ -127,6 +130,8 @@ class SceneObject:
     rotation_deg: NDArray[np.float64]
     scale: float
     albedo: NDArray[np.float64] | None
+    roughness: float | None = None     # glTF metallic-roughness; None: Lambertian (no specular)
+    metallic: float = 0.0
 
 
 @dataclass
@@ -401,7 +406,14 @@ def _objects(items: Any, f: Path, root: Path) -> list[SceneObject]:
         albedo = None
         if "albedo" in t:
             albedo = expect_vector(t["albedo"], f, f"{sec}.albedo", lo=0.0, hi=1.0)
-        out.append(SceneObject(path, mesh, position, rotation, scale, albedo))
+        roughness = None
+        if "roughness" in t:
+            roughness = float(expect_number(t["roughness"], f, f"{sec}.roughness", lo=MIN_ROUGHNESS, hi=1.0))
+        metallic = float(expect_number(t.get("metallic", 0.0), f, f"{sec}.metallic", lo=0.0, hi=1.0))
+        if "metallic" in t and roughness is None:
+            raise InputError(f, f"{sec}.metallic", f"a metallic object needs its roughness too ({MIN_ROUGHNESS} "
+                             "polished .. 1 matt)")
+        out.append(SceneObject(path, mesh, position, rotation, scale, albedo, roughness, metallic))
     return out
 
 

@@ -34,23 +34,22 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from .conventions import Camera, pixel_rays, project
-from .geometry import Hits, RayCaster, stratified_cosine_directions
+from .geometry import Hits, RayCaster
 from .io.images import ToneCurve
 from .io.meshes import Mesh
 from .lighting import LinearLight, SunState
 from .linalg import matmul
-from .object_light import SMOOTH_RADIUS, HemisphereRays, ObjectLight, gather_rays, smoothing_matrix
+from .object_light import (SMOOTH_RADIUS, GlossySamples, ObjectLight, back_light, contact_rays, fold_back,
+                           gather_rays, material, smoothing_matrix)
 from .prepare import ViewMaps
 from .probes import Probes
 from .tolerances import tol
-from .transfer import Nodes, sky_bin_index, upper_bins
+from .transfer import Nodes
 
 EDGE_SAMPLES = 4            # per axis: 4x4 samples in edge pixels (the silhouette, creases, parts overlapping)
 CREASE_DEG = 30.0           # an object's face normal turning by more than this to the next pixel's is a crease
 DEPTH_STEP = 0.05           # ... and its depth jumping by more than this share of itself, an overlap
-CONTACT_RAYS = 64
 CONTACT_REACH = 1.5         # contact occlusion is cast for points within this many object radii
-CONTACT_ALBEDO_GROUPS = 3   # objects with at most this many albedos fold their contact light per albedo
 PRUNE_EFFECT = 1e-3         # background pixels the objects change by less than this keep their input values
 
 
@@ -206,6 +205,8 @@ class ObjectSamples:
     albedo: NDArray[np.float32]       # (S, 3)
     coverage: NDArray[np.float64]     # (H*W,) fraction of each pixel covered by objects
     pixels: NDArray[np.int64]         # flat indices of the pixels with coverage > 0
+    triangle: NDArray[np.int64] | None = None   # (S,) the object triangle each sample is on
+    geometric: NDArray[np.float64] | None = None  # (S, 3) its face normal, on the camera's side
 
 
 def _sample_grid(n: int) -> NDArray[np.float64]:
@@ -260,7 +261,8 @@ def object_samples(camera: Camera, combined: RayCaster, n_scene_faces: int, plac
     pos = np.concatenate([hit_i["pos"], hit_e["pos"]])
     np.add.at(coverage, pixel, weight)
     return ObjectSamples(pixel, weight, pos, shading_normals(camera, placed, tri, bary, pos),
-                         placed.face_albedo[tri], coverage, np.flatnonzero(coverage > 0))
+                         placed.face_albedo[tri], coverage, np.flatnonzero(coverage > 0), tri,
+                         facing_face_normals(camera, placed, tri, pos))
 
 
 def shading_normals(camera: Camera, placed: PlacedObjects, tri: NDArray, bary: NDArray, pos: NDArray) -> NDArray:
@@ -275,6 +277,13 @@ def shading_normals(camera: Camera, placed: PlacedObjects, tri: NDArray, bary: N
     flip = np.einsum("ij,ij->i", placed.mesh.face_normals()[tri], pos - camera.position) > 0
     normal[flip] *= -1.0
     return normal
+
+
+def facing_face_normals(camera: Camera, placed: PlacedObjects, tri: NDArray, pos: NDArray) -> NDArray:
+    """The objects' geometric (face) normals at camera hits, on the side the camera sees."""
+    geo = placed.mesh.face_normals()[tri].astype(np.float64)
+    geo[np.einsum("ij,ij->i", geo, pos - camera.position) > 0] *= -1.0
+    return geo
 
 
 def _inner_edges(hit: _PixelHits, grid: NDArray[np.bool_], placed: PlacedObjects,
@@ -324,176 +333,30 @@ def _subset(ph: _PixelHits, idx: NDArray) -> dict:
 # ---------------------------------------------------------------- the compositor
 
 
-class Compositor:
-    """Shades the objects and their effect on the scene for one camera, frame after frame.
-
-    Built once per object placement; :meth:`update_sun` on sun moves (with the
-    pipeline's :class:`~sunlit.lighting.SunState`, after the probes took it);
-    :meth:`composite` per frame.
+class ObjectShadow:
+    """The objects' shadow on the scene's pixels: which sunlit pixels lose the sun, and how much of each.
 
     Parameters
     ----------
     camera : Camera
-    view : ViewMaps
-        The camera's prepared maps (the scene's surface pixels).
-    nodes : Nodes
-        The prepared surface nodes (where contact rays would have ended).
-    scene_caster : RayCaster
+    objects, scene : RayCaster
+        The objects alone (the shadow's casters) and the scene alone (the sub-pixel points).
     placed : PlacedObjects
-    probes : Probes
-        Their SH sets follow the sun (the pipeline updates them before this).
-    capture_ratio : (3,) float
-        The capture's ``Pd/Pa`` (:meth:`LightModel.capture_ratio`): the light at which a
-        pixel's change is judged too small to touch.
-    seed : int
+    surface : (H*W,) bool
+        The scene's surface pixels.
+    position, normal : (H*W, 3)
+        Their points and normals (NaN off the surface).
     """
 
-    def __init__(self, camera: Camera, view: ViewMaps, nodes: Nodes, scene_caster: RayCaster, placed: PlacedObjects,
-                 probes: Probes, *, capture_ratio: NDArray, node_albedo: NDArray, seed: int = 0):
-        self.camera = camera
-        self.placed = placed
-        self.probes = probes
-        self.scene_caster = scene_caster
-        self.n_scene_faces = scene_caster.n_faces
-        self.prune_ratio = float(np.mean(capture_ratio))
-        self.objects_caster = RayCaster(placed.mesh.vertices, placed.mesh.faces)
-        self.combined = RayCaster(np.concatenate([scene_caster.vertices, placed.mesh.vertices]),
-                                  np.concatenate([scene_caster.faces, placed.mesh.faces + len(scene_caster.vertices)]))
-        self.samples = object_samples(camera, self.combined, self.n_scene_faces, placed)
-        self._shading(nodes, node_albedo, seed)
-        # the scene's surface pixels near the objects get contact occlusion
-        self.surface = np.isfinite(view.depth).ravel()
-        self.surface_index = np.full(camera.width * camera.height, -1, np.int64)
-        self.surface_index[self.surface] = np.arange(int(self.surface.sum()))
-        pos = view.position.reshape(-1, 3)
-        nrm = view.normal.reshape(-1, 3)
-        near = self.surface & _near_box(pos, placed.bounds, CONTACT_REACH * placed.radius)
-        self.contact_pixels = np.flatnonzero(near)
-        self._contact = _contact_rays(self.combined, self.scene_caster, self.n_scene_faces, nodes,
-                                      placed, pos[near], nrm[near], seed=seed + 1)
-        self._pos, self._nrm = pos, nrm
-        self._contact_back = _contact_folds(self._contact, probes)
+    def __init__(self, camera: Camera, objects: RayCaster, scene: RayCaster, placed: PlacedObjects,
+                 surface: NDArray, position: NDArray, normal: NDArray):
+        self.camera, self.objects_caster, self.scene_caster, self.placed = camera, objects, scene, placed
+        self.surface, self._pos, self._nrm = surface, position, normal
         # the surface pixels' offsets from the objects' centre, for the shadow candidates of a sun move
-        self._rel = np.nan_to_num(pos - placed.centre, nan=1e30)
+        self._rel = np.nan_to_num(position - placed.centre, nan=1e30)
         self._rel2 = np.einsum("ij,ij->i", self._rel, self._rel)
-        self.sun_dir: NDArray | None = None
 
-    def _shading(self, nodes: Nodes, node_albedo: NDArray, seed: int) -> None:
-        """Per object sample, its gather rays through the scene's transfer (:mod:`sunlit.object_light`);
-        the samples' weights into their pixels."""
-        s, placed = self.samples, self.placed
-        rays = gather_rays(self.combined, self.n_scene_faces, nodes, placed.face_albedo, s.position, s.normal,
-                           seed=seed)
-        self._gather_back = _contact_folds(rays, self.probes)
-        self.light = ObjectLight(rays, smoothing_matrix(s.position, s.normal, SMOOTH_RADIUS * placed.radius),
-                                 node_albedo, self.objects_caster, self.scene_caster, placed.centre, placed.radius)
-        self._gather = rays
-        self.object_pixels = s.pixels
-        local = np.searchsorted(s.pixels, s.pixel)
-        self.sample_to_pixel = sp.csr_matrix((s.weight / np.pi, (local, np.arange(len(s.pixel)))),
-                                             shape=(len(s.pixels), len(s.pixel)))
-        self.coverage = s.coverage[s.pixels]
-
-    # ---------------------------------------------------------- per sun position
-
-    def update_sun(self, sun: SunState) -> None:
-        """Sun-dependent parts: the objects' sun term, shadows and occlusion on the scene."""
-        sun_dir = sun.sun_dir
-        terms = sun.camera
-        object_direct = self._object_sun(sun_dir)
-        irr = self.light.irradiance(sun, LinearLight(*_back_light(self._gather, self._gather_back, self.probes, sun,
-                                                                  self.combined)))
-        albedo = self.samples.albedo.astype(np.float64)
-        self.object_light = LinearLight(np.asarray(self.sample_to_pixel @ (albedo * irr.ambient)),
-                                        np.asarray(self.sample_to_pixel @ (albedo * irr.direct)) + object_direct)
-        shadowed, blocked = self._shadowed(sun_dir, terms.sun_visibility)
-        # the sun a shadowed pixel loses: its share blocked (sub-pixel at the shadow's edge) x s x n.l
-        ndl_bg = blocked * terms.sun_visibility[self.surface_index[shadowed]] * \
-            np.maximum(self._nrm[shadowed] @ sun_dir, 0.0)
-        (back_a, back_d), (lost_a, lost_d) = self._contact_light(sun)
-        # per affected pixel: numerator coefficients (ambient', direct') and denominator (ambient, direct)
-        affected = _union(shadowed, self.contact_pixels, len(self.surface))
-        amb = np.zeros((len(affected), 3))
-        dirc = np.zeros((len(affected), 3))
-        k = self.surface_index[affected]
-        amb0 = terms.ambient[k].astype(np.float64)
-        dir0 = terms.direct[k].astype(np.float64)
-        amb[:] = amb0
-        dirc[:] = dir0
-        pos_s = np.searchsorted(affected, shadowed)
-        dirc[pos_s] -= ndl_bg[:, None]
-        pos_c = np.searchsorted(affected, self.contact_pixels)
-        amb[pos_c] += back_a - lost_a
-        dirc[pos_c] += back_d - lost_d
-        amb, dirc = np.maximum(amb, 0.0), np.maximum(dirc, 0.0)
-        # pixels whose light changes by less than 0.1 % (at the capture's sun-to-sky ratio) keep their values
-        ref = self.prune_ratio
-        with np.errstate(divide="ignore", invalid="ignore"):
-            effect = np.abs((amb + ref * dirc) / (amb0 + ref * dir0) - 1.0).max(axis=1)
-        keep = ~(effect <= PRUNE_EFFECT)
-        self.affected = affected[keep]
-        self.num = LinearLight(amb[keep], dirc[keep])
-        self.den = LinearLight(amb0[keep], dir0[keep])
-        self.touched = _union(self.affected, self.object_pixels, len(self.surface))
-        self._ia = np.searchsorted(self.touched, self.affected)
-        self._io = np.searchsorted(self.touched, self.object_pixels)
-        self.sun_dir = sun_dir
-
-    def _object_sun(self, sun_dir: NDArray) -> NDArray[np.float64]:
-        """The objects' pixels' sun term per unit Pd: albedo x n.l x exact visibility against scene and
-        objects, averaged over each pixel's samples; where the objects' own shadow edge crosses a pixel
-        of one sample (its visibility differs from a neighbour's), over ``EDGE_SAMPLES^2`` of them."""
-        s = self.samples
-        vis = self._sun_visible(s.position, s.normal, sun_dir)
-        out = np.asarray(self.sample_to_pixel @ (vis[:, None] * s.albedo))
-        h, w = self.camera.height, self.camera.width
-        whole = s.weight >= 1.0                                    # interior pixels: one sample, covered
-        single = np.searchsorted(s.pixels, s.pixel[whole])
-        if not len(single) or sun_dir[2] <= 0:
-            return out
-        centre = np.full(h * w, np.nan)
-        at = np.zeros(len(s.pixels))
-        np.add.at(at, np.searchsorted(s.pixels, s.pixel), (vis > 0).astype(float) * s.weight)
-        centre[s.pixels] = at
-        grid = centre.reshape(h, w)
-        lo = cv2.erode(np.nan_to_num(grid, nan=1.0).astype(np.float32), np.ones((3, 3), np.uint8))
-        hi = cv2.dilate(np.nan_to_num(grid, nan=0.0).astype(np.float32), np.ones((3, 3), np.uint8))
-        pix = s.pixels[single]
-        edge = single[(lo.ravel()[pix] < hi.ravel()[pix])]
-        if len(edge):
-            out[edge] = self._supersampled_sun(s.pixels[edge], sun_dir)
-        return out
-
-    def _sun_visible(self, pos: NDArray, nrm: NDArray, sun_dir: NDArray) -> NDArray[np.float64]:
-        """``max(0, n.l)`` where the sun reaches the point past scene and objects, else 0."""
-        ndl = np.maximum(nrm @ sun_dir, 0.0)
-        lit = ndl > 0
-        if sun_dir[2] > 0 and lit.any():
-            origins = self.combined.offset(pos[lit], nrm[lit])
-            ndl[lit] *= ~self.combined.occluded(origins, np.broadcast_to(sun_dir, (int(lit.sum()), 3)))
-        else:
-            ndl[:] = 0.0
-        return ndl
-
-    def _supersampled_sun(self, pixels: NDArray[np.int64], sun_dir: NDArray) -> NDArray[np.float64]:
-        """The sun term (albedo/pi x n.l x V) of ``EDGE_SAMPLES^2`` sub-pixel points of each pixel, averaged
-        over those on an object (the pixel is covered: it held one sample on an object)."""
-        w = self.camera.width
-        sub = _sample_grid(EDGE_SAMPLES)
-        u = ((pixels % w)[:, None] + sub[None, :, 0]).ravel()
-        v = ((pixels // w)[:, None] + sub[None, :, 1]).ravel()
-        hits = _cast_pixels(self.camera, self.combined, u, v)
-        on = np.flatnonzero(hits.triangle >= self.n_scene_faces)
-        got = _subset(hits, on)
-        tri = got["triangle"] - self.n_scene_faces
-        nrm = shading_normals(self.camera, self.placed, tri, got["bary"], got["pos"])
-        term = self._sun_visible(got["pos"], nrm, sun_dir)[:, None] * self.placed.face_albedo[tri] / np.pi
-        owner = on // len(sub)
-        total = np.zeros((len(pixels), 3))
-        np.add.at(total, owner, term)
-        return total / np.maximum(np.bincount(owner, minlength=len(pixels)), 1)[:, None]
-
-    def _shadowed(self, sun_dir: NDArray, sun_visibility: NDArray) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    def shadowed(self, sun_dir: NDArray, sun_visibility: NDArray) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
         """The scene's sunlit pixels (flat indices) whose sun the objects take away (s -> s'), and the share
         of each pixel's area they take it from: 1 inside the shadow; on its edge (a pixel whose centre test
         differs from a neighbour's) the share of ``EDGE_SAMPLES^2`` sub-pixel points of the scene, found by
@@ -542,6 +405,200 @@ class Compositor:
                                                    np.broadcast_to(sun_dir, (len(idx), 3)))
         return hidden.reshape(len(pixels), -1).mean(axis=1)
 
+
+class Compositor:
+    """Shades the objects and their effect on the scene for one camera, frame after frame.
+
+    Built once per object placement; :meth:`update_sun` on sun moves (with the
+    pipeline's :class:`~sunlit.lighting.SunState`, after the probes took it);
+    :meth:`composite` per frame.
+
+    Parameters
+    ----------
+    camera : Camera
+    view : ViewMaps
+        The camera's prepared maps (the scene's surface pixels).
+    nodes : Nodes
+        The prepared surface nodes (where contact rays would have ended).
+    scene_caster : RayCaster
+    placed : PlacedObjects
+    probes : Probes
+        Their SH sets follow the sun (the pipeline updates them before this).
+    capture_ratio : (3,) float
+        The capture's ``Pd/Pa`` (:meth:`LightModel.capture_ratio`): the light at which a
+        pixel's change is judged too small to touch.
+    seed : int
+    """
+
+    def __init__(self, camera: Camera, view: ViewMaps, nodes: Nodes, scene_caster: RayCaster, placed: PlacedObjects,
+                 probes: Probes, *, capture_ratio: NDArray, node_albedo: NDArray, seed: int = 0):
+        self.camera = camera
+        self.placed = placed
+        self.probes = probes
+        self.scene_caster = scene_caster
+        self.n_scene_faces = scene_caster.n_faces
+        self.prune_ratio = float(np.mean(capture_ratio))
+        self.objects_caster = RayCaster(placed.mesh.vertices, placed.mesh.faces)
+        self.combined = RayCaster(np.concatenate([scene_caster.vertices, placed.mesh.vertices]),
+                                  np.concatenate([scene_caster.faces, placed.mesh.faces + len(scene_caster.vertices)]))
+        self.samples = object_samples(camera, self.combined, self.n_scene_faces, placed)
+        self._face_diffuse = self._material(np.arange(len(placed.mesh.faces)), placed.face_albedo)[0]
+        self._shading(nodes, node_albedo, seed)
+        # the scene's surface pixels near the objects get contact occlusion
+        self.surface = np.isfinite(view.depth).ravel()
+        self.surface_index = np.full(camera.width * camera.height, -1, np.int64)
+        self.surface_index[self.surface] = np.arange(int(self.surface.sum()))
+        pos = view.position.reshape(-1, 3)
+        nrm = view.normal.reshape(-1, 3)
+        near = self.surface & _near_box(pos, placed.bounds, CONTACT_REACH * placed.radius)
+        self.contact_pixels = np.flatnonzero(near)
+        self._contact = contact_rays(self.combined, self.scene_caster, self.n_scene_faces, nodes, placed.face_albedo,
+                                     pos[near], nrm[near], seed=seed + 1, face_diffuse=self._face_diffuse)
+        self._nrm = nrm
+        self._contact_back = fold_back(self._contact, probes)
+        self.shadow = ObjectShadow(camera, self.objects_caster, scene_caster, placed, self.surface, pos, nrm)
+        self.sun_dir: NDArray | None = None
+
+    def _shading(self, nodes: Nodes, node_albedo: NDArray, seed: int) -> None:
+        """Per object sample, its gather rays through the scene's transfer (:mod:`sunlit.object_light`);
+        the samples' weights into their pixels."""
+        s, placed = self.samples, self.placed
+        self._diffuse, f0, alpha = self._material(s.triangle, s.albedo)
+        light_args = dict(node_albedo=node_albedo, objects=self.objects_caster, scene=self.scene_caster,
+                          centre=placed.centre, radius=placed.radius)
+        g = np.flatnonzero(np.isfinite(alpha))
+        views = self.camera.position - s.position[g]
+        views /= np.linalg.norm(views, axis=1, keepdims=True)
+        self.glossy = GlossySamples.build(g, s.position[g], s.normal[g], views, f0[g], alpha[g], s.geometric[g],
+                                          combined=self.combined,
+                                          n_scene_faces=self.n_scene_faces, nodes=nodes, face_albedo=placed.face_albedo,
+                                          probes=self.probes, light_args=light_args, seed=seed + 2,
+                                          face_diffuse=self._face_diffuse)
+        rays = gather_rays(self.combined, self.n_scene_faces, nodes, placed.face_albedo, s.position, s.normal,
+                           seed=seed, face_diffuse=self._face_diffuse, geometric=s.geometric)
+        self._gather_back = fold_back(rays, self.probes)
+        self.light = ObjectLight(rays, smoothing_matrix(s.position, s.normal, SMOOTH_RADIUS * placed.radius),
+                                 **light_args)
+        self._gather = rays
+        self.object_pixels = s.pixels
+        local = np.searchsorted(s.pixels, s.pixel)
+        self.sample_to_pixel = sp.csr_matrix((s.weight / np.pi, (local, np.arange(len(s.pixel)))),
+                                             shape=(len(s.pixels), len(s.pixel)))
+        self.coverage = s.coverage[s.pixels]
+
+    # ---------------------------------------------------------- per sun position
+
+    def update_sun(self, sun: SunState) -> None:
+        """Sun-dependent parts: the objects' sun term, shadows and occlusion on the scene."""
+        sun_dir = sun.sun_dir
+        terms = sun.camera
+        object_direct = self._object_sun(sun_dir)
+        irr = self.light.irradiance(sun, LinearLight(*back_light(self._gather, self._gather_back, self.probes, sun,
+                                                                  self.combined)))
+        albedo = self._diffuse
+        self.object_light = LinearLight(np.asarray(self.sample_to_pixel @ (albedo * irr.ambient)),
+                                        np.asarray(self.sample_to_pixel @ (albedo * irr.direct)) + object_direct)
+        if self.glossy is not None:
+            g = self.glossy
+            spec = g.radiance(sun, self.probes, self.combined, self._sun_visible(g.position, g.normal, sun_dir) > 0)
+            to_pixel = np.pi * self.sample_to_pixel[:, g.index]      # sample_to_pixel holds albedo's 1/pi
+            self.object_light = LinearLight(self.object_light.ambient + to_pixel @ spec.ambient,
+                                            self.object_light.direct + to_pixel @ spec.direct)
+        shadowed, blocked = self.shadow.shadowed(sun_dir, terms.sun_visibility)
+        # the sun a shadowed pixel loses: its share blocked (sub-pixel at the shadow's edge) x s x n.l
+        ndl_bg = blocked * terms.sun_visibility[self.surface_index[shadowed]] * \
+            np.maximum(self._nrm[shadowed] @ sun_dir, 0.0)
+        (back_a, back_d), (lost_a, lost_d) = self._contact_light(sun)
+        # per affected pixel: numerator coefficients (ambient', direct') and denominator (ambient, direct)
+        affected = _union(shadowed, self.contact_pixels, len(self.surface))
+        amb = np.zeros((len(affected), 3))
+        dirc = np.zeros((len(affected), 3))
+        k = self.surface_index[affected]
+        amb0 = terms.ambient[k].astype(np.float64)
+        dir0 = terms.direct[k].astype(np.float64)
+        amb[:] = amb0
+        dirc[:] = dir0
+        pos_s = np.searchsorted(affected, shadowed)
+        dirc[pos_s] -= ndl_bg[:, None]
+        pos_c = np.searchsorted(affected, self.contact_pixels)
+        amb[pos_c] += back_a - lost_a
+        dirc[pos_c] += back_d - lost_d
+        amb, dirc = np.maximum(amb, 0.0), np.maximum(dirc, 0.0)
+        # pixels whose light changes by less than 0.1 % (at the capture's sun-to-sky ratio) keep their values
+        ref = self.prune_ratio
+        with np.errstate(divide="ignore", invalid="ignore"):
+            effect = np.abs((amb + ref * dirc) / (amb0 + ref * dir0) - 1.0).max(axis=1)
+        keep = ~(effect <= PRUNE_EFFECT)
+        self.affected = affected[keep]
+        self.num = LinearLight(amb[keep], dirc[keep])
+        self.den = LinearLight(amb0[keep], dir0[keep])
+        self.touched = _union(self.affected, self.object_pixels, len(self.surface))
+        self._ia = np.searchsorted(self.touched, self.affected)
+        self._io = np.searchsorted(self.touched, self.object_pixels)
+        self.sun_dir = sun_dir
+
+    def _object_sun(self, sun_dir: NDArray) -> NDArray[np.float64]:
+        """The objects' pixels' sun term per unit Pd: albedo x n.l x exact visibility against scene and
+        objects, averaged over each pixel's samples; where the objects' own shadow edge crosses a pixel
+        of one sample (its visibility differs from a neighbour's), over ``EDGE_SAMPLES^2`` of them."""
+        s = self.samples
+        vis = self._sun_visible(s.position, s.normal, sun_dir)
+        out = np.asarray(self.sample_to_pixel @ (vis[:, None] * self._diffuse))
+        h, w = self.camera.height, self.camera.width
+        whole = s.weight >= 1.0                                    # interior pixels: one sample, covered
+        single = np.searchsorted(s.pixels, s.pixel[whole])
+        if not len(single) or sun_dir[2] <= 0:
+            return out
+        centre = np.full(h * w, np.nan)
+        at = np.zeros(len(s.pixels))
+        np.add.at(at, np.searchsorted(s.pixels, s.pixel), (vis > 0).astype(float) * s.weight)
+        centre[s.pixels] = at
+        grid = centre.reshape(h, w)
+        lo = cv2.erode(np.nan_to_num(grid, nan=1.0).astype(np.float32), np.ones((3, 3), np.uint8))
+        hi = cv2.dilate(np.nan_to_num(grid, nan=0.0).astype(np.float32), np.ones((3, 3), np.uint8))
+        pix = s.pixels[single]
+        edge = single[(lo.ravel()[pix] < hi.ravel()[pix])]
+        if len(edge):
+            out[edge] = self._supersampled_sun(s.pixels[edge], sun_dir)
+        return out
+
+    def _material(self, tri: NDArray, albedo: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        """The metallic-roughness material of object triangles ``tri``: diffuse albedo, ``F0``, GGX alpha
+        (:func:`sunlit.object_light.material`)."""
+        rough = self.placed.face_roughness[tri] if self.placed.face_roughness is not None else np.full(len(tri), np.nan)
+        metal = self.placed.face_metallic[tri] if self.placed.face_metallic is not None else np.zeros(len(tri))
+        return material(np.asarray(albedo, np.float64), rough, metal)
+
+    def _sun_visible(self, pos: NDArray, nrm: NDArray, sun_dir: NDArray) -> NDArray[np.float64]:
+        """``max(0, n.l)`` where the sun reaches the point past scene and objects, else 0."""
+        ndl = np.maximum(nrm @ sun_dir, 0.0)
+        lit = ndl > 0
+        if sun_dir[2] > 0 and lit.any():
+            origins = self.combined.offset(pos[lit], nrm[lit])
+            ndl[lit] *= ~self.combined.occluded(origins, np.broadcast_to(sun_dir, (int(lit.sum()), 3)))
+        else:
+            ndl[:] = 0.0
+        return ndl
+
+    def _supersampled_sun(self, pixels: NDArray[np.int64], sun_dir: NDArray) -> NDArray[np.float64]:
+        """The sun term (albedo/pi x n.l x V) of ``EDGE_SAMPLES^2`` sub-pixel points of each pixel, averaged
+        over those on an object (the pixel is covered: it held one sample on an object)."""
+        w = self.camera.width
+        sub = _sample_grid(EDGE_SAMPLES)
+        u = ((pixels % w)[:, None] + sub[None, :, 0]).ravel()
+        v = ((pixels // w)[:, None] + sub[None, :, 1]).ravel()
+        hits = _cast_pixels(self.camera, self.combined, u, v)
+        on = np.flatnonzero(hits.triangle >= self.n_scene_faces)
+        got = _subset(hits, on)
+        tri = got["triangle"] - self.n_scene_faces
+        nrm = shading_normals(self.camera, self.placed, tri, got["bary"], got["pos"])
+        diffuse = self._material(tri, self.placed.face_albedo[tri])[0]
+        term = self._sun_visible(got["pos"], nrm, sun_dir)[:, None] * diffuse / np.pi
+        owner = on // len(sub)
+        total = np.zeros((len(pixels), 3))
+        np.add.at(total, owner, term)
+        return total / np.maximum(np.bincount(owner, minlength=len(pixels)), 1)[:, None]
+
     def _contact_light(self, sun: SunState) -> tuple[tuple[NDArray, NDArray], tuple[NDArray, NDArray]]:
         """Per contact pixel, per unit Pa and Pd: the light the objects send back, and the light
         (sky, ground, bounce) they block: ``((back_a, back_d), (lost_a, lost_d))``, each (N, 3)."""
@@ -551,7 +608,7 @@ class Compositor:
         nodes_ad = matmul(c.nodes, np.hstack([nodes.ambient, nodes.direct]))
         lost_a = np.pi * (c.sky @ sun.sky + nodes_ad[:, :3] + c.ground[:, None] * ground.ambient[None, :])
         lost_d = np.pi * (nodes_ad[:, 3:] + c.ground[:, None] * ground.direct[None, :])
-        back_a, back_d = _back_light(c, self._contact_back, self.probes, sun, self.combined)
+        back_a, back_d = back_light(c, self._contact_back, self.probes, sun, self.combined)
         return (back_a, back_d), (lost_a, lost_d)
 
     # ---------------------------------------------------------- per frame
@@ -583,68 +640,10 @@ class Compositor:
         return self.samples.coverage.reshape(self.camera.height, self.camera.width)
 
 
-def _back_light(c: ContactRays | HemisphereRays, folds: list, probes: Probes, sun: SunState,
-                combined: RayCaster) -> tuple[NDArray, NDArray]:
-    """What rays that end on an object bring back, per unit Pa and Pd, (N, 3) each (``pi`` times their mean
-    radiance): the hits' albedo times the probes' irradiance there (``folds``, :func:`_contact_folds`)
-    and times the sun where it reaches them."""
-    n_coef = len(probes.grid) * 9
-    sh = probes.sh
-    probe_sets = np.hstack([sh.ambient.reshape(n_coef, 3), sh.direct.reshape(n_coef, 3)]).astype(np.float32)
-    back = np.zeros((c.hit_matrix.shape[0], 6))
-    for columns, scale, m in folds:
-        back[:, columns] += matmul(m, probe_sets[:, columns]) * scale
-    back_a, back_d = back[:, :3], back[:, 3:]
-    sun_dir = sun.sun_dir
-    hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
-    hit_vis = np.zeros(len(hit_ndl))
-    hl = hit_ndl > 0
-    if sun_dir[2] > 0 and hl.any():
-        org = combined.offset(c.hit_position[hl], c.hit_normal[hl])
-        hit_vis[hl] = ~combined.occluded(org, np.broadcast_to(sun_dir, (int(hl.sum()), 3)))
-    back_d = back_d + c.hit_matrix @ (c.hit_albedo * (hit_ndl * hit_vis)[:, None])
-    return back_a, back_d
-
-
-def _contact_folds(c: ContactRays | HemisphereRays, probes: Probes) -> list[tuple[NDArray, NDArray, sp.csr_matrix]]:
-    """Static (the hits do not move): the light the objects send back to each contact pixel is hit
-    matrix x hit albedo x the probes' SH irradiance at the hits, folded into (contact pixels, probe
-    coefficients) matrices that a sun move multiplies by the probe sets, instead of evaluating the
-    irradiance at every hit (~5 per pixel).
-
-    Each fold is (columns of the six Pa, Pd outputs it gives, their scale, matrix): objects of a
-    few albedos get one per albedo, all six columns in one pass scaled by the albedo; others one
-    per channel (its Pa and Pd columns) with the albedo inside. float32: a third less to read.
-    """
-    irr = probes.irradiance_operator(c.hit_position, c.hit_normal)
-    albedos, group = np.unique(c.hit_albedo, axis=0, return_inverse=True)
-    group = group.ravel()
-    if len(albedos) <= CONTACT_ALBEDO_GROUPS:
-        return [(np.arange(6), np.tile(a.astype(np.float64), 2),
-                 (c.hit_matrix[:, group == g] @ irr[group == g]).tocsr().astype(np.float32))
-                for g, a in enumerate(albedos)]
-    return [(np.array([k, 3 + k]), np.ones(2),
-             (c.hit_matrix @ sp.diags(c.hit_albedo[:, k].astype(np.float64)) @ irr)
-             .tocsr().astype(np.float32)) for k in range(3)]
-
-
 def _near_box(points: NDArray, box: NDArray, reach: float) -> NDArray[np.bool_]:
     p = np.nan_to_num(points, nan=1e30)
     d = np.maximum(np.maximum(box[0] - p, p - box[1]), 0.0)
     return np.linalg.norm(d, axis=1) <= reach
-
-
-@dataclass
-class ContactRays:
-    """Hemisphere rays of background points that an object blocks, and what they would have seen."""
-
-    sky: sp.csr_matrix          # (N, upper bins) 1/rays per blocked ray that would escape into the bin
-    nodes: sp.csr_matrix        # (N, nodes) 1/rays per blocked ray that would have hit the node
-    ground: NDArray[np.float64]  # (N,) fraction of blocked rays that would see the distant ground
-    hit_matrix: sp.csr_matrix   # (N, H) 1/rays per blocked ray onto object hit H
-    hit_position: NDArray[np.float64]
-    hit_normal: NDArray[np.float64]
-    hit_albedo: NDArray[np.float32]
 
 
 def _union(a: NDArray, b: NDArray, size: int) -> NDArray[np.int64]:
@@ -653,46 +652,6 @@ def _union(a: NDArray, b: NDArray, size: int) -> NDArray[np.int64]:
     mask[a] = True
     mask[b] = True
     return np.flatnonzero(mask)
-
-
-def _contact_rays(combined: RayCaster, scene: RayCaster, n_scene_faces: int, nodes, placed: PlacedObjects,
-                  points: NDArray, normals: NDArray, *, seed: int, n_rays: int = CONTACT_RAYS) -> ContactRays:
-    """Cast cosine rays from background points; keep those whose first hit is an object.
-
-    For each kept ray: where the plain scene would have sent it (a sky bin,
-    the distant ground or a surface node) and the object point it hits.
-    """
-    n = len(points)
-    up = upper_bins()
-    n_up = int(up.sum())
-    up_index = np.cumsum(up) - 1
-    if n == 0:
-        return ContactRays(sp.csr_matrix((0, n_up)), sp.csr_matrix((0, len(nodes))), np.zeros(0),
-                           sp.csr_matrix((0, 0)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3), np.float32))
-    rng = np.random.default_rng(seed)
-    dirs = stratified_cosine_directions(normals, n_rays, rng).reshape(-1, 3).astype(np.float64)
-    origins = np.repeat(combined.offset(points, normals), n_rays, axis=0)
-    first = combined.cast(origins, dirs)
-    blocked = np.flatnonzero(first.triangle >= n_scene_faces)
-    owner = blocked // n_rays
-    o, d = origins[blocked], dirs[blocked]
-    wgt = 1.0 / n_rays
-    plain = scene.cast(o, d)
-    miss = ~plain.hit
-    bins = sky_bin_index(d[miss])
-    sky_up = up[bins]
-    sky = sp.csr_matrix((np.full(int(sky_up.sum()), wgt), (owner[miss][sky_up], up_index[bins[sky_up]])),
-                        shape=(n, n_up))
-    ground = np.bincount(owner[miss][~sky_up], minlength=n) * wgt
-    hp = o[~miss] + d[~miss] * plain.distance[~miss, None]
-    node = nodes.locate(hp, plain.normal[~miss].astype(np.float64))
-    ok = node >= 0
-    node_m = sp.csr_matrix((np.full(int(ok.sum()), wgt), (owner[~miss][ok], node[ok])), shape=(n, len(nodes)))
-    hit_pos = o + d * first.distance[blocked, None]
-    tri = first.triangle[blocked] - n_scene_faces
-    hit_m = sp.csr_matrix((np.full(len(blocked), wgt), (owner, np.arange(len(blocked)))), shape=(n, len(blocked)))
-    return ContactRays(sky, node_m, ground, hit_m, hit_pos, first.normal[blocked].astype(np.float64),
-                       placed.face_albedo[tri])
 
 
 __all__ = ["rotation_matrix", "PlacedObjects", "place_objects", "placement_warnings", "unseen_object_warnings",
