@@ -68,6 +68,9 @@ def _bad_values(cls):
         if opt.kind == "choice":
             yield f.name, "nope"
             yield f.name, 3
+        elif opt.kind == "bool":
+            yield f.name, "true"
+            yield f.name, 1
         elif opt.kind == "pair":
             yield f.name, [0.5, 0.5]
             yield f.name, [opt.lo - 0.1, 0.5]

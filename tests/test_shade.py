@@ -1,6 +1,7 @@
 """Object placement, shading pieces and compositing rules (SPEC §7.3-7.5), on small synthetic scenes."""
 
 import numpy as np
+import pytest
 
 from sunlit.io.meshes import Mesh
 from sunlit.shade import place_objects, rotation_matrix
@@ -90,3 +91,53 @@ def test_objects_the_camera_cannot_see_are_warned_of(courtyard):
     assert len(warnings) == 1 and "object 0 is behind the camera" in warnings[0]
     hidden = unseen_object_warnings(seen, cam, np.zeros_like(coverage))
     assert len(hidden) == 1 and "hidden by the scene geometry" in hidden[0]
+
+
+def test_plate_noise_is_the_noise_not_the_picture():
+    """Immerkaer's estimate on a textured, shaded picture with known Gaussian noise."""
+    from sunlit.shade import plate_noise
+
+    rng = np.random.default_rng(5)
+    y, x = np.mgrid[0:240, 0:320] / 240.0
+    picture = np.stack([0.3 + 0.4 * x, 0.2 + 0.5 * y, 0.5 + 0.1 * np.sin(6 * x)], axis=-1)
+    picture[::16] += 0.2                                  # tile joints: edges the estimate must not take
+    for sigma in (0.004, 0.012):
+        noisy = picture + rng.normal(0.0, sigma, picture.shape)
+        assert plate_noise(noisy) == pytest.approx([sigma] * 3, rel=0.12)
+    assert np.all(plate_noise(picture) < 0.001)
+
+
+@pytest.mark.slow
+def test_grain_gives_the_objects_the_plates_noise(courtyard, cache):
+    """With [composite] grain, the statue's pixels get the frame's noise level; without, none."""
+    import dataclasses
+
+    from sunlit.options import CompositeOptions
+    from sunlit.pipeline import Runner
+    from sunlit.scene import load_scene
+    from sunlit.shade import plate_noise
+
+    scene = load_scene(courtyard)
+    sun = Runner(scene, cache_dir=cache, progress=False).suns[0]
+    clean = np.full((scene.camera.camera.height, scene.camera.camera.width, 3), 0.45)
+    plate = clean + np.random.default_rng(1).normal(0.0, 0.01, clean.shape)
+    out = {}
+    for grain in (False, True):
+        runner = Runner(dataclasses.replace(scene, composite=CompositeOptions(grain=grain)), cache_dir=cache,
+                        progress=False)
+        out[grain] = runner.composite(plate, sun, np.full(3, 0.2), np.full(3, 2.0))
+        mask = runner.compositor.object_mask() >= 1.0
+    import cv2
+
+    from sunlit.shade import NOISE_KERNEL
+
+    deep = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)   # the kernel stays inside
+    assert deep.sum() > 200
+
+    def inside(img):        # plate_noise's estimate over the statue's pixels only
+        return np.array([np.median(np.abs(cv2.filter2D(np.float32(img[..., c]), -1, NOISE_KERNEL)[deep]))
+                         for c in range(3)]) / (0.6745 * 6.0)
+
+    assert np.all(inside(out[False]) < 0.004)                 # smooth CG: little high-frequency content
+    assert inside(out[True]) == pytest.approx([0.01] * 3, rel=0.35)
+    assert plate_noise(plate) == pytest.approx([0.01] * 3, rel=0.1)

@@ -7,6 +7,7 @@ traceback), 1 internal error.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -20,7 +21,7 @@ from .hdr import make_hdr, parse_exposures
 from .evaluate import run_eval, summary_lines
 from .init import init_bundle
 from .linalg import single_threaded_blas
-from .options import EstimationOptions, add_cli_flags, apply_cli_flags
+from .options import CompositeOptions, EstimationOptions, add_cli_flags, apply_cli_flags
 from .pipeline import output_folder, run_estimate, run_run
 from .prepare import Prepared, default_cache_dir, prepare
 from .scene import Scene, bundled_scene, load_scene
@@ -89,8 +90,13 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _with_composite_flags(scene: Scene, args: argparse.Namespace) -> Scene:
+    """The scene with the command line's ``[composite]`` flags (``--grain``) applied."""
+    return dataclasses.replace(scene, composite=apply_cli_flags(scene.composite, args))
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    scene = load_scene(args.scene)
+    scene = _with_composite_flags(load_scene(args.scene), args)
     out = output_folder(args.out)
     if not scene.objects:
         print("sunlit run: the scene has no [[objects]]: the composite is the input sequence", file=sys.stderr)
@@ -105,7 +111,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    scene = load_scene(args.scene)
+    scene = _with_composite_flags(load_scene(args.scene), args)
     out = output_folder(args.out)
     result = run_eval(scene, out, cache_dir=Path(args.cache) if args.cache else None, albedo_path=args.albedo,
                       options=_estimation_options(scene, args), progress=not args.quiet)
@@ -305,6 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--albedo", metavar="EXR", help="camera albedo map to use instead of the recovered one "
                        "(e.g. a fixture's truth/camera_albedo.exr)")
         add_cli_flags(s, EstimationOptions, "estimation")     # --model, --filter, --filter-strength
+        if name in ("run", "eval"):
+            add_cli_flags(s, CompositeOptions, "composite")   # --grain
         s.add_argument("--quiet", action="store_true", help="no progress bars")
         if name in ("estimate", "run"):
             s.add_argument("--resume", action="store_true", help="keep the frames already in DIR and go on")

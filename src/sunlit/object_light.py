@@ -45,6 +45,8 @@ CONTACT_RAYS = 64           # per background point near the objects
 CONTACT_ALBEDO_GROUPS = 3   # objects with at most this many albedos fold their back light per albedo
 SMOOTH_RADIUS = 0.02        # samples within this share of the objects' radius are averaged ...
 SMOOTH_COS = 0.9            # ... when their normals are within ~25 degrees of each other
+SHADOW_CELL = 0.02          # the objects' shadow on the site points the rays end on: tested per cell of this
+                            # share of the objects' radius
 
 
 @dataclass
@@ -77,6 +79,18 @@ class HemisphereRays:
     hit_normal: NDArray[np.float64]
     hit_albedo: NDArray[np.float32]
     hit_diffuse: NDArray | None = None  # the albedo that scatters the sun diffusely (a metal's is 0)
+    hit_vertices: sp.csr_matrix | None = None   # (H, object vertices): each hit's barycentric weights
+
+
+@dataclass
+class ObjectSurfaces:
+    """The objects' triangles as the rays need them: the combined caster holds the scene's faces first,
+    then these (their vertex indices the objects' own)."""
+
+    faces: NDArray[np.int64]            # (F, 3)
+    n_vertices: int
+    albedo: NDArray                     # (F, 3): what a hit reflects of an even surround
+    diffuse: NDArray                    # (F, 3): what it scatters of the sun (a metal's is 0)
 
 
 @dataclass
@@ -98,17 +112,17 @@ class RayEnds:
     hit_normal: NDArray[np.float64]
     hit_albedo: NDArray[np.float32]
     hit_diffuse: NDArray
+    hit_vertices: sp.csr_matrix
 
 
-def trace(combined: RayCaster, n_scene_faces: int, nodes: Nodes, face_albedo: NDArray, points: NDArray,
-          normals: NDArray, dirs: NDArray, owner: NDArray, face_diffuse: NDArray | None = None) -> RayEnds:
+def trace(combined: RayCaster, n_scene_faces: int, nodes: Nodes, objects: ObjectSurfaces | None, points: NDArray,
+          normals: NDArray, dirs: NDArray, owner: NDArray) -> RayEnds:
     """Cast rays ``dirs`` (R, 3) from ``points[owner]`` (moved off their surface along ``normals``) against
-    the scene and the objects together (``combined``: scene faces first, then the objects', whose albedo
-    is ``face_albedo`` and whose diffuse albedo ``face_diffuse``, default the same)."""
+    ``combined``: the scene's faces first, then the ``objects``' (None: the scene alone)."""
     up = upper_bins()
     up_index = np.cumsum(up) - 1
     origins = combined.offset(points, normals)[owner]
-    first = combined.cast(origins, dirs)
+    first = combined.cast(origins, dirs, barycentric=objects is not None)
     miss = np.flatnonzero(~first.hit)
     bins = sky_bin_index(dirs[miss])
     above = up[bins]
@@ -118,10 +132,19 @@ def trace(combined: RayCaster, n_scene_faces: int, nodes: Nodes, face_albedo: ND
     node = nodes.locate(site_pos, site_nrm)
     ok = node >= 0
     on_obj = np.flatnonzero(first.triangle >= n_scene_faces)
+    tri = first.triangle[on_obj] - n_scene_faces
+    if objects is None:
+        albedo = diffuse = np.zeros((0, 3), np.float32)
+        bary = sp.csr_matrix((0, 0))
+    else:
+        albedo, diffuse = objects.albedo[tri], objects.diffuse[tri]
+        uv = first.barycentric[on_obj].astype(np.float64)
+        w = np.stack([1.0 - uv.sum(axis=1), uv[:, 0], uv[:, 1]], axis=1)
+        bary = sp.csr_matrix((w.ravel(), (np.repeat(np.arange(len(tri)), 3), objects.faces[tri].ravel())),
+                             shape=(len(tri), objects.n_vertices))
     return RayEnds(len(points), len(nodes), owner, miss[above], up_index[bins[above]], miss[~above], site[ok], node[ok],
                    site_pos[ok], site_nrm[ok], on_obj, origins[on_obj] + dirs[on_obj] * first.distance[on_obj, None],
-                   first.normal[on_obj].astype(np.float64), face_albedo[first.triangle[on_obj] - n_scene_faces],
-                   (face_albedo if face_diffuse is None else face_diffuse)[first.triangle[on_obj] - n_scene_faces])
+                   first.normal[on_obj].astype(np.float64), albedo, diffuse, bary)
 
 
 def weighted(ends: RayEnds, weight: NDArray) -> HemisphereRays:
@@ -136,11 +159,11 @@ def weighted(ends: RayEnds, weight: NDArray) -> HemisphereRays:
                           rows(ends.site, ends.site_node, ends.n_nodes),
                           rows(ends.site, np.arange(len(ends.site)), len(ends.site)), ends.site_position,
                           ends.site_normal, ends.site_node, rows(ends.hit, np.arange(len(ends.hit)), len(ends.hit)),
-                          ends.hit_position, ends.hit_normal, ends.hit_albedo, ends.hit_diffuse)
+                          ends.hit_position, ends.hit_normal, ends.hit_albedo, ends.hit_diffuse, ends.hit_vertices)
 
 
-def gather_rays(combined: RayCaster, n_scene_faces: int, nodes: Nodes, face_albedo: NDArray, points: NDArray,
-                normals: NDArray, *, seed: int, n_rays: int = GATHER_RAYS, face_diffuse: NDArray | None = None,
+def gather_rays(combined: RayCaster, n_scene_faces: int, nodes: Nodes, objects: ObjectSurfaces, points: NDArray,
+                normals: NDArray, *, seed: int, n_rays: int = GATHER_RAYS,
                 geometric: NDArray | None = None) -> HemisphereRays:
     """``n_rays`` stratified cosine rays about each point's shading normal, each weighing ``1 / n_rays``;
     with the points' ``geometric`` (face) normals, a ray into the surface weighs 0 (no light comes from
@@ -154,23 +177,20 @@ def gather_rays(combined: RayCaster, n_scene_faces: int, nodes: Nodes, face_albe
     if geometric is not None:
         outward = np.einsum("ij,ij->i", dirs, geometric[owner]) > 0
         dirs, owner, weight, off = dirs[outward], owner[outward], weight[outward], geometric
-    ends = trace(combined, n_scene_faces, nodes, face_albedo, points, off, dirs, owner, face_diffuse)
-    return weighted(ends, weight)
+    return weighted(trace(combined, n_scene_faces, nodes, objects, points, off, dirs, owner), weight)
 
 
-def contact_rays(combined: RayCaster, scene: RayCaster, n_scene_faces: int, nodes: Nodes, face_albedo: NDArray,
-                 points: NDArray, normals: NDArray, *, seed: int, n_rays: int = CONTACT_RAYS,
-                 face_diffuse: NDArray | None = None) -> HemisphereRays:
+def contact_rays(combined: RayCaster, scene: RayCaster, n_scene_faces: int, nodes: Nodes, objects: ObjectSurfaces,
+                 points: NDArray, normals: NDArray, *, seed: int, n_rays: int = CONTACT_RAYS) -> HemisphereRays:
     """Cosine rays from background points near the objects, those whose first hit is an object: that hit
     (``hit_*``), and where the plain scene would have sent the ray (``sky``, ``ground``, ``nodes``: the
     light the objects take away), each ray weighing ``1 / n_rays``."""
     n = len(points)
     dirs = stratified_cosine_directions(normals, n_rays, np.random.default_rng(seed)).reshape(-1, 3)
     owner = np.arange(len(dirs)) // n_rays
-    first = trace(combined, n_scene_faces, nodes, face_albedo, points, normals, dirs.astype(np.float64), owner,
-                  face_diffuse)
+    first = trace(combined, n_scene_faces, nodes, objects, points, normals, dirs.astype(np.float64), owner)
     blocked = first.hit
-    plain = trace(scene, scene.n_faces, nodes, face_albedo, points, normals, dirs[blocked].astype(np.float64),
+    plain = trace(scene, scene.n_faces, nodes, None, points, normals, dirs[blocked].astype(np.float64),
                   owner[blocked])
     w = 1.0 / n_rays
     rays = weighted(plain, np.full(len(blocked), w))
@@ -179,31 +199,29 @@ def contact_rays(combined: RayCaster, scene: RayCaster, n_scene_faces: int, node
     none = np.zeros(0, np.int64)
     return HemisphereRays(rays.sky, rays.ground, rays.nodes, sp.csr_matrix((n, 0)), np.zeros((0, 3)),
                           np.zeros((0, 3)), none, hit_m, first.hit_position, first.hit_normal, first.hit_albedo,
-                          first.hit_diffuse)
+                          first.hit_diffuse, first.hit_vertices)
 
 
-def back_light(c: HemisphereRays, folds: list, probes: Probes, sun: SunState,
-               combined: RayCaster) -> tuple[NDArray, NDArray]:
+def light_sets(light: LinearLight) -> NDArray:
+    """A :class:`LinearLight`'s two parts side by side, (N, 6): one sparse product gives both."""
+    return np.hstack([np.reshape(light.ambient, (-1, 3)), np.reshape(light.direct, (-1, 3))])
+
+
+def back_light(c: HemisphereRays, folds: list, probe_sets: NDArray, sun: SunState,
+               vertex_sun: NDArray) -> tuple[NDArray, NDArray]:
     """What rays that end on an object bring back, per unit Pa and Pd, (N, 3) each (``pi`` times their mean
-    radiance): the hits' albedo times the probes' irradiance there (``folds``, :func:`fold_back`: a
+    radiance): the hits' albedo times the probes' irradiance there (``folds``, :func:`fold_back`, times
+    ``probe_sets``, the probes' SH sets as :func:`light_sets`, float32: a
     glossy hit taken as reflecting an even surround) and their diffuse albedo times the sun where it
-    reaches them (a metal's reflection of the sun goes one way, seldom along the ray)."""
-    n_coef = len(probes.grid) * 9
-    sh = probes.sh
-    probe_sets = np.hstack([sh.ambient.reshape(n_coef, 3), sh.direct.reshape(n_coef, 3)]).astype(np.float32)
+    reaches them (a metal's reflection of the sun goes one way, seldom along the ray), that reach being
+    the objects' vertices' sun visibility ``vertex_sun`` (V,) interpolated to each hit."""
     back = np.zeros((c.hit_matrix.shape[0], 6))
     for columns, scale, m in folds:
         back[:, columns] += matmul(m, probe_sets[:, columns]) * scale
     back_a, back_d = back[:, :3], back[:, 3:]
-    sun_dir = sun.sun_dir
-    hit_ndl = np.maximum(c.hit_normal @ sun_dir, 0.0)
-    hit_vis = np.zeros(len(hit_ndl))
-    hl = hit_ndl > 0
-    if sun_dir[2] > 0 and hl.any():
-        org = combined.offset(c.hit_position[hl], c.hit_normal[hl])
-        hit_vis[hl] = ~combined.occluded(org, np.broadcast_to(sun_dir, (int(hl.sum()), 3)))
-    diffuse = c.hit_albedo if c.hit_diffuse is None else c.hit_diffuse    # a metal sends the sun one way only
-    back_d = back_d + c.hit_matrix @ (diffuse * (hit_ndl * hit_vis)[:, None])
+    if sun.sun_dir[2] > 0 and len(c.hit_normal):
+        sun_term = np.maximum(c.hit_normal @ sun.sun_dir, 0.0) * (c.hit_vertices @ vertex_sun)
+        back_d = back_d + c.hit_matrix @ (c.hit_diffuse * sun_term[:, None])
     return back_a, back_d
 
 
@@ -268,13 +286,19 @@ class ObjectLight:
         self.node_albedo = np.asarray(node_albedo, np.float64)
         self.objects, self.scene = objects, scene
         self.centre, self.radius = np.asarray(centre, np.float64), float(radius)
+        self._cell_pos, self._cell_nrm, self._cell_of = _cells(rays.site_position, rays.site_normal,
+                                                               SHADOW_CELL * self.radius)
+        self._rel = self._cell_pos - self.centre                  # static: the cells' offsets from the centre
+        self._rel2 = np.einsum("ij,ij->i", self._rel, self._rel)
 
-    def irradiance(self, sun: SunState, back: LinearLight) -> LinearLight:
+    def irradiance(self, sun: SunState, back: LinearLight, node_sets: NDArray | None = None) -> LinearLight:
         """Each sample's irradiance (N, 3) per unit ``Pa`` and ``Pd`` for this sun, without its own sun term
         (the compositor adds ``n.l`` times exact visibility); ``back`` is what the rays that end on an
-        object bring (:func:`~sunlit.shade.back_light`)."""
+        object bring (:func:`back_light`); ``node_sets``: :func:`light_sets` of the sun's nodes, when at hand."""
         r = self.rays
-        nodes_ad = matmul(r.nodes, np.hstack([sun.nodes.ambient, sun.nodes.direct]))
+        if node_sets is None:
+            node_sets = light_sets(sun.nodes)
+        nodes_ad = matmul(r.nodes, node_sets)
         amb = np.pi * (r.sky @ sun.sky + nodes_ad[:, :3] + r.ground[:, None] * sun.ground.ambient[None, :])
         dirc = np.pi * (nodes_ad[:, 3:] + r.ground[:, None] * sun.ground.direct[None, :])
         dirc = dirc - r.site_matrix @ self._site_shadow(sun.sun_dir)
@@ -283,30 +307,43 @@ class ObjectLight:
 
     def _site_shadow(self, sun_dir: NDArray) -> NDArray[np.float64]:
         """Per site hit, per unit Pd, ``pi`` times the sun radiance the objects take from it (R, 3):
-        ``rho * n.l`` where the objects, and not the site, stand between the hit and the sun."""
+        ``rho * n.l`` where the objects, and not the site, stand between the hit and the sun. The hits
+        are tested by cells of ``SHADOW_CELL`` of the objects' radius (each cell at its hits' mean point
+        and normal): the bounce light it corrects is smooth, the hits are many."""
         r = self.rays
         out = np.zeros((len(r.site_node), 3))
         if sun_dir[2] <= 0 or not len(out):
             return out
-        ndl = r.site_normal @ sun_dir
-        rel = r.site_position - self.centre
-        along = rel @ sun_dir
-        near = (ndl > 0) & (np.einsum("ij,ij->i", rel, rel) - along * along <= self.radius ** 2) & \
-            (along <= self.radius)
-        idx = np.flatnonzero(near)
-        if not len(idx):
+        along = self._rel @ sun_dir
+        near = np.flatnonzero((self._rel2 - along * along <= self.radius ** 2) & (along <= self.radius))
+        if not len(near):
             return out
-        org = self.objects.offset(r.site_position[idx], r.site_normal[idx])
-        rays = np.broadcast_to(sun_dir, (len(idx), 3))
-        taken = self.objects.occluded(org, rays)
-        if taken.any():
-            idx, org = idx[taken], org[taken]
-            taken = ~self.scene.occluded(org, rays[: len(idx)])
-            idx = idx[taken]
-        out[idx] = self.node_albedo[r.site_node[idx]] * ndl[idx, None]
+        taken = np.zeros(len(self._cell_pos), bool)
+        org = self.objects.offset(self._cell_pos[near], self._cell_nrm[near])
+        rays = np.broadcast_to(sun_dir, (len(near), 3))
+        hit = self.objects.occluded(org, rays)
+        if hit.any():
+            taken[near[hit]] = ~self.scene.occluded(org[hit], rays[: int(hit.sum())])
+        shaded = np.flatnonzero(taken[self._cell_of])
+        ndl = np.maximum(r.site_normal[shaded] @ sun_dir, 0.0)
+        out[shaded] = self.node_albedo[r.site_node[shaded]] * ndl[:, None]
         return out
 
 
+def _cells(points: NDArray, normals: NDArray, size: float) -> tuple[NDArray, NDArray, NDArray]:
+    """Points binned into cubes of ``size``: each cell's mean point and mean (unit) normal, and each
+    point's cell."""
+    if not len(points):
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    key = np.floor(points / size).astype(np.int64)
+    _, cell_of = np.unique(key, axis=0, return_inverse=True)
+    cell_of = cell_of.ravel()
+    n = int(cell_of.max()) + 1
+    count = np.bincount(cell_of, minlength=n)[:, None]
+    pos = np.stack([np.bincount(cell_of, points[:, k], minlength=n) for k in range(3)], axis=1) / count
+    nrm = np.stack([np.bincount(cell_of, normals[:, k], minlength=n) for k in range(3)], axis=1)
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), tol.tiny)
+    return pos, nrm, cell_of
 
 
 # ---------------------------------------------------------------- glossy: glTF metallic-roughness, GGX
@@ -407,9 +444,8 @@ class GlossySamples:
 
     @classmethod
     def build(cls, index: NDArray, position: NDArray, normal: NDArray, views: NDArray, f0: NDArray, alpha: NDArray,
-              geometric: NDArray, *, combined: RayCaster, n_scene_faces: int, nodes: Nodes, face_albedo: NDArray, probes: Probes,
-              light_args: dict, seed: int, n_rays: int = SPECULAR_RAYS,
-              face_diffuse: NDArray | None = None) -> GlossySamples | None:
+              geometric: NDArray, *, combined: RayCaster, n_scene_faces: int, nodes: Nodes, objects: ObjectSurfaces,
+              probes: Probes, light_args: dict, seed: int, n_rays: int = SPECULAR_RAYS) -> GlossySamples | None:
         """The glossy samples ``index`` (positions, shading normals, unit vectors to the camera, ``F0``,
         alpha, face normals); None when there are none. ``light_args``: :class:`ObjectLight`'s other
         arguments. Rays into the face weigh 0 (:func:`gather_rays`)."""
@@ -417,8 +453,7 @@ class GlossySamples:
             return None
         dirs, owner, wa, wb = ggx_lobe(normal, views, alpha, n_rays, np.random.default_rng(seed))
         keep = np.flatnonzero((wa + wb > 0) & (np.einsum("ij,ij->i", dirs, geometric[owner]) > 0))
-        ends = trace(combined, n_scene_faces, nodes, face_albedo, position, geometric, dirs[keep], owner[keep],
-                     face_diffuse)
+        ends = trace(combined, n_scene_faces, nodes, objects, position, geometric, dirs[keep], owner[keep])
         smooth = smoothing_matrix(position, normal, light_args["radius"] * SMOOTH_RADIUS)
         parts = []
         for w in (wa[keep], wb[keep]):
@@ -426,14 +461,16 @@ class GlossySamples:
             parts.append((ObjectLight(rays, smooth, **light_args), rays, fold_back(rays, probes)))
         return cls(index, position, normal, views, f0, alpha, parts)
 
-    def radiance(self, sun: SunState, probes: Probes, combined: RayCaster, visible: NDArray) -> LinearLight:
+    def radiance(self, sun: SunState, probe_sets: NDArray, node_sets: NDArray, vertex_sun: NDArray,
+                 visible: NDArray) -> LinearLight:
         """Each glossy sample's specular radiance toward the camera (n, 3) per unit ``Pa`` and ``Pd``;
-        ``visible``: whether the sun reaches each sample."""
-        la, lb = (light.irradiance(sun, LinearLight(*back_light(rays, folds, probes, sun, combined)))
+        ``visible``: whether the sun reaches each sample; the rest as :func:`back_light` and
+        :meth:`ObjectLight.irradiance` take them."""
+        la, lb = (light.irradiance(sun, LinearLight(*back_light(rays, folds, probe_sets, sun, vertex_sun)), node_sets)
                   for light, rays, folds in self.parts)
         highlight = sun_highlight(self.normal, self.views, self.alpha, self.f0, sun.sun_dir) * visible[:, None]
         return LinearLight(self.f0 * la.ambient + lb.ambient, self.f0 * la.direct + lb.direct + highlight)
 
 
-__all__ = ["GATHER_RAYS", "HemisphereRays", "RayEnds", "trace", "weighted", "gather_rays", "contact_rays", "back_light",
+__all__ = ["GATHER_RAYS", "light_sets", "ObjectSurfaces", "HemisphereRays", "RayEnds", "trace", "weighted", "gather_rays", "contact_rays", "back_light",
            "fold_back", "smoothing_matrix", "ObjectLight", "ggx_lobe", "sun_highlight", "material", "GlossySamples"]

@@ -194,7 +194,17 @@ class EstimationOptions:
                              knob=Knob("slider", step=0.01, lo=0.01, hi=1.0))
 
 
-SECTIONS: dict[str, type] = {"prepare": PrepareOptions, "estimation": EstimationOptions}
+@dataclass(frozen=True)
+class CompositeOptions:
+    """``[composite]``: how the objects are put into the frames."""
+
+    grain: bool = option(False, "add the plate's own noise, measured per frame, to the objects' pixels (a CG "
+                         "object is noiseless; a camera's pixels are not)", flag="--grain",
+                         note="sunlit's addition")
+
+
+SECTIONS: dict[str, type] = {"prepare": PrepareOptions, "estimation": EstimationOptions,
+                             "composite": CompositeOptions}
 
 
 # ---------------------------------------------------------------- scene.toml
@@ -219,6 +229,9 @@ def add_cli_flags(parser: argparse.ArgumentParser, cls: type = EstimationOptions
         default = f"(default: [{section}] {f.name}, {toml_literal(f.default)})"
         if opt.kind == "choice":
             parser.add_argument(opt.flag, dest=f.name, choices=opt.choices, help=f"{opt.help} {default}")
+        elif opt.kind == "bool":
+            parser.add_argument(opt.flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None,
+                                help=f"{opt.help} {default}")
         else:
             interval = f", a value {opt.interval()}" if opt.interval() else ""
             parser.add_argument(opt.flag, dest=f.name, type=int if opt.kind == "int" else float,

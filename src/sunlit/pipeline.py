@@ -191,7 +191,8 @@ class Runner:
         with self.steps.step("objects: pixels, occlusion"):
             self.compositor = Compositor(scene.camera.camera, self.prep.camera, self.prep.nodes, self.caster,
                                          self.placed, self.probes, capture_ratio=self.light.capture_ratio(),
-                                         node_albedo=self.prep.node_albedo, seed=scene.prepare.seed)
+                                         node_albedo=self.prep.node_albedo, seed=scene.prepare.seed,
+                                         grain=scene.composite.grain)
         self.placement_warnings += unseen_object_warnings(self.placed, scene.camera.camera, self.compositor.coverage)
         self.sun.nodes = True
 

@@ -24,7 +24,7 @@ from .io.images import (HDR_SUFFIXES, LDR_SUFFIXES, ToneCurve, image_size, parse
                         read_hdr, read_mask)
 from .io.meshes import MESH_SUFFIXES, Mesh, load_mesh
 from .io.video import probe_video
-from .options import EstimationOptions, PrepareOptions, keys, parse_section  # the options re-exported here too
+from .options import CompositeOptions, EstimationOptions, PrepareOptions, keys, parse_section  # the options re-exported here too
 from .solar import parse_time
 from .validate import (InputError, expect_file, expect_finite_image, expect_number,
                        expect_string, expect_vector, reject_unknown)
@@ -43,6 +43,7 @@ SECTIONS = {
     "prepare": keys(PrepareOptions),
     "probes": {"bounds", "spacing_m"},
     "estimation": keys(EstimationOptions),
+    "composite": keys(CompositeOptions),
     "truth": {"file"},
 }
 REQUIRED_SECTIONS = ("site", "geometry", "envmap", "camera", "frames")
@@ -151,6 +152,7 @@ class Scene:
     prepare: PrepareOptions = field(default_factory=PrepareOptions)
     probes: dict[str, Any] = field(default_factory=dict)
     estimation: EstimationOptions = field(default_factory=EstimationOptions)
+    composite: CompositeOptions = field(default_factory=CompositeOptions)
     truth_path: Path | None = None
 
 
@@ -497,6 +499,7 @@ def load_scene(path: str | Path) -> Scene:
                  prepare=parse_section(PrepareOptions, raw.get("prepare", {}), f, "prepare"),
                  probes=_probes(raw.get("probes", {}), f),
                  estimation=parse_section(EstimationOptions, raw.get("estimation", {}), f, "estimation"),
+                 composite=parse_section(CompositeOptions, raw.get("composite", {}), f, "composite"),
                  truth_path=truth)
 
 

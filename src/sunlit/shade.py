@@ -39,8 +39,8 @@ from .io.images import ToneCurve
 from .io.meshes import Mesh
 from .lighting import LinearLight, SunState
 from .linalg import matmul
-from .object_light import (SMOOTH_RADIUS, GlossySamples, ObjectLight, back_light, contact_rays, fold_back,
-                           gather_rays, material, smoothing_matrix)
+from .object_light import (SMOOTH_RADIUS, GlossySamples, ObjectLight, ObjectSurfaces, back_light, contact_rays,
+                           fold_back, gather_rays, light_sets, material, smoothing_matrix)
 from .prepare import ViewMaps
 from .probes import Probes
 from .tolerances import tol
@@ -431,8 +431,10 @@ class Compositor:
     """
 
     def __init__(self, camera: Camera, view: ViewMaps, nodes: Nodes, scene_caster: RayCaster, placed: PlacedObjects,
-                 probes: Probes, *, capture_ratio: NDArray, node_albedo: NDArray, seed: int = 0):
+                 probes: Probes, *, capture_ratio: NDArray, node_albedo: NDArray, seed: int = 0, grain: bool = False):
         self.camera = camera
+        self.grain = grain
+        self._grain_rng = np.random.default_rng(seed + 7)
         self.placed = placed
         self.probes = probes
         self.scene_caster = scene_caster
@@ -442,7 +444,8 @@ class Compositor:
         self.combined = RayCaster(np.concatenate([scene_caster.vertices, placed.mesh.vertices]),
                                   np.concatenate([scene_caster.faces, placed.mesh.faces + len(scene_caster.vertices)]))
         self.samples = object_samples(camera, self.combined, self.n_scene_faces, placed)
-        self._face_diffuse = self._material(np.arange(len(placed.mesh.faces)), placed.face_albedo)[0]
+        self.surfaces = ObjectSurfaces(placed.mesh.faces, len(placed.mesh.vertices), placed.face_albedo,
+                                       self._material(np.arange(len(placed.mesh.faces)), placed.face_albedo)[0])
         self._shading(nodes, node_albedo, seed)
         # the scene's surface pixels near the objects get contact occlusion
         self.surface = np.isfinite(view.depth).ravel()
@@ -452,8 +455,8 @@ class Compositor:
         nrm = view.normal.reshape(-1, 3)
         near = self.surface & _near_box(pos, placed.bounds, CONTACT_REACH * placed.radius)
         self.contact_pixels = np.flatnonzero(near)
-        self._contact = contact_rays(self.combined, self.scene_caster, self.n_scene_faces, nodes, placed.face_albedo,
-                                     pos[near], nrm[near], seed=seed + 1, face_diffuse=self._face_diffuse)
+        self._contact = contact_rays(self.combined, self.scene_caster, self.n_scene_faces, nodes, self.surfaces,
+                                     pos[near], nrm[near], seed=seed + 1)
         self._nrm = nrm
         self._contact_back = fold_back(self._contact, probes)
         self.shadow = ObjectShadow(camera, self.objects_caster, scene_caster, placed, self.surface, pos, nrm)
@@ -471,11 +474,10 @@ class Compositor:
         views /= np.linalg.norm(views, axis=1, keepdims=True)
         self.glossy = GlossySamples.build(g, s.position[g], s.normal[g], views, f0[g], alpha[g], s.geometric[g],
                                           combined=self.combined,
-                                          n_scene_faces=self.n_scene_faces, nodes=nodes, face_albedo=placed.face_albedo,
-                                          probes=self.probes, light_args=light_args, seed=seed + 2,
-                                          face_diffuse=self._face_diffuse)
-        rays = gather_rays(self.combined, self.n_scene_faces, nodes, placed.face_albedo, s.position, s.normal,
-                           seed=seed, face_diffuse=self._face_diffuse, geometric=s.geometric)
+                                          n_scene_faces=self.n_scene_faces, nodes=nodes, objects=self.surfaces,
+                                          probes=self.probes, light_args=light_args, seed=seed + 2)
+        rays = gather_rays(self.combined, self.n_scene_faces, nodes, self.surfaces, s.position, s.normal,
+                           seed=seed, geometric=s.geometric)
         self._gather_back = fold_back(rays, self.probes)
         self.light = ObjectLight(rays, smoothing_matrix(s.position, s.normal, SMOOTH_RADIUS * placed.radius),
                                  **light_args)
@@ -493,14 +495,21 @@ class Compositor:
         sun_dir = sun.sun_dir
         terms = sun.camera
         object_direct = self._object_sun(sun_dir)
-        irr = self.light.irradiance(sun, LinearLight(*back_light(self._gather, self._gather_back, self.probes, sun,
-                                                                  self.combined)))
+        # what every set of rays needs this sun move, once: the objects' vertices' sun visibility, the probe
+        # and node light sets side by side
+        self._vertex_sun = (self._sun_visible(self.placed.mesh.vertices, self.placed.vertex_normals, sun_dir)
+                            > 0).astype(np.float64)
+        self._probe_sets = light_sets(self.probes.sh).astype(np.float32)
+        node_sets = light_sets(sun.nodes)
+        irr = self.light.irradiance(sun, LinearLight(*back_light(self._gather, self._gather_back, self._probe_sets,
+                                                                  sun, self._vertex_sun)), node_sets)
         albedo = self._diffuse
         self.object_light = LinearLight(np.asarray(self.sample_to_pixel @ (albedo * irr.ambient)),
                                         np.asarray(self.sample_to_pixel @ (albedo * irr.direct)) + object_direct)
         if self.glossy is not None:
             g = self.glossy
-            spec = g.radiance(sun, self.probes, self.combined, self._sun_visible(g.position, g.normal, sun_dir) > 0)
+            spec = g.radiance(sun, self._probe_sets, node_sets, self._vertex_sun,
+                              self._sun_visible(g.position, g.normal, sun_dir) > 0)
             to_pixel = np.pi * self.sample_to_pixel[:, g.index]      # sample_to_pixel holds albedo's 1/pi
             self.object_light = LinearLight(self.object_light.ambient + to_pixel @ spec.ambient,
                                             self.object_light.direct + to_pixel @ spec.direct)
@@ -508,7 +517,7 @@ class Compositor:
         # the sun a shadowed pixel loses: its share blocked (sub-pixel at the shadow's edge) x s x n.l
         ndl_bg = blocked * terms.sun_visibility[self.surface_index[shadowed]] * \
             np.maximum(self._nrm[shadowed] @ sun_dir, 0.0)
-        (back_a, back_d), (lost_a, lost_d) = self._contact_light(sun)
+        (back_a, back_d), (lost_a, lost_d) = self._contact_light(sun, node_sets)
         # per affected pixel: numerator coefficients (ambient', direct') and denominator (ambient, direct)
         affected = _union(shadowed, self.contact_pixels, len(self.surface))
         amb = np.zeros((len(affected), 3))
@@ -599,16 +608,17 @@ class Compositor:
         np.add.at(total, owner, term)
         return total / np.maximum(np.bincount(owner, minlength=len(pixels)), 1)[:, None]
 
-    def _contact_light(self, sun: SunState) -> tuple[tuple[NDArray, NDArray], tuple[NDArray, NDArray]]:
+    def _contact_light(self, sun: SunState, node_sets: NDArray) -> tuple[tuple[NDArray, NDArray],
+                                                                          tuple[NDArray, NDArray]]:
         """Per contact pixel, per unit Pa and Pd: the light the objects send back, and the light
-        (sky, ground, bounce) they block: ``((back_a, back_d), (lost_a, lost_d))``, each (N, 3)."""
+        (sky, ground, bounce) they block: ``((back_a, back_d), (lost_a, lost_d))``, each (N, 3);
+        ``node_sets``: the nodes' radiance as :func:`~sunlit.object_light.light_sets`."""
         c = self._contact
-        nodes, ground = sun.nodes, sun.ground
-        # (sparse products of one matrix done once for the Pa and the Pd parts side by side)
-        nodes_ad = matmul(c.nodes, np.hstack([nodes.ambient, nodes.direct]))
+        ground = sun.ground
+        nodes_ad = matmul(c.nodes, node_sets)
         lost_a = np.pi * (c.sky @ sun.sky + nodes_ad[:, :3] + c.ground[:, None] * ground.ambient[None, :])
         lost_d = np.pi * (nodes_ad[:, 3:] + c.ground[:, None] * ground.direct[None, :])
-        back_a, back_d = back_light(c, self._contact_back, self.probes, sun, self.combined)
+        back_a, back_d = back_light(c, self._contact_back, self._probe_sets, sun, self._vertex_sun)
         return (back_a, back_d), (lost_a, lost_d)
 
     # ---------------------------------------------------------- per frame
@@ -632,12 +642,29 @@ class Compositor:
         obj = self.object_light.at(pa, pd)
         bg[io] = bg[io] * (1.0 - self.coverage[:, None]) + obj
         encoded = tone_curve.encode(np.maximum(bg, 0.0))
+        if self.grain:          # the plate's noise on the objects' share of their pixels
+            sigma = plate_noise(codes)
+            encoded[io] += self._grain_rng.standard_normal((len(io), 3)) * sigma * self.coverage[:, None]
         out[touched] = np.clip(encoded, 0.0, 1.0)
         return out.reshape(h, w, 3)
 
     def object_mask(self) -> NDArray[np.float64]:
         """Coverage of each pixel by the objects, (H, W)."""
         return self.samples.coverage.reshape(self.camera.height, self.camera.width)
+
+
+NOISE_KERNEL = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]], np.float32)
+
+
+def plate_noise(codes: NDArray) -> NDArray[np.float64]:
+    """The frame's noise per channel, in code values (3,): Immerkaer's Laplacian-difference kernel, which
+    cancels any locally planar image, over every other pixel, with the median absolute response
+    (``0.6745 * 6 sigma`` for Gaussian noise) so that edges and texture weigh little."""
+    out = np.zeros(3)
+    for c in range(3):
+        resp = cv2.filter2D(np.ascontiguousarray(codes[..., c], np.float32), -1, NOISE_KERNEL)[1:-1:2, 1:-1:2]
+        out[c] = float(np.median(np.abs(resp))) / (0.6745 * 6.0)
+    return out
 
 
 def _near_box(points: NDArray, box: NDArray, reach: float) -> NDArray[np.bool_]:
