@@ -15,6 +15,17 @@ COURTYARD = REPO / "examples" / "courtyard"
 def pytest_addoption(parser):
     parser.addoption("--regenerate-fixtures", action="store_true",
                      help="re-render the Mitsuba fixtures before the tests (slow)")
+    parser.addoption("--clients", action="store_true",
+                     help="also run the checks against real clients (three.js in Node; needs npm's registry)")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--clients"):
+        return
+    skip = pytest.mark.skip(reason="a real-client check: run with --clients")
+    for item in items:
+        if "clients" in item.keywords:
+            item.add_marker(skip)
 
 
 @pytest.fixture

@@ -136,7 +136,7 @@ def test_object_outside_the_probes_or_inside_a_wall_is_a_warning_not_a_crash(bun
 def test_contact_light_per_albedo_equals_the_per_channel_fold(courtyard, cache, monkeypatch):
     # the statue has one albedo, so its contact light takes the per-albedo fold; an object of many
     # materials takes the per-channel one: both must give the same background ratios
-    import sunlit.shade as shade
+    import sunlit.object_light as object_light
 
     scene = load_scene(courtyard)
     runner = Runner(scene, cache_dir=cache, progress=False)
@@ -145,7 +145,7 @@ def test_contact_light_per_albedo_equals_the_per_channel_fold(courtyard, cache, 
     assert [len(columns) for columns, _, _ in comp._contact_back] == [6]       # one albedo, one fold
     runner.sun_state(sun)
     grouped = (comp.affected.copy(), comp.num.ambient.copy(), comp.num.direct.copy())
-    monkeypatch.setattr(shade, "CONTACT_ALBEDO_GROUPS", 0)
+    monkeypatch.setattr(object_light, "CONTACT_ALBEDO_GROUPS", 0)
     runner.place(runner.overrides)
     comp = runner.compositor
     assert [list(columns) for columns, _, _ in comp._contact_back] == [[0, 3], [1, 4], [2, 5]]

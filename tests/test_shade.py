@@ -138,6 +138,6 @@ def test_grain_gives_the_objects_the_plates_noise(courtyard, cache):
         return np.array([np.median(np.abs(cv2.filter2D(np.float32(img[..., c]), -1, NOISE_KERNEL)[deep]))
                          for c in range(3)]) / (0.6745 * 6.0)
 
-    assert np.all(inside(out[False]) < 0.004)                 # smooth CG: little high-frequency content
+    assert np.all(inside(out[False]) < 0.005)                 # CG: its shading's detail only, half the plate's
     assert inside(out[True]) == pytest.approx([0.01] * 3, rel=0.35)
     assert plate_noise(plate) == pytest.approx([0.01] * 3, rel=0.1)

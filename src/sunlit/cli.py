@@ -1,4 +1,4 @@
-"""Command line: ``sunlit prepare|estimate|run|view|eval|demo|bench|calibrate|hdr|init``.
+"""Command line: ``sunlit prepare|estimate|run|view|eval|demo|bench|calibrate|hdr|export|init``.
 
 Exit codes: 0 success, 2 bad input (one line naming the file and key, no
 traceback), 1 internal error.
@@ -17,12 +17,13 @@ from pathlib import Path
 from . import __version__
 from .bench import bench_estimate, bench_prepare, bench_run
 from .calibrate import calibrate, read_pairs, scene_camera, write_pose
+from .export import check_formats, export_json
 from .hdr import make_hdr, parse_exposures
 from .evaluate import run_eval, summary_lines
 from .init import init_bundle
 from .linalg import single_threaded_blas
 from .options import CompositeOptions, EstimationOptions, add_cli_flags, apply_cli_flags
-from .pipeline import output_folder, run_estimate, run_run
+from .pipeline import Runner, output_folder, read_estimates, run_estimate, run_run
 from .prepare import Prepared, default_cache_dir, prepare
 from .scene import Scene, bundled_scene, load_scene
 from .validate import InputError
@@ -198,6 +199,25 @@ def cmd_hdr(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    formats = check_formats(args.format)
+    scene = load_scene(args.scene)
+    out = output_folder(args.out)
+    cache = Path(args.cache) if args.cache else None
+    if args.from_dir:
+        src = Path(args.from_dir)
+        if not (src / "estimates.jsonl").is_file():
+            raise InputError(src, "--from", "holds no estimates.jsonl: give a sunlit run or estimate output folder")
+        rows = read_estimates(src)
+    else:
+        rows = run_estimate(scene, out, cache_dir=cache, progress=not args.quiet)
+    runner = Runner(scene, cache_dir=cache, progress=not args.quiet)
+    if "json" in formats:
+        path = export_json(runner, rows, out)
+        print(f"wrote {path} ({len(rows)} frames)")
+    return 0
+
+
 def _vector(text: str) -> list[float]:
     """``X,Y,Z`` of a flag as three numbers (argparse reports a bad one as exit 2)."""
     parts = [float(x) for x in text.split(",")]
@@ -260,6 +280,19 @@ def _add_hdr(sub: argparse._SubParsersAction) -> None:
     sh.add_argument("--no-align", action="store_true", help="the shots are already aligned (a tripod)")
     sh.add_argument("--json", action="store_true", help="print one JSON object (shots, shifts, response, clipped)")
     sh.set_defaults(func=cmd_hdr)
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    se = sub.add_parser("export", help="the estimated light for other tools: lighting.json (sun, sky and "
+                        "environment SH9 in three.js terms, probes); USD, glTF and EXR layers to come")
+    se.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
+    se.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    se.add_argument("--format", default="json", help="comma-separated: json (default json)")
+    se.add_argument("--from", dest="from_dir", metavar="RUN_DIR", help="a sunlit run/estimate output folder "
+                    "whose estimates are exported (default: estimate the sequence first, into DIR)")
+    se.add_argument("--cache", metavar="DIR", help="prepare cache folder (default SCENE/.sunlit)")
+    se.add_argument("--quiet", action="store_true", help="no progress bars")
+    se.set_defaults(func=cmd_export)
 
 
 def _add_init(sub: argparse._SubParsersAction) -> None:
@@ -332,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_calibrate(sub)
     _add_hdr(sub)
+    _add_export(sub)
     _add_init(sub)
 
     sd = sub.add_parser("demo", help="prepare and run the bundled sample scene end to end (statue composited into "

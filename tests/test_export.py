@@ -1,0 +1,151 @@
+"""``sunlit export``: lighting.json in three.js terms (SPEC §14), checked against closed forms, the
+courtyard's truth and, with the ``clients`` marker, three.js itself in Node."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sunlit.export import enu_to_y_up_sh, irradiance_sh9, project_sh9, to_y_up
+from sunlit.probes import SH_CONVOLUTION, sh_basis, sh_irradiance, sphere_directions
+
+
+def test_y_up_axes_are_gltfs():
+    east, north, up = np.eye(3)
+    np.testing.assert_allclose(to_y_up(east), [1, 0, 0])
+    np.testing.assert_allclose(to_y_up(up), [0, 1, 0])
+    np.testing.assert_allclose(to_y_up(north), [0, 0, -1])          # glTF's forward is -z
+
+
+def test_sh9_irradiance_of_closed_forms():
+    d = sphere_directions(20000)
+    omega = np.full(len(d), 4 * np.pi / len(d))
+    # a uniform radiance of 1 gives irradiance pi facing anywhere
+    sh = project_sh9(np.ones((len(d), 3)), d, omega)
+    e = irradiance_sh9(sh, to_y_up(d[:50]))
+    np.testing.assert_allclose(e, np.pi, rtol=1e-3)
+    # radiance 1 over the upper hemisphere (a uniform sky): pi facing up, 0 facing down, pi/2 sideways;
+    # order 2 keeps these to within the known truncation (Ramamoorthi & Hanrahan: < 3 % at up)
+    sky = np.where(d[:, 2:] > 0, 1.0, 0.0) * np.ones((1, 3))
+    sh = project_sh9(sky, d, omega)
+    up, down, side = irradiance_sh9(sh, np.array([[0, 1.0, 0], [0, -1.0, 0], [1.0, 0, 0]]))[:, 0]
+    assert up == pytest.approx(np.pi, rel=0.03) and abs(down) < 0.1 and side == pytest.approx(np.pi / 2, rel=0.02)
+    # a lobe toward ENU east is three.js's +x: coefficient 3 (Y11 = 0.488603 x) carries it
+    east = np.maximum(d[:, 0], 0)[:, None] ** 4 * np.ones((1, 3))
+    sh = project_sh9(east, d, omega)
+    assert sh[3, 0] > 0 and abs(sh[1, 0]) < 1e-3 and abs(sh[2, 0]) < 1e-3
+
+
+def test_enu_coefficients_rotate_into_y_up_ones():
+    """sunlit's probes keep SH over ENU directions; the export turns them into Y-up ones: the same
+    function, whichever way it is evaluated."""
+    rng = np.random.default_rng(4)
+    c_enu = rng.normal(size=(9, 3))
+    c_yup = enu_to_y_up_sh() @ c_enu
+    d = sphere_directions(200)
+    np.testing.assert_allclose(sh_basis(to_y_up(d)) @ c_yup, sh_basis(d) @ c_enu, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def lighting(courtyard, cache, tmp_path_factory):
+    out = tmp_path_factory.mktemp("export")
+    r = subprocess.run([sys.executable, "-m", "sunlit", "export", str(courtyard), "--out", str(out), "--cache",
+                        str(cache), "--quiet"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    return json.loads((out / "lighting.json").read_text()), out
+
+
+@pytest.mark.slow
+def test_lighting_json_on_the_courtyard(lighting, courtyard):
+    from sunlit.solar import sun_position
+
+    doc, _ = lighting
+    truth = json.loads((courtyard / "truth.json").read_text())
+    assert doc["format"] == "sunlit-lighting/1" and "sh9" in doc["conventions"] and "units" in doc["conventions"]
+    frames = doc["frames"]
+    assert [f["frame"] for f in frames] == list(range(36))
+    sky_err, sun_err, angle = [], [], []
+    for f, t in zip(frames, truth["frames"]):
+        d = np.array(f["sun"]["direction_enu"])
+        np.testing.assert_allclose(f["sun"]["direction_y_up"], [d[0], d[2], -d[1]], atol=1e-9)
+        az, el = sun_position([f["time"]], 57.0488, 9.9217, 10.0)
+        spa = np.array([np.sin(np.radians(az[0])) * np.cos(np.radians(el[0])),
+                        np.cos(np.radians(az[0])) * np.cos(np.radians(el[0])), np.sin(np.radians(el[0]))])
+        angle.append(np.degrees(np.arccos(np.clip(d @ spa, -1, 1))))
+        up = irradiance_sh9(np.array(f["sky"]["sh9"]), np.array([[0.0, 1.0, 0.0]]))[0]
+        sky_err.append(np.abs(up / np.array(t["ambient"]) - 1).max())
+        sun_err.append(np.abs(np.array(f["sun"]["irradiance"]) / np.array(t["direct"]) - 1).max())
+        assert len(f["environment"]["sh9"]) == 9 and len(f["probes"]["sh9"]) == len(doc["probes"]["positions_y_up"])
+    print(f"sun direction vs SPA: max {max(angle):.2e} deg; sky irradiance at up vs truth Pa: median "
+          f"{np.median(sky_err):.2%}; sun irradiance vs truth Pd: median {np.median(sun_err):.2%}")
+    assert max(angle) < 0.01
+    assert np.median(sky_err) < 0.05 and np.median(sun_err) < 0.05
+
+
+@pytest.mark.slow
+def test_exported_probes_give_sunlits_own_irradiance(lighting, courtyard, cache):
+    """The probes' sh9, evaluated as three.js does (Y-up normals, radiance coefficients), equal sunlit's
+    own irradiance at the probe (ENU normals, its irradiance coefficients) to 1e-4."""
+    from sunlit.export import row_light
+    from sunlit.pipeline import Runner, frame_suns, read_estimates
+    from sunlit.scene import load_scene
+
+    doc, out = lighting
+    scene = load_scene(courtyard)
+    runner = Runner(scene, cache_dir=cache, progress=False)
+    row = read_estimates(out)[20]
+    runner.sun_state(frame_suns(scene)[20])
+    own = runner.probes.coefficients(*row_light(row))            # (P, 9, 3) irradiance SH over ENU
+    normals = sphere_directions(10)
+    for p in (0, len(own) // 2, len(own) - 1):
+        exported = np.array(doc["frames"][20]["probes"]["sh9"][p])
+        ours = sh_irradiance(own[p], normals)
+        theirs = irradiance_sh9(exported, to_y_up(normals))
+        np.testing.assert_allclose(theirs, ours, rtol=1e-4, atol=1e-6 * np.abs(ours).max())
+    assert np.allclose(SH_CONVOLUTION[[0, 1, 4]], [np.pi, 2 * np.pi / 3, np.pi / 4])
+
+
+@pytest.mark.clients
+def test_threejs_reads_the_sh9(lighting, tmp_path):
+    """three.js in Node: SphericalHarmonics3.fromArray + getIrradianceAt at 10 normals equals the
+    irradiance sunlit computes from the same coefficients, to 1e-4 (needs node, npm and the registry)."""
+    if not (shutil.which("node") and shutil.which("npm")):
+        pytest.skip("node and npm are not installed")
+    doc, _ = lighting
+    install = subprocess.run(["npm", "install", "--silent", "three"], cwd=tmp_path, capture_output=True, text=True,
+                             timeout=300)
+    if install.returncode != 0:
+        pytest.skip(f"npm install three failed: {install.stderr.strip()[:200]}")
+    normals = to_y_up(sphere_directions(10))
+    sh = doc["frames"][7]["sky"]["sh9"]
+    script = tmp_path / "check.mjs"
+    script.write_text(
+        "import { SphericalHarmonics3, Vector3 } from 'three';\n"
+        f"const sh = new SphericalHarmonics3().fromArray({json.dumps(np.ravel(sh).tolist())});\n"
+        f"const normals = {json.dumps(normals.tolist())};\n"
+        "console.log(JSON.stringify(normals.map(n => sh.getIrradianceAt(new Vector3(...n), new Vector3()).toArray())));\n")
+    r = subprocess.run(["node", str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    theirs = np.array(json.loads(r.stdout))
+    ours = irradiance_sh9(np.array(sh), normals)
+    np.testing.assert_allclose(theirs, ours, rtol=1e-4)
+
+
+def _export(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sunlit", "export", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=300)
+
+
+def test_bad_export_input_is_exit_2(courtyard, tmp_path):
+    r = _export(str(courtyard), "--out", str(tmp_path / "o"), "--format", "json,fbx", cwd=tmp_path)
+    assert r.returncode == 2 and "--format" in r.stderr and "fbx" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "empty").mkdir()
+    r = _export(str(courtyard), "--out", str(tmp_path / "o"), "--from", str(tmp_path / "empty"), cwd=tmp_path)
+    assert r.returncode == 2 and "--from" in r.stderr and "estimates.jsonl" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
