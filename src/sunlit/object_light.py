@@ -22,6 +22,12 @@ ground next to its own shadow receives less bounce light on that side).
 
 The Monte Carlo noise of the rays is smoothed over neighbouring samples with
 a similar normal (:func:`smoothing_matrix`), like the scene's own transfer.
+
+The same tracer serves the background points next to the objects
+(:func:`contact_rays`: the light the objects block and send back) and the
+glossy objects' specular part (:class:`GlossySamples`: rays from GGX's
+distribution of visible normals, the sun's highlight), with glTF's
+metallic-roughness material (:func:`material`).
 """
 
 from __future__ import annotations
@@ -51,7 +57,8 @@ SHADOW_CELL = 0.02          # the objects' shadow on the site points the rays en
 
 @dataclass
 class HemisphereRays:
-    """Cosine rays from N points and where each ends, 1/rays per ray.
+    """Rays from N points and where each ends, as sparse matrices of the rays' weights (``1 / rays`` for
+    cosine gather and contact rays, the GGX estimator's for glossy ones).
 
     Attributes
     ----------
