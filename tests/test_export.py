@@ -56,7 +56,7 @@ def test_enu_coefficients_rotate_into_y_up_ones():
 def lighting(courtyard, cache, tmp_path_factory):
     out = tmp_path_factory.mktemp("export")
     r = subprocess.run([sys.executable, "-m", "sunlit", "export", str(courtyard), "--out", str(out), "--cache",
-                        str(cache), "--quiet"], capture_output=True, text=True, timeout=900)
+                        str(cache), "--format", "json,exr", "--quiet"], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     return json.loads((out / "lighting.json").read_text()), out
 
@@ -109,6 +109,33 @@ def test_exported_probes_give_sunlits_own_irradiance(lighting, courtyard, cache)
         theirs = irradiance_sh9(exported, to_y_up(normals))
         np.testing.assert_allclose(theirs, ours, rtol=1e-4, atol=1e-6 * np.abs(ours).max())
     assert np.allclose(SH_CONVOLUTION[[0, 1, 4]], [np.pi, 2 * np.pi / 3, np.pi / 4])
+
+
+@pytest.mark.slow
+def test_exr_layers_rebuild_the_composite(lighting, courtyard, cache):
+    """plate * shadow * (1 - A) + RGB, in linear light and encoded, is sunlit's own composite to 0.5 levels."""
+    from sunlit.export import row_light
+    from sunlit.io.images import read_exr_channels, read_ldr_codes
+    from sunlit.pipeline import Runner, frame_suns, read_estimates
+    from sunlit.scene import load_scene
+
+    _, out = lighting
+    scene = load_scene(courtyard)
+    runner = Runner(scene, cache_dir=cache, progress=False)
+    rows = read_estimates(out)
+    tone = scene.camera.tone_curve
+    assert len(list((out / "layers").glob("*.exr"))) == 36
+    for i in (0, 14, 26):                                   # clear, cloud, car
+        ch = read_exr_channels(out / "layers" / f"{i:04d}.exr")
+        rgb = np.stack([ch[c] for c in "RGB"], -1)
+        alpha = ch["A"][..., None]
+        shadow = np.stack([ch[f"shadow.{c}"] for c in "RGB"], -1)
+        np.testing.assert_array_equal(ch["mask"], ch["A"])
+        plate_codes = read_ldr_codes(scene.frames.frames[i].file)
+        rebuilt = tone.encode(np.maximum(tone.decode(plate_codes) * shadow * (1 - alpha) + rgb, 0.0)) * 255
+        ours = runner.composite(plate_codes, frame_suns(scene)[i], *row_light(rows[i])) * 255
+        assert np.abs(np.clip(rebuilt, 0, 255) - ours).max() <= 0.5
+        assert alpha.max() == 1.0 and (shadow < 0.9).any()      # the statue and its shadow are in the layers
 
 
 @pytest.mark.clients

@@ -17,7 +17,7 @@ from pathlib import Path
 from . import __version__
 from .bench import bench_estimate, bench_prepare, bench_run
 from .calibrate import calibrate, read_pairs, scene_camera, write_pose
-from .export import check_formats, export_json
+from .export import check_formats, export_json, export_layers
 from .hdr import make_hdr, parse_exposures
 from .evaluate import run_eval, summary_lines
 from .init import init_bundle
@@ -215,6 +215,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     if "json" in formats:
         path = export_json(runner, rows, out)
         print(f"wrote {path} ({len(rows)} frames)")
+    if "exr" in formats:
+        n = export_layers(runner, rows, out)
+        print(f"wrote {n} EXR layer files in {out / 'layers'} (R G B A premultiplied, shadow.R G B, mask)")
     return 0
 
 
@@ -284,10 +287,11 @@ def _add_hdr(sub: argparse._SubParsersAction) -> None:
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
     se = sub.add_parser("export", help="the estimated light for other tools: lighting.json (sun, sky and "
-                        "environment SH9 in three.js terms, probes); USD, glTF and EXR layers to come")
+                        "environment SH9 in three.js terms, probes) and EXR layers; USD and glTF to come")
     se.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
     se.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    se.add_argument("--format", default="json", help="comma-separated: json (default json)")
+    se.add_argument("--format", default="json", help="comma-separated: json (lighting.json), exr (per-frame "
+                    "layers for a compositor); default json")
     se.add_argument("--from", dest="from_dir", metavar="RUN_DIR", help="a sunlit run/estimate output folder "
                     "whose estimates are exported (default: estimate the sequence first, into DIR)")
     se.add_argument("--cache", metavar="DIR", help="prepare cache folder (default SCENE/.sunlit)")

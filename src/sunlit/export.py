@@ -37,7 +37,8 @@ from .transfer import sky_bin_directions, upper_bins
 from .validate import InputError
 
 FORMAT = "sunlit-lighting/1"
-FORMATS = ("json",)                     # usd, gltf, exr: issue #13, still to come
+FORMATS = ("json", "exr")               # usd, gltf: issue #13, still to come
+LAYER_CHANNELS = ["R", "G", "B", "A", "shadow.R", "shadow.G", "shadow.B", "mask"]
 ENU_TO_YUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 CONVENTIONS = {
@@ -172,17 +173,51 @@ def export_json(runner, rows: list[dict[str, Any]], out: Path, *, environment: b
     return path
 
 
+def layers_path(out: Path, index: int) -> Path:
+    """``DIR/layers/NNNN.exr``."""
+    return Path(out) / "layers" / f"{index:04d}.exr"
+
+
+def export_layers(runner, rows: list[dict[str, Any]], out: Path) -> int:
+    """Per frame ``DIR/layers/NNNN.exr`` (linear float, ZIP): the objects' RGBA premultiplied, the ratio
+    ``shadow.RGB`` by which they change the scene's light, and ``mask`` (their coverage, = A), so that
+    ``comp = plate * shadow * (1 - A) + RGB`` in linear light rebuilds sunlit's composite (without
+    ``[composite] grain``; with ``[camera] stabilize`` the layers are in the first frame's view).
+    Returns the frames written (a frame that cannot be read, or has no light, has none)."""
+    from .io.images import write_exr
+    from .pipeline import frame_source, frame_suns
+
+    scene = runner.scene
+    if runner.compositor is None:
+        raise InputError(scene.file, "objects", "EXR layers need [[objects]] to composite")
+    suns = frame_suns(scene)
+    light = {int(r["frame"]): row_light(r) for r in rows}
+    written = 0
+    for i, (frame, codes, _) in enumerate(frame_source(scene)):
+        if codes is None or i not in light or not np.all(np.isfinite(np.concatenate(light[i]))):
+            continue
+        runner.sun_state(suns[i])
+        rgba, shadow = runner.compositor.layers(codes, *light[i], scene.camera.tone_curve)
+        layers = np.concatenate([rgba, shadow, rgba[..., 3:]], axis=-1)
+        path = layers_path(out, i)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_exr(path, layers, channels=LAYER_CHANNELS)
+        written += 1
+    return written
+
+
 def check_formats(text: str) -> list[str]:
     """``--format``: comma-separated names out of :data:`FORMATS` (exit 2 naming the unknown one)."""
     names = [t.strip() for t in text.split(",") if t.strip()]
     for n in names:
         if n not in FORMATS:
             raise InputError(None, "--format", f"unknown format {n!r} (this version writes: {', '.join(FORMATS)}; "
-                             "usd, gltf and exr are to come)")
+                             "usd and gltf are to come)")
     if not names:
         raise InputError(None, "--format", "no format given")
     return names
 
 
 __all__ = ["FORMAT", "FORMATS", "CONVENTIONS", "to_y_up", "project_sh9", "irradiance_sh9", "enu_to_y_up_sh",
-           "sky_sh9", "panorama_sh9", "row_light", "frame_record", "export_json", "check_formats"]
+           "sky_sh9", "panorama_sh9", "row_light", "frame_record", "export_json", "export_layers", "layers_path",
+           "LAYER_CHANNELS", "check_formats"]

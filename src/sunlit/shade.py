@@ -33,22 +33,39 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from .conventions import Camera, pixel_rays, project
-from .geometry import Hits, RayCaster
+from .conventions import Camera, project
+from .geometry import RayCaster
 from .io.images import ToneCurve
 from .io.meshes import Mesh
 from .lighting import LinearLight, SunState
 from .linalg import matmul
-from .object_light import (SMOOTH_RADIUS, GlossySamples, ObjectLight, ObjectSurfaces, back_light, contact_rays,
-                           fold_back, gather_rays, light_sets, material, smoothing_matrix)
+from .object_light import (
+    SMOOTH_RADIUS,
+    GlossySamples,
+    ObjectLight,
+    ObjectSurfaces,
+    back_light,
+    contact_rays,
+    fold_back,
+    gather_rays,
+    light_sets,
+    material,
+    smoothing_matrix,
+)
+from .object_samples import (
+    EDGE_SAMPLES,
+    ObjectSamples,
+    cast_pixels,
+    object_samples,
+    sample_grid,
+    sun_term,
+    supersampled_sun,
+)
 from .prepare import ViewMaps
 from .probes import Probes
 from .tolerances import tol
 from .transfer import Nodes
 
-EDGE_SAMPLES = 4            # per axis: 4x4 samples in edge pixels (the silhouette, creases, parts overlapping)
-CREASE_DEG = 30.0           # an object's face normal turning by more than this to the next pixel's is a crease
-DEPTH_STEP = 0.05           # ... and its depth jumping by more than this share of itself, an overlap
 CONTACT_REACH = 1.5         # contact occlusion is cast for points within this many object radii
 PRUNE_EFFECT = 1e-3         # background pixels the objects change by less than this keep their input values
 
@@ -194,145 +211,6 @@ def unseen_object_warnings(placed: PlacedObjects, camera: Camera, coverage: NDAr
 # ---------------------------------------------------------------- the object's pixels
 
 
-@dataclass
-class ObjectSamples:
-    """Camera samples that land on an object (several per edge pixel, one per interior pixel)."""
-
-    pixel: NDArray[np.int64]          # (S,) flat pixel index
-    weight: NDArray[np.float64]       # (S,) 1 / samples in its pixel
-    position: NDArray[np.float64]     # (S, 3)
-    normal: NDArray[np.float64]       # (S, 3) shading normal, facing the camera
-    albedo: NDArray[np.float32]       # (S, 3)
-    coverage: NDArray[np.float64]     # (H*W,) fraction of each pixel covered by objects
-    pixels: NDArray[np.int64]         # flat indices of the pixels with coverage > 0
-    triangle: NDArray[np.int64] | None = None   # (S,) the object triangle each sample is on
-    geometric: NDArray[np.float64] | None = None  # (S, 3) its face normal, on the camera's side
-
-
-def _sample_grid(n: int) -> NDArray[np.float64]:
-    g = (np.arange(n) + 0.5) / n
-    return np.stack(np.meshgrid(g, g, indexing="xy"), axis=-1).reshape(-1, 2)
-
-
-def object_samples(camera: Camera, combined: RayCaster, n_scene_faces: int, placed: PlacedObjects) -> ObjectSamples:
-    """Cast the camera's rays over the objects' screen box against scene + objects."""
-    h, w = camera.height, camera.width
-    lo, hi = placed.bounds
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    u, v, depth = project(camera, corners)
-    coverage = np.zeros(h * w)
-    empty = ObjectSamples(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)),
-                          np.zeros((0, 3), np.float32), coverage, np.zeros(0, np.int64))
-    if np.all(depth <= 0):
-        return empty
-    if np.any(depth <= 0):      # the box reaches behind the camera: the whole frame
-        u0, v0, u1, v1 = 0, 0, w, h
-    else:
-        u0, v0 = max(0, int(np.floor(u.min())) - 2), max(0, int(np.floor(v.min())) - 2)
-        u1, v1 = min(w, int(np.ceil(u.max())) + 2), min(h, int(np.ceil(v.max())) + 2)
-    if u1 <= u0 or v1 <= v0:
-        return empty
-    uu, vv = np.meshgrid(np.arange(u0, u1), np.arange(v0, v1))
-    centre_hit = _cast_pixels(camera, combined, uu + 0.5, vv + 0.5)
-    on_obj = centre_hit.triangle >= n_scene_faces
-    grid = on_obj.reshape(uu.shape)
-    g8 = grid.astype(np.uint8)
-    kernel = np.ones((3, 3), np.uint8)
-    edge = (cv2.dilate(g8, kernel) != cv2.erode(g8, kernel)) | _inner_edges(centre_hit, grid, placed, n_scene_faces)
-    interior = grid & ~edge
-    # interior: the centre sample; edges: EDGE_SAMPLES^2 stratified samples
-    sub = _sample_grid(EDGE_SAMPLES)
-    ey, ex = np.nonzero(edge)
-    eu = (uu[ey, ex][:, None] + sub[None, :, 0]).ravel()
-    ev = (vv[ey, ex][:, None] + sub[None, :, 1]).ravel()
-    edge_hit = _cast_pixels(camera, combined, eu, ev)
-    iy, ix = np.nonzero(interior)
-    flat_interior = (vv[iy, ix] * w + uu[iy, ix]).astype(np.int64)
-    flat_edge = np.repeat((vv[ey, ex] * w + uu[ey, ex]).astype(np.int64), len(sub))
-    sel_i = np.flatnonzero(interior.ravel())
-    n_sub = len(sub)
-    hit_i = _subset(centre_hit, sel_i)
-    obj_e = edge_hit.triangle >= n_scene_faces
-    hit_e = _subset(edge_hit, np.flatnonzero(obj_e))
-    pixel = np.concatenate([flat_interior, flat_edge[obj_e]])
-    weight = np.concatenate([np.ones(len(flat_interior)), np.full(int(obj_e.sum()), 1.0 / n_sub)])
-    tri = np.concatenate([hit_i["triangle"], hit_e["triangle"]]) - n_scene_faces
-    bary = np.concatenate([hit_i["bary"], hit_e["bary"]]).astype(np.float64)
-    pos = np.concatenate([hit_i["pos"], hit_e["pos"]])
-    np.add.at(coverage, pixel, weight)
-    return ObjectSamples(pixel, weight, pos, shading_normals(camera, placed, tri, bary, pos),
-                         placed.face_albedo[tri], coverage, np.flatnonzero(coverage > 0), tri,
-                         facing_face_normals(camera, placed, tri, pos))
-
-
-def shading_normals(camera: Camera, placed: PlacedObjects, tri: NDArray, bary: NDArray, pos: NDArray) -> NDArray:
-    """The objects' interpolated vertex normals at camera hits (triangle ``tri`` of the objects, barycentric
-    ``bary``), turned to the camera where a face is seen from behind (open meshes)."""
-    faces = placed.mesh.faces[tri]
-    vn = placed.vertex_normals
-    bary = np.asarray(bary, np.float64)
-    normal = (1.0 - bary.sum(axis=1))[:, None] * vn[faces[:, 0]] + bary[:, :1] * vn[faces[:, 1]] \
-        + bary[:, 1:] * vn[faces[:, 2]]
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), tol.tiny)
-    flip = np.einsum("ij,ij->i", placed.mesh.face_normals()[tri], pos - camera.position) > 0
-    normal[flip] *= -1.0
-    return normal
-
-
-def facing_face_normals(camera: Camera, placed: PlacedObjects, tri: NDArray, pos: NDArray) -> NDArray:
-    """The objects' geometric (face) normals at camera hits, on the side the camera sees."""
-    geo = placed.mesh.face_normals()[tri].astype(np.float64)
-    geo[np.einsum("ij,ij->i", geo, pos - camera.position) > 0] *= -1.0
-    return geo
-
-
-def _inner_edges(hit: _PixelHits, grid: NDArray[np.bool_], placed: PlacedObjects,
-                 n_scene_faces: int) -> NDArray[np.bool_]:
-    """Object pixels with an edge inside the object's outline: a crease (the face normal turns by more
-    than ``CREASE_DEG`` to a neighbour's) or one part in front of another (the depth jumps by more
-    than ``DEPTH_STEP`` of itself): their centre sample alone would alias as a silhouette would."""
-    h, w = grid.shape
-    tri = np.where(grid.ravel(), hit.triangle - n_scene_faces, 0)
-    fn = placed.mesh.face_normals()[tri].reshape(h, w, 3)
-    depth = np.where(grid, hit.hits.distance.reshape(h, w), np.nan)
-    out = np.zeros((h, w), bool)
-    cos_crease = np.cos(np.radians(CREASE_DEG))
-    for dy, dx in ((0, 1), (1, 0)):
-        a = (slice(0, h - dy), slice(0, w - dx))
-        b = (slice(dy, h), slice(dx, w))
-        both = grid[a] & grid[b]
-        step = both & ((np.einsum("ijk,ijk->ij", fn[a], fn[b]) < cos_crease) |
-                       (np.abs(depth[a] - depth[b]) > DEPTH_STEP * np.fmin(depth[a], depth[b])))
-        out[a] |= step
-        out[b] |= step
-    return out
-
-
-@dataclass
-class _PixelHits:
-    hits: Hits
-    direction: NDArray[np.float64]
-    origin: NDArray[np.float64]
-
-    @property
-    def triangle(self) -> NDArray[np.int64]:
-        return self.hits.triangle
-
-
-def _cast_pixels(camera: Camera, caster: RayCaster, u: NDArray, v: NDArray) -> _PixelHits:
-    d = pixel_rays(camera, np.ravel(u), np.ravel(v)).reshape(-1, 3)
-    return _PixelHits(caster.cast(np.broadcast_to(camera.position, d.shape), d, barycentric=True), d,
-                      np.asarray(camera.position, dtype=np.float64))
-
-
-def _subset(ph: _PixelHits, idx: NDArray) -> dict:
-    pos = ph.origin + ph.direction[idx] * ph.hits.distance[idx, None]
-    return {"triangle": ph.hits.triangle[idx], "bary": ph.hits.barycentric[idx], "pos": pos}
-
-
-# ---------------------------------------------------------------- the compositor
-
-
 class ObjectShadow:
     """The objects' shadow on the scene's pixels: which sunlit pixels lose the sun, and how much of each.
 
@@ -390,10 +268,10 @@ class ObjectShadow:
         """Per pixel, the share of its ``EDGE_SAMPLES^2`` sub-pixel scene points the objects hide from the sun
         (a point the scene itself shades, or the sky, counts as not hidden)."""
         w = self.camera.width
-        sub = _sample_grid(EDGE_SAMPLES)
+        sub = sample_grid(EDGE_SAMPLES)
         u = ((pixels % w)[:, None] + sub[None, :, 0]).ravel()
         v = ((pixels // w)[:, None] + sub[None, :, 1]).ravel()
-        hits = _cast_pixels(self.camera, self.scene_caster, u, v)
+        hits = cast_pixels(self.camera, self.scene_caster, u, v)
         ok = hits.hits.hit
         pos = hits.origin + hits.direction[ok] * hits.hits.distance[ok, None]
         nrm = hits.hits.normal[ok].astype(np.float64)
@@ -497,7 +375,7 @@ class Compositor:
         object_direct = self._object_sun(sun_dir)
         # what every set of rays needs this sun move, once: the objects' vertices' sun visibility, the probe
         # and node light sets side by side
-        self._vertex_sun = (self._sun_visible(self.placed.mesh.vertices, self.placed.vertex_normals, sun_dir)
+        self._vertex_sun = (sun_term(self.combined, self.placed.mesh.vertices, self.placed.vertex_normals, sun_dir)
                             > 0).astype(np.float64)
         self._probe_sets = light_sets(self.probes.sh).astype(np.float32)
         node_sets = light_sets(sun.nodes)
@@ -509,7 +387,7 @@ class Compositor:
         if self.glossy is not None:
             g = self.glossy
             spec = g.radiance(sun, self._probe_sets, node_sets, self._vertex_sun,
-                              self._sun_visible(g.position, g.normal, sun_dir) > 0)
+                              sun_term(self.combined, g.position, g.normal, sun_dir) > 0)
             to_pixel = np.pi * self.sample_to_pixel[:, g.index]      # sample_to_pixel holds albedo's 1/pi
             self.object_light = LinearLight(self.object_light.ambient + to_pixel @ spec.ambient,
                                             self.object_light.direct + to_pixel @ spec.direct)
@@ -551,7 +429,7 @@ class Compositor:
         objects, averaged over each pixel's samples; where the objects' own shadow edge crosses a pixel
         of one sample (its visibility differs from a neighbour's), over ``EDGE_SAMPLES^2`` of them."""
         s = self.samples
-        vis = self._sun_visible(s.position, s.normal, sun_dir)
+        vis = sun_term(self.combined, s.position, s.normal, sun_dir)
         out = np.asarray(self.sample_to_pixel @ (vis[:, None] * self._diffuse))
         h, w = self.camera.height, self.camera.width
         whole = s.weight >= 1.0                                    # interior pixels: one sample, covered
@@ -568,7 +446,8 @@ class Compositor:
         pix = s.pixels[single]
         edge = single[(lo.ravel()[pix] < hi.ravel()[pix])]
         if len(edge):
-            out[edge] = self._supersampled_sun(s.pixels[edge], sun_dir)
+            out[edge] = supersampled_sun(self.camera, self.combined, self.n_scene_faces, self.placed, s.pixels[edge],
+                                         sun_dir, lambda tri: self._material(tri, self.placed.face_albedo[tri])[0])
         return out
 
     def _material(self, tri: NDArray, albedo: NDArray) -> tuple[NDArray, NDArray, NDArray]:
@@ -577,36 +456,6 @@ class Compositor:
         rough = self.placed.face_roughness[tri] if self.placed.face_roughness is not None else np.full(len(tri), np.nan)
         metal = self.placed.face_metallic[tri] if self.placed.face_metallic is not None else np.zeros(len(tri))
         return material(np.asarray(albedo, np.float64), rough, metal)
-
-    def _sun_visible(self, pos: NDArray, nrm: NDArray, sun_dir: NDArray) -> NDArray[np.float64]:
-        """``max(0, n.l)`` where the sun reaches the point past scene and objects, else 0."""
-        ndl = np.maximum(nrm @ sun_dir, 0.0)
-        lit = ndl > 0
-        if sun_dir[2] > 0 and lit.any():
-            origins = self.combined.offset(pos[lit], nrm[lit])
-            ndl[lit] *= ~self.combined.occluded(origins, np.broadcast_to(sun_dir, (int(lit.sum()), 3)))
-        else:
-            ndl[:] = 0.0
-        return ndl
-
-    def _supersampled_sun(self, pixels: NDArray[np.int64], sun_dir: NDArray) -> NDArray[np.float64]:
-        """The sun term (albedo/pi x n.l x V) of ``EDGE_SAMPLES^2`` sub-pixel points of each pixel, averaged
-        over those on an object (the pixel is covered: it held one sample on an object)."""
-        w = self.camera.width
-        sub = _sample_grid(EDGE_SAMPLES)
-        u = ((pixels % w)[:, None] + sub[None, :, 0]).ravel()
-        v = ((pixels // w)[:, None] + sub[None, :, 1]).ravel()
-        hits = _cast_pixels(self.camera, self.combined, u, v)
-        on = np.flatnonzero(hits.triangle >= self.n_scene_faces)
-        got = _subset(hits, on)
-        tri = got["triangle"] - self.n_scene_faces
-        nrm = shading_normals(self.camera, self.placed, tri, got["bary"], got["pos"])
-        diffuse = self._material(tri, self.placed.face_albedo[tri])[0]
-        term = self._sun_visible(got["pos"], nrm, sun_dir)[:, None] * diffuse / np.pi
-        owner = on // len(sub)
-        total = np.zeros((len(pixels), 3))
-        np.add.at(total, owner, term)
-        return total / np.maximum(np.bincount(owner, minlength=len(pixels)), 1)[:, None]
 
     def _contact_light(self, sun: SunState, node_sets: NDArray) -> tuple[tuple[NDArray, NDArray],
                                                                           tuple[NDArray, NDArray]]:
@@ -623,30 +472,48 @@ class Compositor:
 
     # ---------------------------------------------------------- per frame
 
-    def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray, tone_curve: ToneCurve) -> NDArray:
-        """The frame's code values (H, W, 3) in [0, 1] with the objects in; untouched pixels unchanged."""
-        h, w = self.camera.height, self.camera.width
+    def _frame_parts(self, codes: NDArray, ambient: NDArray, direct: NDArray,
+                     tone_curve: ToneCurve) -> tuple[NDArray, NDArray, NDArray]:
+        """Per touched pixel, the plate's linear value and its ratio-rule scale, and per object pixel the
+        objects' light, premultiplied by their coverage (linear)."""
         pa, pd = np.asarray(ambient, np.float64), np.asarray(direct, np.float64)
-        flat = codes.reshape(-1, 3)
-        out = flat.copy()
-        # background scaled by the ratio rule
-        touched, ia, io = self.touched, self._ia, self._io
-        linear = tone_curve.decode(flat[touched]).astype(np.float64)
-        scale = np.ones((len(touched), 3))
+        linear = tone_curve.decode(codes.reshape(-1, 3)[self.touched]).astype(np.float64)
+        scale = np.ones((len(self.touched), 3))
         num = self.num.at(pa, pd)
         den = self.den.at(pa, pd)
         with np.errstate(divide="ignore", invalid="ignore"):
-            scale[ia] = np.where(den > tol.tiny, num / den, 1.0)
+            scale[self._ia] = np.where(den > tol.tiny, num / den, 1.0)
+        return linear, scale, self.object_light.at(pa, pd)
+
+    def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray, tone_curve: ToneCurve) -> NDArray:
+        """The frame's code values (H, W, 3) in [0, 1] with the objects in; untouched pixels unchanged:
+        ``plate * shadow * (1 - a) + object`` in linear light (:meth:`layers`), encoded."""
+        h, w = self.camera.height, self.camera.width
+        out = codes.reshape(-1, 3).copy()
+        linear, scale, obj = self._frame_parts(codes, ambient, direct, tone_curve)
+        io = self._io
         bg = linear * scale
-        # objects over it
-        obj = self.object_light.at(pa, pd)
         bg[io] = bg[io] * (1.0 - self.coverage[:, None]) + obj
         encoded = tone_curve.encode(np.maximum(bg, 0.0))
         if self.grain:          # the plate's noise on the objects' share of their pixels
             sigma = plate_noise(codes)
             encoded[io] += self._grain_rng.standard_normal((len(io), 3)) * sigma * self.coverage[:, None]
-        out[touched] = np.clip(encoded, 0.0, 1.0)
+        out[self.touched] = np.clip(encoded, 0.0, 1.0)
         return out.reshape(h, w, 3)
+
+    def layers(self, codes: NDArray, ambient: NDArray, direct: NDArray,
+               tone_curve: ToneCurve) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """A compositor's layers of the frame, linear: the objects' RGBA premultiplied (H, W, 4) and the
+        ratio by which the scene's light changes under them (H, W, 3; 1 where it does not), so that
+        ``comp = plate * shadow * (1 - a) + object`` rebuilds :meth:`composite` (without grain)."""
+        h, w = self.camera.height, self.camera.width
+        _, scale, obj = self._frame_parts(codes, ambient, direct, tone_curve)
+        shadow = np.ones((h * w, 3), np.float32)
+        shadow[self.touched] = scale
+        rgba = np.zeros((h * w, 4), np.float32)
+        rgba[self.object_pixels, :3] = obj
+        rgba[self.object_pixels, 3] = self.coverage
+        return rgba.reshape(h, w, 4), shadow.reshape(h, w, 3)
 
     def object_mask(self) -> NDArray[np.float64]:
         """Coverage of each pixel by the objects, (H, W)."""

@@ -106,7 +106,7 @@ def read_exr_channels(path: str | Path) -> dict[str, NDArray[np.float32]]:
         return {n: np.asarray(c.pixels, dtype=np.float32) for n, c in exr.parts[0].channels.items()}
 
 
-def write_exr(path: str | Path, image: NDArray, *, channels: str | None = None,
+def write_exr(path: str | Path, image: NDArray, *, channels: str | list[str] | None = None,
               half: bool = False) -> None:
     """Write a float image as EXR, atomically.
 
@@ -114,8 +114,9 @@ def write_exr(path: str | Path, image: NDArray, *, channels: str | None = None,
     ----------
     image : (H, W) or (H, W, C) float
         Written as float32 (or half with ``half=True``), ZIP compressed.
-    channels : str, optional
-        Channel names; default ``"Y"`` for one channel and ``"RGB"`` for three.
+    channels : str or list of str, optional
+        Channel names, one per character of a string or one per item of a list; default ``"Y"`` for one
+        channel and ``"RGB"`` for three.
     """
     img = np.asarray(image)
     if img.ndim == 2:
