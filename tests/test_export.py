@@ -176,3 +176,80 @@ def test_bad_export_input_is_exit_2(courtyard, tmp_path):
     r = _export(str(courtyard), "--out", str(tmp_path / "o"), "--from", str(tmp_path / "empty"), cwd=tmp_path)
     assert r.returncode == 2 and "--from" in r.stderr and "estimates.jsonl" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_sun_orientation_turns_z_onto_the_sun():
+    from scipy.spatial.transform import Rotation
+
+    from sunlit.export_usd import sun_orientation
+
+    for d in ([0.3, -0.5, 0.8], [0, 0, 1.0], [1.0, 0, 0], [0, 0, -1.0], [-0.2, 0.9, 0.01]):
+        d = np.array(d) / np.linalg.norm(d)
+        w, x, y, z = sun_orientation(d)
+        np.testing.assert_allclose(Rotation.from_quat([x, y, z, w]).apply([0, 0, 1.0]), d, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_usd_stage_has_the_sun_at_every_time_code(lighting, courtyard, cache, tmp_path):
+    """Read back with usd-core: the DistantLight's local +Z is the exported sun direction (and SPA's)
+    within 0.05 degrees at every time code; Z up, metres; a dome texture per frame; meshes and camera."""
+    from pxr import Gf, Usd, UsdGeom, UsdLux
+
+    doc, out = lighting
+    r = subprocess.run([sys.executable, "-m", "sunlit", "export", str(courtyard), "--out", str(tmp_path), "--from",
+                        str(out), "--format", "usd", "--cache", str(cache), "--quiet"], capture_output=True, text=True,
+                       timeout=900)
+    assert r.returncode == 0, r.stderr
+    stage = Usd.Stage.Open(str(tmp_path / "scene.usda"))
+    assert UsdGeom.GetStageUpAxis(stage) == "Z" and UsdGeom.GetStageMetersPerUnit(stage) == 1.0
+    sun = stage.GetPrimAtPath("/World/Sun")
+    assert sun.IsA(UsdLux.DistantLight)
+    light = UsdLux.DistantLight(sun)
+    worst = 0.0
+    for f in doc["frames"]:
+        t = Usd.TimeCode(f["frame"])
+        m = UsdGeom.Xformable(sun).ComputeLocalToWorldTransform(t)
+        z = np.array(m.TransformDir(Gf.Vec3d(0, 0, 1)))
+        want = np.array(f["sun"]["direction_enu"])
+        worst = max(worst, np.degrees(np.arccos(np.clip(z @ want / np.linalg.norm(z), -1, 1))))
+        colour = np.array(light.GetColorAttr().Get(t)) * light.GetIntensityAttr().Get(t)
+        np.testing.assert_allclose(colour, f["sun"]["irradiance"], rtol=1e-5)
+        tex = UsdLux.DomeLight(stage.GetPrimAtPath("/World/Sky")).GetTextureFileAttr().Get(t)
+        assert (tmp_path / tex.path).is_file()
+    print(f"USD DistantLight +Z vs the exported sun: max {worst:.2e} deg")
+    assert worst < 0.05
+    from sunlit.export_usd import dome_rotation
+    from sunlit.scene import load_scene
+
+    m = UsdGeom.Xformable(stage.GetPrimAtPath("/World/Sky")).ComputeLocalToWorldTransform(Usd.TimeCode(0))
+    turned = np.array([list(m.TransformDir(Gf.Vec3d(*e))) for e in np.eye(3)]).T        # columns: local axes
+    np.testing.assert_allclose(turned, dome_rotation(load_scene(courtyard).envmap.heading_deg), atol=1e-9)
+    assert stage.GetPrimAtPath("/World/Site").IsA(UsdGeom.Mesh)
+    assert stage.GetPrimAtPath("/World/Objects/Object_0").IsA(UsdGeom.Mesh)
+    assert stage.GetPrimAtPath("/World/Camera").IsA(UsdGeom.Camera)
+    cam = UsdGeom.Camera(stage.GetPrimAtPath("/World/Camera")).GetCamera(Usd.TimeCode.Default())
+    fov = 2 * np.degrees(np.arctan(cam.horizontalAperture / 2 / cam.focalLength))
+    assert fov == pytest.approx(62.0, abs=0.01)
+    eye = np.array(cam.transform.ExtractTranslation())
+    np.testing.assert_allclose(eye, [10.0, 17.0, 4.5], atol=1e-6)
+    forward = np.array(cam.transform.TransformDir(Gf.Vec3d(0, 0, -1)))
+    look = np.array([-0.5, 3.0, 0.8]) - eye
+    assert np.degrees(np.arccos(forward @ look / np.linalg.norm(forward) / np.linalg.norm(look))) < 0.01
+
+
+@pytest.mark.parametrize("heading", [0.0, 37.5, -120.0])
+def test_dome_rotation_puts_the_panorama_where_sunlit_has_it(heading):
+    """OpenEXR's latlong directions (UsdLux's DomeLight convention), turned by the dome's rotation, are
+    SPEC §3's equirect directions of the same pixels."""
+    from sunlit.conventions import equirect_directions
+    from sunlit.export_usd import dome_rotation
+
+    h = 16
+    rows, cols = np.meshgrid(np.arange(h), np.arange(2 * h), indexing="ij")
+    lat = np.pi / 2 - np.pi * (rows + 0.5) / h
+    lon = np.pi - 2 * np.pi * (cols + 0.5) / (2 * h)            # left edge +pi, right edge -pi
+    local = np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)], -1)
+    r = dome_rotation(heading)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    np.testing.assert_allclose(local @ r.T, equirect_directions(h, heading), atol=1e-12)

@@ -218,6 +218,10 @@ def cmd_export(args: argparse.Namespace) -> int:
     if "exr" in formats:
         n = export_layers(runner, rows, out)
         print(f"wrote {n} EXR layer files in {out / 'layers'} (R G B A premultiplied, shadow.R G B, mask)")
+    if "usd" in formats:
+        from .export_usd import export_usd
+
+        print(f"wrote {export_usd(runner, rows, out)} (DistantLight, DomeLight textures in {out / 'dome'})")
     return 0
 
 
@@ -287,11 +291,11 @@ def _add_hdr(sub: argparse._SubParsersAction) -> None:
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
     se = sub.add_parser("export", help="the estimated light for other tools: lighting.json (sun, sky and "
-                        "environment SH9 in three.js terms, probes) and EXR layers; USD and glTF to come")
+                        "environment SH9 in three.js terms, probes), EXR layers, USD; glTF to come")
     se.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
     se.add_argument("--out", required=True, metavar="DIR", help="output folder")
     se.add_argument("--format", default="json", help="comma-separated: json (lighting.json), exr (per-frame "
-                    "layers for a compositor); default json")
+                    "layers for a compositor), usd (scene.usda: sun, dome, site, camera, objects); default json")
     se.add_argument("--from", dest="from_dir", metavar="RUN_DIR", help="a sunlit run/estimate output folder "
                     "whose estimates are exported (default: estimate the sequence first, into DIR)")
     se.add_argument("--cache", metavar="DIR", help="prepare cache folder (default SCENE/.sunlit)")

@@ -37,7 +37,7 @@ from .transfer import sky_bin_directions, upper_bins
 from .validate import InputError
 
 FORMAT = "sunlit-lighting/1"
-FORMATS = ("json", "exr")               # usd, gltf: issue #13, still to come
+FORMATS = ("json", "exr", "usd")        # gltf: issue #13, still to come
 LAYER_CHANNELS = ["R", "G", "B", "A", "shadow.R", "shadow.G", "shadow.B", "mask"]
 ENU_TO_YUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
@@ -212,7 +212,7 @@ def check_formats(text: str) -> list[str]:
     for n in names:
         if n not in FORMATS:
             raise InputError(None, "--format", f"unknown format {n!r} (this version writes: {', '.join(FORMATS)}; "
-                             "usd and gltf are to come)")
+                             "gltf is to come)")
     if not names:
         raise InputError(None, "--format", "no format given")
     return names
