@@ -253,3 +253,78 @@ def test_dome_rotation_puts_the_panorama_where_sunlit_has_it(heading):
     np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
     assert np.linalg.det(r) == pytest.approx(1.0)
     np.testing.assert_allclose(local @ r.T, equirect_directions(h, heading), atol=1e-12)
+
+
+@pytest.mark.slow
+def test_gltf_sun_is_animated_toward_the_sun(lighting, courtyard, cache, tmp_path):
+    """Read back with pygltflib: a KHR_lights_punctual directional light whose node's local +Z (the light
+    shines along -Z) follows the exported sun in Y-up axes at every key; colour x intensity = Pd through
+    KHR_animation_pointer; the site and the statue as meshes, Y up."""
+    import pygltflib
+    from scipy.spatial.transform import Rotation
+
+    doc, out = lighting
+    r = subprocess.run([sys.executable, "-m", "sunlit", "export", str(courtyard), "--out", str(tmp_path), "--from",
+                        str(out), "--format", "gltf", "--cache", str(cache), "--quiet"], capture_output=True, text=True,
+                       timeout=900)
+    assert r.returncode == 0, r.stderr
+    g = pygltflib.GLTF2().load(str(tmp_path / "scene.glb"))
+    blob = g.binary_blob()
+
+    def read(index, width):
+        acc = g.accessors[index]
+        view = g.bufferViews[acc.bufferView]
+        dtype = np.uint32 if acc.componentType == pygltflib.UNSIGNED_INT else np.float32
+        return np.frombuffer(blob, dtype, acc.count * width, view.byteOffset + (acc.byteOffset or 0)).reshape(
+            acc.count, width)
+
+    assert "KHR_lights_punctual" in g.extensionsUsed and "KHR_animation_pointer" in g.extensionsUsed
+    assert g.extensions["KHR_lights_punctual"]["lights"][0]["type"] == "directional"
+    sun = next(k for k, n in enumerate(g.nodes) if n.name == "Sun")
+    anim = g.animations[0]
+    by_path = {c.target.path if c.target.path != "pointer" else c.target.extensions["KHR_animation_pointer"]["pointer"]
+               .rsplit("/", 1)[1]: anim.samplers[c.sampler] for c in anim.channels}
+    assert next(c for c in anim.channels if c.target.path == "rotation").target.node == sun
+    times = read(by_path["rotation"].input, 1).ravel()
+    quats = read(by_path["rotation"].output, 4)
+    colours, peaks = read(by_path["color"].output, 3), read(by_path["intensity"].output, 1).ravel()
+    assert list(times) == [float(f["frame"]) for f in doc["frames"]]
+    worst = 0.0
+    for f, q, c, p in zip(doc["frames"], quats, colours, peaks):
+        z = Rotation.from_quat(q).apply([0.0, 0.0, 1.0])
+        want = np.array(f["sun"]["direction_y_up"])
+        worst = max(worst, np.degrees(np.arccos(np.clip(z @ want, -1, 1))))
+        np.testing.assert_allclose(c * p, f["sun"]["irradiance"], rtol=1e-5)
+    print(f"glTF sun node +Z vs the exported sun: max {worst:.2e} deg")
+    assert worst < 0.05
+    site = next(n for n in g.nodes if n.name == "Site")
+    pos = read(g.meshes[site.mesh].primitives[0].attributes.POSITION, 3)
+    from sunlit.scene import load_scene
+
+    v = load_scene(courtyard).mesh.vertices
+    np.testing.assert_allclose(pos, np.stack([v[:, 0], v[:, 2], -v[:, 1]], 1), atol=1e-4)
+    assert any(n.name == "Object_0" for n in g.nodes)
+
+
+@pytest.mark.clients
+def test_khronos_validator_accepts_the_glb(lighting, courtyard, cache, tmp_path):
+    """The Khronos glTF validator (npm gltf-validator) finds no error and no warning in scene.glb."""
+    if not (shutil.which("node") and shutil.which("npm")):
+        pytest.skip("node and npm are not installed")
+    doc, out = lighting
+    r = subprocess.run([sys.executable, "-m", "sunlit", "export", str(courtyard), "--out", str(tmp_path / "x"),
+                        "--from", str(out), "--format", "gltf", "--cache", str(cache), "--quiet"], capture_output=True,
+                       text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    install = subprocess.run(["npm", "install", "--silent", "gltf-validator"], cwd=tmp_path, capture_output=True,
+                             text=True, timeout=300)
+    if install.returncode != 0:
+        pytest.skip(f"npm install gltf-validator failed: {install.stderr.strip()[:200]}")
+    script = tmp_path / "v.mjs"
+    script.write_text("import validator from 'gltf-validator'; import fs from 'fs';\n"
+                      "const r = await validator.validateBytes(new Uint8Array(fs.readFileSync(process.argv[2])));\n"
+                      "console.log(JSON.stringify([r.issues.numErrors, r.issues.numWarnings]));\n")
+    v = subprocess.run(["node", str(script), str(tmp_path / "x" / "scene.glb")], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=60)
+    assert v.returncode == 0, v.stderr
+    assert json.loads(v.stdout) == [0, 0]

@@ -222,6 +222,10 @@ def cmd_export(args: argparse.Namespace) -> int:
         from .export_usd import export_usd
 
         print(f"wrote {export_usd(runner, rows, out)} (DistantLight, DomeLight textures in {out / 'dome'})")
+    if "gltf" in formats:
+        from .export_gltf import export_gltf
+
+        print(f"wrote {export_gltf(runner, rows, out)} (KHR_lights_punctual sun, animated)")
     return 0
 
 
@@ -291,11 +295,12 @@ def _add_hdr(sub: argparse._SubParsersAction) -> None:
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
     se = sub.add_parser("export", help="the estimated light for other tools: lighting.json (sun, sky and "
-                        "environment SH9 in three.js terms, probes), EXR layers, USD; glTF to come")
+                        "environment SH9 in three.js terms, probes), EXR layers, USD, glTF")
     se.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
     se.add_argument("--out", required=True, metavar="DIR", help="output folder")
     se.add_argument("--format", default="json", help="comma-separated: json (lighting.json), exr (per-frame "
-                    "layers for a compositor), usd (scene.usda: sun, dome, site, camera, objects); default json")
+                    "layers for a compositor), usd (scene.usda: sun, dome, site, camera, objects), gltf (scene.glb: "
+                    "the animated sun, site, objects); default json")
     se.add_argument("--from", dest="from_dir", metavar="RUN_DIR", help="a sunlit run/estimate output folder "
                     "whose estimates are exported (default: estimate the sequence first, into DIR)")
     se.add_argument("--cache", metavar="DIR", help="prepare cache folder (default SCENE/.sunlit)")

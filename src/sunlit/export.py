@@ -37,7 +37,7 @@ from .transfer import sky_bin_directions, upper_bins
 from .validate import InputError
 
 FORMAT = "sunlit-lighting/1"
-FORMATS = ("json", "exr", "usd")        # gltf: issue #13, still to come
+FORMATS = ("json", "exr", "usd", "gltf")
 LAYER_CHANNELS = ["R", "G", "B", "A", "shadow.R", "shadow.G", "shadow.B", "mask"]
 ENU_TO_YUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
@@ -211,8 +211,7 @@ def check_formats(text: str) -> list[str]:
     names = [t.strip() for t in text.split(",") if t.strip()]
     for n in names:
         if n not in FORMATS:
-            raise InputError(None, "--format", f"unknown format {n!r} (this version writes: {', '.join(FORMATS)}; "
-                             "gltf is to come)")
+            raise InputError(None, "--format", f"unknown format {n!r} (sunlit export writes: {', '.join(FORMATS)})")
     if not names:
         raise InputError(None, "--format", "no format given")
     return names
