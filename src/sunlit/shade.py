@@ -2,13 +2,14 @@
 
 An object pixel's linear value is
 
-    albedo/pi * ( A(x) * E_probe(x, n) + Pd * max(0, n.l) * V(x) )
+    albedo_d/pi * ( E_a(x)*Pa + E_d(x)*Pd + Pd * max(0, n.l) * V(x) ) + L_spec(x)
 
-averaged over the pixel's samples (edge pixels get 4x4 of them: anti-aliased
-silhouettes and occlusion edges), with ``A`` the objects' own ambient
-occlusion, ``E_probe`` the probes' irradiance and ``V`` exact sun visibility
-against the scene and every object. Real geometry in front of an object hides
-it (the camera rays are cast against scene and objects together).
+averaged over the pixel's samples (:mod:`sunlit.object_samples`: 4x4 of them where the outline, a crease,
+an overlap or the objects' own shadow edge crosses the pixel), with ``E_a``, ``E_d`` the irradiance per
+unit Pa and Pd that the sample's gather rays bring through the scene's own transfer
+(:mod:`sunlit.object_light`), ``V`` exact sun visibility against the scene and every object, and, for
+glossy objects, ``L_spec`` their GGX reflection of the same transfer and of the sun. Real geometry in
+front of an object hides it (the camera rays are cast against scene and objects together).
 
 A background pixel keeps its texture and is scaled per channel by the ratio
 rule of SPEC §7.4, extended with what the objects reflect back:
