@@ -148,15 +148,14 @@ def object_coverage(scene: Scene) -> np.ndarray | None:
     """How much of each camera pixel the placed objects cover, (H, W) in [0, 1], real geometry in front
     of them taken into account (the compositor's own camera samples: 4x4 in edge pixels); None without
     objects. Geometry only, no shading: the regions of :func:`error_regions` come from it."""
-    from .geometry import RayCaster
-    from .shade import object_samples, place_objects
+    from .shade import combined_caster, object_samples, place_objects
 
     placed = place_objects(scene.objects)
     if placed is None:
         return None
     cam = scene.camera.camera
     sv, sf = scene.mesh.vertices, scene.mesh.faces
-    combined = RayCaster(np.concatenate([sv, placed.mesh.vertices]), np.concatenate([sf, placed.mesh.faces + len(sv)]))
+    combined = combined_caster(sv, sf, placed)
     return object_samples(cam, combined, len(sf), placed).coverage.reshape(cam.height, cam.width)
 
 

@@ -22,6 +22,7 @@ Conventions
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,7 @@ from numpy.typing import NDArray
 
 from .conventions import equirect_directions, equirect_solid_angle
 from .io.atomic import write_text
-from .probes import SH_CONVOLUTION, sh_basis
+from .probes import SH_CONVOLUTION, sh_basis, sphere_directions
 from .sky import bin_solid_angles
 from .transfer import sky_bin_directions, upper_bins
 from .validate import InputError
@@ -81,19 +82,12 @@ def irradiance_sh9(sh9: NDArray, normals_y_up: NDArray) -> NDArray[np.float64]:
     return sh_basis(normals_y_up) @ (np.asarray(sh9) * SH_CONVOLUTION[:, None])
 
 
-_ROTATION: NDArray | None = None
-
-
+@functools.cache
 def enu_to_y_up_sh() -> NDArray[np.float64]:
     """(9, 9): SH9 coefficients over ENU directions to the same function's over Y-up directions (the
     bands do not mix under a rotation; found by least squares on directions spread over the sphere)."""
-    global _ROTATION
-    if _ROTATION is None:
-        from .probes import sphere_directions
-
-        d = sphere_directions(2048)
-        _ROTATION = np.linalg.lstsq(sh_basis(to_y_up(d)), sh_basis(d), rcond=None)[0]
-    return _ROTATION
+    d = sphere_directions(2048)
+    return np.linalg.lstsq(sh_basis(to_y_up(d)), sh_basis(d), rcond=None)[0]
 
 
 def sky_sh9(sky: NDArray, pa: NDArray) -> NDArray[np.float64]:

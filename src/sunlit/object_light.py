@@ -298,13 +298,11 @@ class ObjectLight:
         self._rel = self._cell_pos - self.centre                  # static: the cells' offsets from the centre
         self._rel2 = np.einsum("ij,ij->i", self._rel, self._rel)
 
-    def irradiance(self, sun: SunState, back: LinearLight, node_sets: NDArray | None = None) -> LinearLight:
+    def irradiance(self, sun: SunState, back: LinearLight, node_sets: NDArray) -> LinearLight:
         """Each sample's irradiance (N, 3) per unit ``Pa`` and ``Pd`` for this sun, without its own sun term
         (the compositor adds ``n.l`` times exact visibility); ``back`` is what the rays that end on an
-        object bring (:func:`back_light`); ``node_sets``: :func:`light_sets` of the sun's nodes, when at hand."""
+        object bring (:func:`back_light`); ``node_sets``: :func:`light_sets` of the sun's nodes."""
         r = self.rays
-        if node_sets is None:
-            node_sets = light_sets(sun.nodes)
         nodes_ad = matmul(r.nodes, node_sets)
         amb = np.pi * (r.sky @ sun.sky + nodes_ad[:, :3] + r.ground[:, None] * sun.ground.ambient[None, :])
         dirc = np.pi * (nodes_ad[:, 3:] + r.ground[:, None] * sun.ground.direct[None, :])

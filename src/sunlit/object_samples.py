@@ -10,7 +10,7 @@ own shadow edge crosses it.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -167,6 +167,13 @@ def hit_points(ph: _PixelHits, idx: NDArray) -> dict:
 # ---------------------------------------------------------------- the compositor
 
 
+def subpixel_points(pixels: NDArray[np.int64], width: int) -> tuple[NDArray, NDArray]:
+    """(u, v) of ``EDGE_SAMPLES^2`` stratified points in each of the flat ``pixels``, pixel by pixel."""
+    sub = sample_grid(EDGE_SAMPLES)
+    return (((pixels % width)[:, None] + sub[None, :, 0]).ravel(),
+            ((pixels // width)[:, None] + sub[None, :, 1]).ravel())
+
+
 def sun_term(caster: RayCaster, pos: NDArray, nrm: NDArray, sun_dir: NDArray) -> NDArray[np.float64]:
     """``max(0, n.l)`` where the sun reaches the point past everything ``caster`` holds, else 0."""
     ndl = np.maximum(nrm @ sun_dir, 0.0)
@@ -180,27 +187,24 @@ def sun_term(caster: RayCaster, pos: NDArray, nrm: NDArray, sun_dir: NDArray) ->
 
 
 def supersampled_sun(camera: Camera, combined: RayCaster, n_scene_faces: int, placed: PlacedObjects,
-                     pixels: NDArray[np.int64], sun_dir: NDArray,
-                     diffuse_of: Callable[[NDArray], NDArray]) -> NDArray[np.float64]:
+                     pixels: NDArray[np.int64], sun_dir: NDArray, face_diffuse: NDArray) -> NDArray[np.float64]:
     """The sun term (diffuse albedo/pi x n.l x V) of ``EDGE_SAMPLES^2`` sub-pixel points of each pixel,
     averaged over those on an object (the pixel is covered: it held one sample on an object);
-    ``diffuse_of`` gives the diffuse albedo of object triangles."""
-    w = camera.width
-    sub = sample_grid(EDGE_SAMPLES)
-    u = ((pixels % w)[:, None] + sub[None, :, 0]).ravel()
-    v = ((pixels // w)[:, None] + sub[None, :, 1]).ravel()
+    ``face_diffuse`` (F, 3): the diffuse albedo of each object triangle."""
+    u, v = subpixel_points(pixels, camera.width)
     hits = cast_pixels(camera, combined, u, v)
+    n_sub = EDGE_SAMPLES * EDGE_SAMPLES
     on = np.flatnonzero(hits.triangle >= n_scene_faces)
     got = hit_points(hits, on)
     tri = got["triangle"] - n_scene_faces
     nrm = shading_normals(camera, placed, tri, got["bary"], got["pos"])
-    term = sun_term(combined, got["pos"], nrm, sun_dir)[:, None] * diffuse_of(tri) / np.pi
-    owner = on // len(sub)
+    term = sun_term(combined, got["pos"], nrm, sun_dir)[:, None] * face_diffuse[tri] / np.pi
+    owner = on // n_sub
     total = np.zeros((len(pixels), 3))
     np.add.at(total, owner, term)
     return total / np.maximum(np.bincount(owner, minlength=len(pixels)), 1)[:, None]
 
 
 __all__ = ["EDGE_SAMPLES", "ObjectSamples", "object_samples", "shading_normals", "facing_face_normals", "sun_term",
-           "cast_pixels", "sample_grid", "hit_points",
+           "cast_pixels", "sample_grid", "hit_points", "subpixel_points",
            "supersampled_sun"]

@@ -54,11 +54,10 @@ from .object_light import (
     smoothing_matrix,
 )
 from .object_samples import (
-    EDGE_SAMPLES,
     ObjectSamples,
     cast_pixels,
     object_samples,
-    sample_grid,
+    subpixel_points,
     sun_term,
     supersampled_sun,
 )
@@ -160,6 +159,21 @@ def place_objects(objects: list, overrides: dict[int, dict] | None = None) -> Pl
     metal = np.array([getattr(o, "metallic", 0.0) for o in objects], np.float64)[owner_of]
     return PlacedObjects(Mesh(v, np.concatenate(faces)), np.concatenate(normals), np.concatenate(albedo),
                          owner_of, np.stack([v.min(axis=0), v.max(axis=0)]), boxes, rough, metal)
+
+
+def face_material(placed: PlacedObjects) -> tuple[NDArray, NDArray, NDArray]:
+    """The metallic-roughness material of every object triangle: diffuse albedo, ``F0``, GGX alpha
+    (:func:`sunlit.object_light.material`)."""
+    n = len(placed.mesh.faces)
+    rough = placed.face_roughness if placed.face_roughness is not None else np.full(n, np.nan)
+    metal = placed.face_metallic if placed.face_metallic is not None else np.zeros(n)
+    return material(np.asarray(placed.face_albedo, np.float64), rough, metal)
+
+
+def combined_caster(vertices: NDArray, faces: NDArray, placed: PlacedObjects) -> RayCaster:
+    """One ray caster over the scene (``vertices``, ``faces``: its triangles first) and the placed objects."""
+    return RayCaster(np.concatenate([vertices, placed.mesh.vertices]),
+                     np.concatenate([faces, placed.mesh.faces + len(vertices)]))
 
 
 def placement_warnings(placed: PlacedObjects, scene_caster: RayCaster, probe_bounds: NDArray | None) -> list[str]:
@@ -268,10 +282,7 @@ class ObjectShadow:
     def _edge_share(self, pixels: NDArray[np.int64], sun_dir: NDArray) -> NDArray[np.float64]:
         """Per pixel, the share of its ``EDGE_SAMPLES^2`` sub-pixel scene points the objects hide from the sun
         (a point the scene itself shades, or the sky, counts as not hidden)."""
-        w = self.camera.width
-        sub = sample_grid(EDGE_SAMPLES)
-        u = ((pixels % w)[:, None] + sub[None, :, 0]).ravel()
-        v = ((pixels // w)[:, None] + sub[None, :, 1]).ravel()
+        u, v = subpixel_points(pixels, self.camera.width)
         hits = cast_pixels(self.camera, self.scene_caster, u, v)
         ok = hits.hits.hit
         pos = hits.origin + hits.direction[ok] * hits.hits.distance[ok, None]
@@ -320,11 +331,11 @@ class Compositor:
         self.n_scene_faces = scene_caster.n_faces
         self.prune_ratio = float(np.mean(capture_ratio))
         self.objects_caster = RayCaster(placed.mesh.vertices, placed.mesh.faces)
-        self.combined = RayCaster(np.concatenate([scene_caster.vertices, placed.mesh.vertices]),
-                                  np.concatenate([scene_caster.faces, placed.mesh.faces + len(scene_caster.vertices)]))
+        self.combined = combined_caster(scene_caster.vertices, scene_caster.faces, placed)
         self.samples = object_samples(camera, self.combined, self.n_scene_faces, placed)
+        self.face_material = face_material(placed)            # (diffuse, F0, alpha) per object triangle
         self.surfaces = ObjectSurfaces(placed.mesh.faces, len(placed.mesh.vertices), placed.face_albedo,
-                                       self._material(np.arange(len(placed.mesh.faces)), placed.face_albedo)[0])
+                                       self.face_material[0])
         self._shading(nodes, node_albedo, seed)
         # the scene's surface pixels near the objects get contact occlusion
         self.surface = np.isfinite(view.depth).ravel()
@@ -345,7 +356,7 @@ class Compositor:
         """Per object sample, its gather rays through the scene's transfer (:mod:`sunlit.object_light`);
         the samples' weights into their pixels."""
         s, placed = self.samples, self.placed
-        self._diffuse, f0, alpha = self._material(s.triangle, s.albedo)
+        self._diffuse, f0, alpha = (m[s.triangle] for m in self.face_material)
         light_args = dict(node_albedo=node_albedo, objects=self.objects_caster, scene=self.scene_caster,
                           centre=placed.centre, radius=placed.radius)
         g = np.flatnonzero(np.isfinite(alpha))
@@ -448,15 +459,8 @@ class Compositor:
         edge = single[(lo.ravel()[pix] < hi.ravel()[pix])]
         if len(edge):
             out[edge] = supersampled_sun(self.camera, self.combined, self.n_scene_faces, self.placed, s.pixels[edge],
-                                         sun_dir, lambda tri: self._material(tri, self.placed.face_albedo[tri])[0])
+                                         sun_dir, self.surfaces.diffuse)
         return out
-
-    def _material(self, tri: NDArray, albedo: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-        """The metallic-roughness material of object triangles ``tri``: diffuse albedo, ``F0``, GGX alpha
-        (:func:`sunlit.object_light.material`)."""
-        rough = self.placed.face_roughness[tri] if self.placed.face_roughness is not None else np.full(len(tri), np.nan)
-        metal = self.placed.face_metallic[tri] if self.placed.face_metallic is not None else np.zeros(len(tri))
-        return material(np.asarray(albedo, np.float64), rough, metal)
 
     def _contact_light(self, sun: SunState, node_sets: NDArray) -> tuple[tuple[NDArray, NDArray],
                                                                           tuple[NDArray, NDArray]]:
