@@ -42,7 +42,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from sunlit.io.images import read_hdr  # noqa: E402
+from sunlit.io.images import ToneCurve, read_hdr  # noqa: E402
 
 
 def response(name: str, x: np.ndarray) -> np.ndarray:
@@ -52,10 +52,8 @@ def response(name: str, x: np.ndarray) -> np.ndarray:
         p, c = 0.42, 0.6
         xp = x ** p
         return (1.0 + c) * xp / (1.0 + c * xp)
-    if name == "gamma":
-        return x ** (1.0 / 1.8)
-    if name == "srgb":
-        return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+    if name in ("gamma", "srgb"):                  # the curves as sunlit defines them (io.images.ToneCurve)
+        return ToneCurve("gamma", 1.8).encode(x) if name == "gamma" else ToneCurve("srgb").encode(x)
     raise ValueError(f"unknown camera response {name!r}")
 
 
