@@ -301,9 +301,21 @@ def test_gltf_sun_is_animated_toward_the_sun(lighting, courtyard, cache, tmp_pat
     pos = read(g.meshes[site.mesh].primitives[0].attributes.POSITION, 3)
     from sunlit.scene import load_scene
 
-    v = load_scene(courtyard).mesh.vertices
+    from sunlit.export import site_face_albedo
+    from sunlit.pipeline import Runner
+
+    scene = load_scene(courtyard)
+    v = scene.mesh.vertices[scene.mesh.faces.ravel()]              # per-face colours: each face its own corners
     np.testing.assert_allclose(pos, np.stack([v[:, 0], v[:, 2], -v[:, 1]], 1), atol=1e-4)
-    assert any(n.name == "Object_0" for n in g.nodes)
+    runner = Runner(scene, cache_dir=cache, progress=False, composite=False)
+    albedo = site_face_albedo(scene.mesh, runner.prep.nodes, runner.prep.node_albedo)
+    colour = read(g.meshes[site.mesh].primitives[0].attributes.COLOR_0, 3)
+    np.testing.assert_allclose(colour, np.repeat(albedo, 3, axis=0), atol=1e-6)
+    statue = next(n for n in g.nodes if n.name == "Object_0")
+    material = g.materials[g.meshes[statue.mesh].primitives[0].material]
+    assert material.pbrMetallicRoughness.baseColorFactor[:3] == pytest.approx([0.72, 0.7, 0.66])
+    assert material.extensions == {"KHR_materials_ior": {"ior": 1.0}}           # Lambertian: no specular
+    assert g.meshes[statue.mesh].primitives[0].attributes.NORMAL is not None
 
 
 @pytest.mark.clients
@@ -328,3 +340,47 @@ def test_khronos_validator_accepts_the_glb(lighting, courtyard, cache, tmp_path)
                        text=True, timeout=60)
     assert v.returncode == 0, v.stderr
     assert json.loads(v.stdout) == [0, 0]
+
+
+def _bpy_python(request) -> str:
+    """A Python with bpy: ``$SUNLIT_BPY_PYTHON``, else a venv in pytest's cache with ``pip install bpy`` (Blender
+    as a module pins its own numpy, so it gets a venv of its own; about 370 MB, once)."""
+    import os
+
+    given = os.environ.get("SUNLIT_BPY_PYTHON")
+    if given:
+        return given
+    venv = request.config.cache.mkdir("bpy-venv")
+    python = venv / "bin" / "python"
+    if not python.exists():
+        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=300)
+    if subprocess.run([str(python), "-c", "import bpy"], capture_output=True).returncode != 0:
+        install = subprocess.run([str(python), "-m", "pip", "install", "--quiet", "bpy"], capture_output=True,
+                                 text=True, timeout=1800)
+        if install.returncode != 0:
+            pytest.skip(f"pip install bpy failed: {install.stderr.strip()[-300:]}")
+    return str(python)
+
+
+@pytest.mark.clients
+def test_blender_renders_the_usd_as_sunlit_composites(lighting, courtyard, cache, tmp_path, request):
+    """Blender (bpy, Cycles) imports scene.usda with its own USD importer and renders the statue under the
+    exported sun and dome: the sun it imports points where SPA's does, the shadow it catches on the site is
+    sunlit's, and the composite over the object matches sunlit's (tools/blender_check.py; 128 spp here, its
+    noise included)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import blender_check
+
+    _, out = lighting
+    r = _export(str(courtyard), "--out", str(out), "--from", str(out), "--format", "usd", "--cache", str(cache),
+                "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    summary, _, _ = blender_check.check(courtyard, out, _bpy_python(request), [0, 26], 128, tmp_path / "blender")
+    print(json.dumps({k: v for k, v in summary.items() if k != "frames"}))
+    assert summary["imported_sun"]["normalize"] is True
+    assert summary["max_sun_angle_deg"] < 0.05
+    assert summary["median_shadow_iou"] > 0.95
+    psnr = summary["median_psnr_sunlit_vs_blender"]
+    assert psnr["object"] > 30.0 and psnr["shadow"] > 40.0
+    for f in summary["frames"]:                       # no colour cast: within 6 % per channel over the object
+        assert all(0.94 < r < 1.06 for r in f["object_level_ratio"])

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +55,8 @@ CONVENTIONS = {
     "sky.sh9": "the sky alone: sun excluded, nothing below the horizon; its irradiance at n = up is about Pa",
     "environment.sh9": "the panorama re-lit for the frame, at its capture point, sun excluded",
     "probes": "irradiance probes: positions in Y-up metres, sh9 each (the light at that point, objects absent)",
-    "units": "camera units: the linear values the camera's tone curve decodes code values to",
+    "units": ("camera units: the linear values the camera's tone curve decodes code values to; with [camera] "
+              "exposure_ev or reference_luminance, units.photometric and each frame's lux_per_unit give lux"),
     "arcore_filament": ("Filament's IndirectLight::irradiance (and ARCore's environmental HDR, which feeds it) "
                         "takes SH9 pre-scaled for rendering: coefficient k times its basis constant times the "
                         "band's cosine convolution (pi, 2pi/3, pi/4) over pi, with the Y00 and Y20 constant terms "
@@ -63,6 +65,54 @@ CONVENTIONS = {
     "webxr": ("XRLightProbe.sphericalHarmonicsCoefficients is 27 floats, coefficient-major [r0, g0, b0, r1, ...], "
               "the same basis as three.js: this file's sh9 flattened"),
 }
+
+
+LUMA = np.array([0.2126, 0.7152, 0.0722])      # luminance of linear Rec. 709 / sRGB primaries
+SATURATION_CD_M2_AT_EV0 = 1.2                   # ISO 12232 saturation: 78 / (ISO 100 * q 0.65) cd/m^2 at EV100 0
+
+
+def photometry(scene, rows: list[dict[str, Any]]) -> tuple[NDArray[np.float64], dict[str, Any]] | None:
+    """Lux (and cd/m^2) per camera unit for each of ``rows`` and how it was found, from ``[camera]
+    exposure_ev`` or ``reference_luminance``; None without either (the export stays in camera units).
+
+    A camera unit is a decoded linear code value. At EV100 ``E`` a value of 1 (the clip point) is the
+    saturation luminance ``1.2 * 2^E`` cd/m^2 (ISO 12232's saturation-based speed with a lens
+    transmittance of 0.65, as Filament and Frostbite expose); a white Lambertian surface reading ``P/pi``
+    under irradiance ``P`` (SPEC §1) is then lit by ``1.2 * 2^E * P`` lux, and radiance in camera units
+    times the same factor is luminance in cd/m^2. A reference instead gives the factor directly:
+    ``cd_m2`` over the box's mean decoded luminance (Rec. 709 weights). A frame ``stops`` brighter than
+    its neighbours (the timestamps CSV's ``exposure``) gets ``2^-stops`` of the factor."""
+    ph = scene.camera.photometry
+    if ph is None:
+        return None
+    stops = np.array([scene.frames.frames[int(r["frame"])].exposure_stops or 0.0 for r in rows], np.float64)
+    if ph.exposure_ev is not None:
+        base = SATURATION_CD_M2_AT_EV0 * 2.0 ** ph.exposure_ev
+        how = {"source": "exposure_ev", "exposure_ev": ph.exposure_ev}
+    else:
+        base = _reference_scale(scene, ph) * 2.0 ** (scene.frames.frames[ph.reference_frame].exposure_stops or 0.0)
+        how = {"source": "reference_luminance", "frame": ph.reference_frame, "box": list(ph.reference_box),
+               "cd_m2": ph.reference_cd_m2}
+    how["lux_per_unit_at_0_stops"] = base
+    return base * 2.0 ** -stops, how
+
+
+def _reference_scale(scene, ph) -> float:
+    """cd/m^2 per camera unit at the reference frame: its measured luminance over the box's mean."""
+    from .pipeline import frame_source
+
+    for i, (_, codes, error) in enumerate(frame_source(scene)):
+        if i < ph.reference_frame:
+            continue
+        if codes is None:
+            raise InputError(scene.file, "camera.reference_luminance.frame",
+                             f"frame {i} cannot be read ({error})")
+        x0, y0, x1, y1 = ph.reference_box
+        y = float(np.mean(scene.camera.tone_curve.decode(codes[y0:y1, x0:x1]) @ LUMA))
+        if not y > 0:
+            raise InputError(scene.file, "camera.reference_luminance.box", f"the box is black in frame {i}")
+        return ph.reference_cd_m2 / y
+    raise InputError(scene.file, "camera.reference_luminance.frame", f"no frame {ph.reference_frame}")
 
 
 def to_y_up(v: NDArray) -> NDArray[np.float64]:
@@ -149,8 +199,10 @@ def export_json(runner, rows: list[dict[str, Any]], out: Path, *, environment: b
     if probes is not None:
         doc["probes"] = {"positions_y_up": [[round(float(x), 6) for x in p] for p in to_y_up(probes.grid.positions)],
                          "positions_enu": [[round(float(x), 6) for x in p] for p in probes.grid.positions]}
+    photo = photometry(scene, rows)
+    doc["units"] = units_record(photo)
     frames = []
-    for row in rows:
+    for k, row in enumerate(rows):
         i = int(row["frame"])
         sun = suns[i]
         pa, pd = row_light(row)
@@ -160,11 +212,33 @@ def export_json(runner, rows: list[dict[str, Any]], out: Path, *, environment: b
         state = runner.sun_state(sun)                  # the probes follow the frame's sun too
         pano = runner.relit_panorama(sun, pa, pd) if environment else None
         coeff = probes.coefficients(pa, pd) if probes is not None else None
-        frames.append(frame_record(row, sun, state.sky, pano, scene.envmap.heading_deg, coeff))
+        rec = frame_record(row, sun, state.sky, pano, scene.envmap.heading_deg, coeff)
+        if photo is not None:
+            lux = float(photo[0][k])
+            rec["lux_per_unit"] = round(lux, 6)
+            rec["sun"]["illuminance_lux"] = round(float(LUMA @ pd) * lux, 3)
+            rec["sky"]["illuminance_lux"] = round(float(LUMA @ pa) * lux, 3)
+        frames.append(rec)
     doc["frames"] = frames
     path = Path(out) / "lighting.json"
     write_text(path, json.dumps(doc) + "\n")
     return path
+
+
+def units_record(photo: tuple[NDArray, dict[str, Any]] | None) -> dict[str, Any]:
+    """``lighting.json``'s ``units``: camera units always; with :func:`photometry`, how lux follow."""
+    rec: dict[str, Any] = {"light": "camera units (decoded linear code values; a white Lambertian surface "
+                                    "under irradiance P reads P/pi)"}
+    if photo is None:
+        rec["photometric"] = None
+        rec["note"] = ("no [camera] exposure_ev or reference_luminance was given: the light is in camera units "
+                       "only, with the camera's unknown exposure inside them")
+    else:
+        rec["photometric"] = photo[1]
+        rec["note"] = ("per frame, lux_per_unit turns camera-unit irradiance (sun.irradiance, sky.irradiance_up, "
+                       "SH irradiance) into lux and camera-unit radiance (the SH coefficients, the USD dome) "
+                       "into cd/m^2; sun.illuminance_lux and sky.illuminance_lux are those, luminance-weighted")
+    return rec
 
 
 def layers_path(out: Path, index: int) -> Path:
@@ -200,6 +274,69 @@ def export_layers(runner, rows: list[dict[str, Any]], out: Path) -> int:
     return written
 
 
+@dataclass
+class ObjectPart:
+    """One placed object as the USD and glTF exports write it: its own vertices (world ENU), faces,
+    smooth-shading normals and per-face albedo, and its glTF metallic-roughness (``roughness`` None where
+    sunlit shades it as Lambertian)."""
+
+    index: int
+    vertices: NDArray[np.float64]
+    faces: NDArray[np.int64]
+    normals: NDArray[np.float64]
+    face_albedo: NDArray[np.float32]
+    roughness: float | None
+    metallic: float
+
+
+def object_parts(placed) -> list[ObjectPart]:
+    """The placed objects (``Runner.placed``) one by one; [] without objects."""
+    if placed is None:
+        return []
+    parts = []
+    for k in np.unique(placed.object_of_face):
+        sel = placed.object_of_face == k
+        used, faces = np.unique(placed.mesh.faces[sel], return_inverse=True)
+        first = int(np.flatnonzero(sel)[0])
+        rough = None if placed.face_roughness is None else float(placed.face_roughness[first])
+        metal = 0.0 if placed.face_metallic is None else float(placed.face_metallic[first])
+        parts.append(ObjectPart(int(k), placed.mesh.vertices[used], faces.reshape(-1, 3),
+                                placed.vertex_normals[used], placed.face_albedo[sel],
+                                None if rough is None or not np.isfinite(rough) else rough, metal))
+    return parts
+
+
+def site_face_albedo(mesh, nodes, node_albedo: NDArray, *, grid: int = 4) -> NDArray[np.float32]:
+    """(F, 3) albedo per face of the site ``mesh`` for the USD and glTF materials: the mean of the recovered
+    albedo of the surface nodes nearest to points on a barycentric grid over each face (either side; nodes
+    facing the face's way within two voxels, :meth:`Nodes.nearest`). A face no node reaches takes the
+    median albedo; so does every face when the scene has no nodes."""
+    albedo = np.asarray(node_albedo, np.float64)
+    known = np.all(np.isfinite(albedo), axis=1)
+    fallback = np.nanmedian(albedo[known], axis=0) if known.any() else np.full(3, 0.5)
+    faces = np.asarray(mesh.faces)
+    out = np.tile(fallback, (len(faces), 1))
+    if not known.any():
+        return out.astype(np.float32)
+    ij = [(i, j) for i in range(grid) for j in range(grid - i)]
+    bary = np.array([((i + 1 / 3) / grid, (j + 1 / 3) / grid) for i, j in ij])
+    tri = mesh.triangles                                             # (F, 3, 3)
+    points = (tri[:, None, 0] + bary[None, :, :1] * (tri[:, None, 1] - tri[:, None, 0])
+              + bary[None, :, 1:] * (tri[:, None, 2] - tri[:, None, 0])).reshape(-1, 3)
+    normals = np.repeat(mesh.face_normals(), len(bary), axis=0)
+    total, count = np.zeros((len(points), 3)), np.zeros(len(points))
+    for side in (1.0, -1.0):
+        idx = nodes.nearest(points, side * normals)
+        ok = idx >= 0
+        ok[ok] = known[idx[ok]]
+        total[ok] += albedo[idx[ok]]
+        count[ok] += 1
+    total, count = total.reshape(len(faces), -1, 3).sum(axis=1), count.reshape(len(faces), -1).sum(axis=1)
+    seen = count > 0
+    out[seen] = total[seen] / count[seen, None]
+    return out.astype(np.float32)
+
+
 def check_formats(text: str) -> list[str]:
     """``--format``: comma-separated names out of :data:`FORMATS` (exit 2 naming the unknown one)."""
     names = [t.strip() for t in text.split(",") if t.strip()]
@@ -213,4 +350,5 @@ def check_formats(text: str) -> list[str]:
 
 __all__ = ["FORMAT", "FORMATS", "CONVENTIONS", "to_y_up", "project_sh9", "irradiance_sh9", "enu_to_y_up_sh",
            "sky_sh9", "panorama_sh9", "row_light", "frame_record", "export_json", "export_layers", "layers_path",
-           "LAYER_CHANNELS", "check_formats"]
+           "LAYER_CHANNELS", "check_formats", "site_face_albedo",
+           "ObjectPart", "object_parts", "photometry", "units_record", "LUMA"]

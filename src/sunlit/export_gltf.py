@@ -6,8 +6,13 @@ its node's local -Z; an animation turns the node (its ``rotation``, one key
 per frame at ``t = frame index`` seconds, step interpolation) so that local
 +Z points at the sun, and, through ``KHR_animation_pointer``, sets the
 light's ``color`` (``Pd`` over its largest channel) and ``intensity`` (that
-channel, camera units). The site and the objects are meshes (the objects
-with their albedo as a material's base colour).
+channel, camera units: ``KHR_lights_punctual`` asks for lux, which sunlit
+knows only with ``[camera] exposure_ev`` or ``reference_luminance``; then the
+light's ``extras.sunlit.lux_per_unit`` gives the factor per key). The site
+(its recovered albedo per face as ``COLOR_0``) and the objects (their albedo,
+roughness, metallic and smooth normals) are meshes with metallic-roughness
+materials; sunlit's Lambertian surfaces have ``KHR_materials_ior`` 1 (no
+specular reflection).
 
 pygltflib writes it (trimesh's exporter drops lights).
 """
@@ -56,25 +61,42 @@ class _Buffer:
         return len(self.g.accessors) - 1
 
 
-def _mesh_node(g, gl, buf: _Buffer, name: str, vertices: NDArray, faces: NDArray,
-               colour: NDArray | None = None) -> int:
+def _mesh_node(g, gl, buf: _Buffer, name: str, vertices: NDArray, faces: NDArray, face_albedo: NDArray,
+               roughness: float | None = None, metallic: float = 0.0, normals: NDArray | None = None) -> int:
+    """A mesh node with a metallic-roughness material: one base colour where the faces share one, else
+    the per-face albedo as ``COLOR_0`` (each face given its own three vertices). sunlit's Lambertian
+    surfaces are roughness 1 with ``KHR_materials_ior`` 1 (no specular: F0 = 0)."""
     to_y_up = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
-    pos = buf.add((np.asarray(vertices, np.float64) @ to_y_up.T).astype(np.float32), "VEC3", gl.ARRAY_BUFFER)
-    idx = buf.add(np.asarray(faces, np.uint32).ravel(), "SCALAR", gl.ELEMENT_ARRAY_BUFFER)
-    material = None
-    if colour is not None:
-        g.materials.append(gl.Material(name=f"{name}_albedo", pbrMetallicRoughness=gl.PbrMetallicRoughness(
-            baseColorFactor=[*map(float, colour), 1.0], metallicFactor=0.0, roughnessFactor=1.0)))
-        material = len(g.materials) - 1
-    g.meshes.append(gl.Mesh(name=name, primitives=[gl.Primitive(attributes=gl.Attributes(POSITION=pos), indices=idx,
-                                                                material=material)]))
+    face_albedo = np.asarray(face_albedo, np.float32)
+    uniform = np.ptp(face_albedo, axis=0).max() < 1e-6
+    vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    attributes = {}
+    if not uniform:                                 # per-face colours: unshared vertices
+        vertices, normals = vertices[faces.ravel()], None if normals is None else normals[faces.ravel()]
+        attributes["COLOR_0"] = buf.add(np.repeat(face_albedo, 3, axis=0), "VEC3", gl.ARRAY_BUFFER)
+        faces = np.arange(len(vertices)).reshape(-1, 3)
+    attributes["POSITION"] = buf.add((vertices @ to_y_up.T).astype(np.float32), "VEC3", gl.ARRAY_BUFFER)
+    if normals is not None:
+        n = np.asarray(normals, np.float64) @ to_y_up.T
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        attributes["NORMAL"] = buf.add(n.astype(np.float32), "VEC3", gl.ARRAY_BUFFER)
+    idx = buf.add(faces.astype(np.uint32).ravel(), "SCALAR", gl.ELEMENT_ARRAY_BUFFER)
+    base = [*map(float, face_albedo[0]), 1.0] if uniform else [1.0, 1.0, 1.0, 1.0]
+    material = gl.Material(name=f"{name}_material", pbrMetallicRoughness=gl.PbrMetallicRoughness(
+        baseColorFactor=base, metallicFactor=0.0 if roughness is None else float(metallic),
+        roughnessFactor=1.0 if roughness is None else float(roughness)))
+    if roughness is None:
+        material.extensions = {"KHR_materials_ior": {"ior": 1.0}}
+    g.materials.append(material)
+    g.meshes.append(gl.Mesh(name=name, primitives=[gl.Primitive(attributes=gl.Attributes(**attributes), indices=idx,
+                                                                material=len(g.materials) - 1)]))
     g.nodes.append(gl.Node(name=name, mesh=len(g.meshes) - 1))
     return len(g.nodes) - 1
 
 
 def export_gltf(runner, rows: list[dict[str, Any]], out: Path) -> Path:
     """``DIR/scene.glb`` for ``runner``'s scene and the estimate ``rows``."""
-    from .export import row_light, to_y_up
+    from .export import object_parts, photometry, row_light, site_face_albedo, to_y_up, units_record
     from .export_usd import sun_orientation
     from .pipeline import frame_suns
 
@@ -83,25 +105,28 @@ def export_gltf(runner, rows: list[dict[str, Any]], out: Path) -> Path:
     suns = frame_suns(scene)
     g = gl.GLTF2(asset=gl.Asset(generator="sunlit", version="2.0"), scenes=[gl.Scene(nodes=[])], scene=0)
     buf = _Buffer(g, gl)
-    roots = [_mesh_node(g, gl, buf, "Site", scene.mesh.vertices, scene.mesh.faces)]
-    placed = runner.placed
-    if placed is not None:
-        for k in np.unique(placed.object_of_face):
-            sel = placed.object_of_face == k
-            used, faces = np.unique(placed.mesh.faces[sel], return_inverse=True)
-            roots.append(_mesh_node(g, gl, buf, f"Object_{k}", placed.mesh.vertices[used], faces.reshape(-1, 3),
-                                    placed.face_albedo[sel].mean(axis=0)))
+    roots = [_mesh_node(g, gl, buf, "Site", scene.mesh.vertices, scene.mesh.faces,
+                        site_face_albedo(scene.mesh, runner.prep.nodes, runner.prep.node_albedo))]
+    for part in object_parts(runner.placed):
+        roots.append(_mesh_node(g, gl, buf, f"Object_{part.index}", part.vertices, part.faces, part.face_albedo,
+                                part.roughness, part.metallic, part.normals))
     keys = [(int(r["frame"]),) + row_light(r) for r in rows]
+    photo = photometry(scene, rows)
+    lux = {int(r["frame"]): float(photo[0][k]) for k, r in enumerate(rows)} if photo else {}
     keys = [(i, pa, pd) for i, pa, pd in keys if np.all(np.isfinite(pd))]
     times = np.array([float(i) for i, _, _ in keys], np.float32)
     quats = np.array([_xyzw(sun_orientation(to_y_up(suns[i]))) for i, _, _ in keys], np.float32)
     peaks = np.array([max(float(pd.max()), 1e-12) for _, _, pd in keys], np.float32)
     colours = np.array([pd / p for (_, _, pd), p in zip(keys, peaks)], np.float32)
     first = keys[0] if keys else (0, np.zeros(3), np.ones(3))
-    g.extensionsUsed = ["KHR_lights_punctual", "KHR_animation_pointer"]
+    g.extensionsUsed = ["KHR_lights_punctual", "KHR_animation_pointer", "KHR_materials_ior"]
+    units = {"units": units_record(photo)["light"], "frames": [i for i, _, _ in keys]}
+    if photo is not None:
+        units["lux_per_unit"] = [lux[i] for i, _, _ in keys]
     g.extensions = {"KHR_lights_punctual": {"lights": [{"name": "Sun", "type": "directional",
                                                        "color": (first[2] / max(first[2].max(), 1e-12)).tolist(),
-                                                       "intensity": float(max(first[2].max(), 1e-12))}]}}
+                                                       "intensity": float(max(first[2].max(), 1e-12)),
+                                                       "extras": {"sunlit": units}}]}}
     g.nodes.append(gl.Node(name="Sun", rotation=quats[0].tolist() if len(quats) else None,
                            extensions={"KHR_lights_punctual": {"light": 0}}))
     sun_node = len(g.nodes) - 1

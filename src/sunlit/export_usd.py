@@ -3,15 +3,23 @@
 ``DIR/scene.usda``: ``upAxis = "Z"``, ``metersPerUnit = 1``, ENU; one time
 code per frame (the frame index). ``/World/Sun`` is a ``DistantLight``
 whose local +Z points at the sun at every time code (it emits along -Z),
-``inputs:intensity`` the largest channel of ``Pd`` and ``inputs:color``
-``Pd`` over it (camera units), ``inputs:angle`` the sun's 0.53 degrees.
+``inputs:normalize = true`` (so that, in UsdLux's terms, its intensity is
+the irradiance it gives, not its disc's radiance), ``inputs:intensity`` the
+largest channel of ``Pd`` and ``inputs:color`` ``Pd`` over it (camera
+units; with ``[camera] exposure_ev`` or ``reference_luminance`` also
+``sunlit:illuminanceLux`` and the layer's ``customLayerData``), and
+``inputs:angle`` the sun's 0.53 degrees.
 ``/World/Sky`` is a ``DomeLight`` whose ``inputs:texture:file`` is, per
 time code, the frame's re-lit panorama (``DIR/dome/NNNN.exr``, linear,
 camera units, the sun's disc replaced by the sky around it), turned by its
 transform from UsdLux's Y-pole latlong convention into the Z-up ENU stage
 at the panorama's heading (:func:`dome_rotation`). ``/World/Site``
-and ``/World/Objects/*`` are the meshes (the objects with their albedo as
-``displayColor``), ``/World/Camera`` the camera with its intrinsics.
+and ``/World/Objects/*`` are the meshes, their albedo per face as
+``displayColor`` and a ``UsdPreviewSurface`` each (``/World/Looks``), the
+objects with their smooth normals; ``/World/Camera`` the camera with its
+intrinsics. The first frame's values are also the attributes' defaults, for
+clients that read no time samples (Blender's importer reads a dome at time
+code 0 only).
 
 usd-core (``pxr``) writes it; it is imported only here.
 """
@@ -59,22 +67,56 @@ def dome_rotation(heading_deg: float) -> NDArray[np.float64]:
 
 def _pxr():
     try:
-        from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, Vt
+        from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
     except ImportError:
         raise InputError(None, "--format", "usd export needs usd-core (pip install usd-core)") from None
-    return Gf, Sdf, Usd, UsdGeom, UsdLux, Vt
+    return Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
 
 
-def _mesh(stage, UsdGeom, Vt, Gf, path: str, vertices: NDArray, faces: NDArray, colours: NDArray | None = None):
+def _mesh(stage, UsdGeom, Vt, path: str, vertices: NDArray, faces: NDArray, colours: NDArray,
+          normals: NDArray | None = None):
+    """A triangle mesh with its per-face albedo as ``displayColor`` (uniform) and, when given, its
+    smooth-shading vertex normals."""
     mesh = UsdGeom.Mesh.Define(stage, path)
     mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(vertices, np.float32)))
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(faces, np.int32).ravel()))
     mesh.CreateSubdivisionSchemeAttr("none")
-    if colours is not None:
-        pv = mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.uniform)
-        pv.Set(Vt.Vec3fArray.FromNumpy(np.asarray(colours, np.float32)))
+    if normals is not None:
+        mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(normals, np.float32)))
+        mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    pv = mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.uniform)
+    pv.Set(Vt.Vec3fArray.FromNumpy(np.asarray(colours, np.float32)))
     return mesh
+
+
+def _material(stage, Sdf, UsdShade, Gf, path: str, colours: NDArray, roughness: float | None,
+              metallic: float):
+    """A ``UsdPreviewSurface``: the albedo as ``diffuseColor`` (a constant where the faces share one, else
+    read from ``displayColor``); sunlit's Lambertian surfaces as roughness 1 with ``ior = 1`` (no
+    specular: F0 = ((ior - 1) / (ior + 1))^2 = 0), glossy ones with their roughness and metallic and
+    ``ior = 1.5`` (F0 = 0.04, glTF's and sunlit's)."""
+    mat = UsdShade.Material.Define(stage, path)
+    shader = UsdShade.Shader.Define(stage, f"{path}/Surface")
+    shader.CreateIdAttr("UsdPreviewSurface")
+    colours = np.asarray(colours, np.float64)
+    diffuse = shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
+    if np.ptp(colours, axis=0).max() < 1e-6:
+        diffuse.Set(Gf.Vec3f(*colours[0].tolist()))
+    else:
+        reader = UsdShade.Shader.Define(stage, f"{path}/DisplayColor")
+        reader.CreateIdAttr("UsdPrimvarReader_float3")
+        reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("displayColor")
+        diffuse.ConnectToSource(reader.CreateOutput("result", Sdf.ValueTypeNames.Float3))
+    shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(1.0 if roughness is None else float(roughness))
+    shader.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(0.0 if roughness is None else float(metallic))
+    shader.CreateInput("ior", Sdf.ValueTypeNames.Float).Set(1.0 if roughness is None else 1.5)
+    mat.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+    return mat
+
+
+def _bind(UsdShade, mesh, mat) -> None:
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
 
 
 def _camera(stage, UsdGeom, Gf, cam) -> None:
@@ -93,10 +135,10 @@ def _camera(stage, UsdGeom, Gf, cam) -> None:
 
 def export_usd(runner, rows: list[dict[str, Any]], out: Path) -> Path:
     """``DIR/scene.usda`` (and ``DIR/dome/NNNN.exr``) for ``runner``'s scene and the estimate ``rows``."""
-    from .export import row_light
+    from .export import LUMA, object_parts, photometry, row_light, site_face_albedo, units_record
     from .pipeline import frame_suns
 
-    Gf, Sdf, Usd, UsdGeom, UsdLux, Vt = _pxr()
+    Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt = _pxr()
     scene = runner.scene
     out = Path(out)
     (out / "dome").mkdir(parents=True, exist_ok=True)
@@ -105,21 +147,31 @@ def export_usd(runner, rows: list[dict[str, Any]], out: Path) -> Path:
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     frames = [int(r["frame"]) for r in rows]
+    photo = photometry(scene, rows)
+    layer_data = {"sunlit:units": units_record(photo)["light"]}
+    if photo is not None:
+        layer_data["sunlit:photometric_source"] = photo[1]["source"]
+        layer_data["sunlit:lux_per_unit_at_0_stops"] = float(photo[1]["lux_per_unit_at_0_stops"])
+    stage.GetRootLayer().customLayerData = layer_data
     stage.SetStartTimeCode(min(frames, default=0))
     stage.SetEndTimeCode(max(frames, default=0))
     world = UsdGeom.Xform.Define(stage, "/World")
     stage.SetDefaultPrim(world.GetPrim())
     sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
     sun.CreateAngleAttr(SUN_ANGLE_DEG)
+    sun.CreateNormalizeAttr(True)      # UsdLux: a normalized DistantLight's intensity is the irradiance it gives
     orient = UsdGeom.Xformable(sun).AddOrientOp()
     intensity, colour = sun.CreateIntensityAttr(), sun.CreateColorAttr()
+    lux_attr = sun.GetPrim().CreateAttribute("sunlit:illuminanceLux", Sdf.ValueTypeNames.Float) if photo else None
     dome = UsdLux.DomeLight.Define(stage, "/World/Sky")
     dome.CreateTextureFormatAttr(UsdLux.Tokens.latlong)
     m = np.eye(4)
     m[:3, :3] = dome_rotation(float(scene.envmap.heading_deg)).T          # USD's row-vector matrices
     UsdGeom.Xformable(dome).AddTransformOp().Set(Gf.Matrix4d(m.tolist()))
+    dome.CreateIntensityAttr(1.0)
     texture = dome.CreateTextureFileAttr()
-    for row in rows:
+    first = None
+    for k, row in enumerate(rows):
         t = Usd.TimeCode(int(row["frame"]))
         i = int(row["frame"])
         pa, pd = row_light(row)
@@ -128,18 +180,26 @@ def export_usd(runner, rows: list[dict[str, Any]], out: Path) -> Path:
             continue
         peak = float(max(pd.max(), 1e-12))
         intensity.Set(peak, t)
+        if lux_attr is not None:
+            lux_attr.Set(float(LUMA @ pd * photo[0][k]), t)
         colour.Set(Gf.Vec3f(*(pd / peak).tolist()), t)
         rel = f"dome/{i:04d}.exr"
         write_exr(out / rel, runner.relit_panorama(suns[i], pa, pd), half=True)
         texture.Set(Sdf.AssetPath(rel), t)
-    _mesh(stage, UsdGeom, Vt, Gf, "/World/Site", scene.mesh.vertices, scene.mesh.faces)
-    placed = runner.placed
-    if placed is not None:
-        for k in np.unique(placed.object_of_face):
-            sel = placed.object_of_face == k
-            used, faces = np.unique(placed.mesh.faces[sel], return_inverse=True)
-            _mesh(stage, UsdGeom, Vt, Gf, f"/World/Objects/Object_{k}", placed.mesh.vertices[used],
-                  faces.reshape(-1, 3), placed.face_albedo[sel])
+        if first is None:
+            first = rel
+            texture.Set(Sdf.AssetPath(rel))            # the default, for clients that read no time samples
+            intensity.Set(peak)
+            colour.Set(Gf.Vec3f(*(pd / peak).tolist()))
+    site_albedo = site_face_albedo(scene.mesh, runner.prep.nodes, runner.prep.node_albedo)
+    site = _mesh(stage, UsdGeom, Vt, "/World/Site", scene.mesh.vertices, scene.mesh.faces, site_albedo)
+    _bind(UsdShade, site, _material(stage, Sdf, UsdShade, Gf, "/World/Looks/Site", site_albedo, None, 0.0))
+    for part in object_parts(runner.placed):
+        name = f"Object_{part.index}"
+        mesh = _mesh(stage, UsdGeom, Vt, f"/World/Objects/{name}", part.vertices, part.faces, part.face_albedo,
+                     part.normals)
+        _bind(UsdShade, mesh, _material(stage, Sdf, UsdShade, Gf, f"/World/Looks/{name}", part.face_albedo,
+                                        part.roughness, part.metallic))
     _camera(stage, UsdGeom, Gf, scene.camera.camera)
     path = out / "scene.usda"
     with atomic_path(path) as tmp:

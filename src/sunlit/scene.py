@@ -37,7 +37,8 @@ SECTIONS = {
     "envmap": {"image", "position", "captured_at", "heading_deg", "diffuse_mask",
                "sun_irradiance"},
     "camera": {"width", "height", "fov_deg", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2",
-               "position", "look_at", "up", "transfer", "diffuse_mask", "stabilize", "refine_pose"},
+               "position", "look_at", "up", "transfer", "diffuse_mask", "stabilize", "refine_pose",
+               "exposure_ev", "reference_luminance"},
     "frames": {"video", "start", "interval_s", "count", "images", "timestamps"},
     "objects": {"mesh", "position", "rotation_deg", "scale", "albedo", "roughness", "metallic"},
     "prepare": keys(PrepareOptions),
@@ -87,6 +88,22 @@ class Envmap:
         return self.radiance.shape[0]
 
 
+@dataclass(frozen=True)
+class Photometry:
+    """How the camera's units turn into photometric ones (``[camera] exposure_ev`` or
+    ``reference_luminance``; SPEC §14's "photometric units when the user gives them").
+
+    ``exposure_ev``: the frames' EV100 (``log2(N^2 / t) - log2(ISO / 100)``; a frame whose timestamps row
+    gives ``exposure`` stops has ``exposure_ev - stops``). ``reference``: the mean luminance in cd/m^2
+    measured over the pixel box ``(x0, y0, x1, y1)`` (end-exclusive) of the frame ``reference_frame``.
+    """
+
+    exposure_ev: float | None = None
+    reference_frame: int | None = None
+    reference_box: tuple[int, int, int, int] | None = None
+    reference_cd_m2: float | None = None
+
+
 @dataclass
 class CameraSetup:
     """``[camera]``: the pinhole camera, its tone curve, its diffuse mask and the real-camera options.
@@ -100,6 +117,7 @@ class CameraSetup:
     diffuse_mask: NDArray[np.bool_] | None
     stabilize: bool = False
     refine_pose: bool = False
+    photometry: Photometry | None = None
 
 
 @dataclass(frozen=True)
@@ -294,7 +312,31 @@ def _camera(t: dict, f: Path, root: Path) -> CameraSetup:
         if not isinstance(value, bool):
             raise InputError(f, f"camera.{key}", f"expected true or false, got {value!r}")
         flags[key] = value
-    return CameraSetup(camera, transfer, mask, **flags)
+    return CameraSetup(camera, transfer, mask, **flags, photometry=_photometry(t, f, w, h))
+
+
+def _photometry(t: dict, f: Path, w: int, h: int) -> Photometry | None:
+    """``[camera] exposure_ev`` (a number) or ``reference_luminance = {frame, box, cd_m2}`` (not both)."""
+    if "exposure_ev" in t and "reference_luminance" in t:
+        raise InputError(f, "camera.reference_luminance", "give exposure_ev or reference_luminance, not both")
+    if "exposure_ev" in t:
+        return Photometry(exposure_ev=expect_number(t["exposure_ev"], f, "camera.exposure_ev", lo=-10.0, hi=30.0))
+    if "reference_luminance" not in t:
+        return None
+    ref, key = t["reference_luminance"], "camera.reference_luminance"
+    if not isinstance(ref, dict):
+        raise InputError(f, key, f"expected a table {{frame = 0, box = [x0, y0, x1, y1], cd_m2 = ...}}, got {ref!r}")
+    reject_unknown(ref, {"frame", "box", "cd_m2"}, f, key)
+    for need in ("frame", "box", "cd_m2"):
+        if need not in ref:
+            raise InputError(f, f"{key}.{need}", "missing")
+    frame = int(expect_number(ref["frame"], f, f"{key}.frame", lo=0, integer=True))
+    box = expect_vector(ref["box"], f, f"{key}.box", length=4, lo=0)
+    x0, y0, x1, y1 = (int(v) for v in box)
+    if not (np.all(box == np.round(box)) and x0 < x1 <= w and y0 < y1 <= h):
+        raise InputError(f, f"{key}.box", f"expected whole pixels x0 < x1 <= {w}, y0 < y1 <= {h}, got {box.tolist()}")
+    cd = expect_number(ref["cd_m2"], f, f"{key}.cd_m2", positive=True)
+    return Photometry(reference_frame=frame, reference_box=(x0, y0, x1, y1), reference_cd_m2=cd)
 
 
 def _read_timestamps(path: Path, f: Path, site: Site) -> list[tuple[str, datetime, float | None]]:
@@ -490,6 +532,10 @@ def load_scene(path: str | Path) -> Scene:
     envmap = _envmap(raw["envmap"], f, root, site)
     camera = _camera(raw["camera"], f, root)
     frames = _frames(raw["frames"], f, root, site, camera.camera)
+    ph = camera.photometry
+    if ph is not None and ph.reference_frame is not None and ph.reference_frame >= len(frames.frames):
+        raise InputError(f, "camera.reference_luminance.frame",
+                         f"frame {ph.reference_frame} of {len(frames.frames)} (0-based)")
     objects = _objects(raw.get("objects", []), f, root)
     truth = None
     if "truth" in raw:

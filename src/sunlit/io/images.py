@@ -101,9 +101,14 @@ def _read_exr(path: Path) -> NDArray[np.float32]:
 
 
 def read_exr_channels(path: str | Path) -> dict[str, NDArray[np.float32]]:
-    """Every channel of an EXR's first part by name, float32 (H, W)."""
+    """Every channel of an EXR by name, float32 (H, W), over all its parts (a multi-part file, such as
+    Blender's multilayer render, names each pass's channels ``Layer.Pass.R`` and so on)."""
+    out: dict[str, NDArray[np.float32]] = {}
     with OpenEXR.File(str(path), separate_channels=True) as exr:
-        return {n: np.asarray(c.pixels, dtype=np.float32) for n, c in exr.parts[0].channels.items()}
+        for part in exr.parts:
+            for n, c in part.channels.items():
+                out[n if n not in out else f"{part.name()}.{n}"] = np.asarray(c.pixels, dtype=np.float32)
+    return out
 
 
 def write_exr(path: str | Path, image: NDArray, *, channels: str | list[str] | None = None,
