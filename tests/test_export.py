@@ -365,9 +365,9 @@ def _bpy_python(request) -> str:
 @pytest.mark.clients
 def test_blender_renders_the_usd_as_sunlit_composites(lighting, courtyard, cache, tmp_path, request):
     """Blender (bpy, Cycles) imports scene.usda with its own USD importer and renders the statue under the
-    exported sun and dome: the sun it imports points where SPA's does, the shadow it catches on the site is
-    sunlit's, and the composite over the object matches sunlit's (tools/blender_check.py; 128 spp here, its
-    noise included)."""
+    exported sun and dome (its ``sky`` variant, the one for a stage rendered with its site): the sun it imports
+    points where SPA's does, the shadow it catches on the site is sunlit's, and the composite over the object
+    matches sunlit's, with no colour cast (tools/blender_check.py; 128 spp here, its noise included)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
     import blender_check
 
@@ -375,12 +375,111 @@ def test_blender_renders_the_usd_as_sunlit_composites(lighting, courtyard, cache
     r = _export(str(courtyard), "--out", str(out), "--from", str(out), "--format", "usd", "--cache", str(cache),
                 "--quiet", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    summary, _, _ = blender_check.check(courtyard, out, _bpy_python(request), [0, 26], 128, tmp_path / "blender")
+    summary, _, _ = blender_check.check(courtyard, out, _bpy_python(request), [0, 26], 128, tmp_path / "blender",
+                                        dome="sky")
     print(json.dumps({k: v for k, v in summary.items() if k != "frames"}))
     assert summary["imported_sun"]["normalize"] is True
     assert summary["max_sun_angle_deg"] < 0.05
     assert summary["median_shadow_iou"] > 0.95
     psnr = summary["median_psnr_sunlit_vs_blender"]
     assert psnr["object"] > 30.0 and psnr["shadow"] > 40.0
-    for f in summary["frames"]:                       # no colour cast: within 6 % per channel over the object
-        assert all(0.94 < r < 1.06 for r in f["object_level_ratio"])
+    for f in summary["frames"]:                       # no colour cast: within 3 % per channel over the object
+        assert all(0.97 < r < 1.03 for r in f["object_level_ratio"])
+
+
+def _with_camera_keys(bundle: Path, text: str) -> None:
+    toml = bundle / "scene.toml"
+    toml.write_text(toml.read_text().replace("[camera]\n", "[camera]\n" + text + "\n", 1))
+
+
+def test_photometric_units_from_exposure_ev_and_from_a_reference_agree(lighting, bundle_copy, cache, tmp_path):
+    """``[camera] exposure_ev = 12`` gives lux = 1.2 * 2^12 per camera unit (ISO 12232 saturation); a
+    ``reference_luminance`` box whose cd/m^2 are what EV 12 implies for its pixels gives the same factor by
+    the other path (the box's decoded luminance), and both reach lighting.json, the USD and the glTF."""
+    from sunlit.export import LUMA
+    from sunlit.io.images import read_ldr_codes
+    from sunlit.scene import load_scene
+
+    doc, out = lighting
+    assert doc["units"]["photometric"] is None and "camera units" in doc["units"]["note"]
+    ev = 12.0
+    _with_camera_keys(bundle_copy, f"exposure_ev = {ev}")
+    r = _export(str(bundle_copy), "--out", str(tmp_path / "ev"), "--from", str(out), "--format", "json,usd,gltf",
+                "--cache", str(cache), "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    by_ev = json.loads((tmp_path / "ev" / "lighting.json").read_text())
+    factor = 1.2 * 2.0 ** ev
+    assert by_ev["units"]["photometric"]["source"] == "exposure_ev"
+    for f in by_ev["frames"]:
+        if f["sun"] is None:
+            continue
+        assert f["lux_per_unit"] == pytest.approx(factor)
+        assert f["sun"]["illuminance_lux"] == pytest.approx(LUMA @ np.array(f["sun"]["irradiance"]) * factor, rel=1e-5)
+        assert f["sky"]["illuminance_lux"] == pytest.approx(LUMA @ np.array(f["sky"]["irradiance_up"]) * factor,
+                                                            rel=1e-5)
+    from pxr import Usd
+
+    stage = Usd.Stage.Open(str(tmp_path / "ev" / "scene.usda"))
+    assert stage.GetRootLayer().customLayerData["sunlit:lux_per_unit_at_0_stops"] == pytest.approx(factor)
+    lux = stage.GetPrimAtPath("/World/Sun").GetAttribute("sunlit:illuminanceLux")
+    first = next(f for f in by_ev["frames"] if f["sun"] is not None)
+    assert lux.Get(first["frame"]) == pytest.approx(first["sun"]["illuminance_lux"], rel=1e-5)
+    import pygltflib
+
+    light = pygltflib.GLTF2().load(str(tmp_path / "ev" / "scene.glb")).extensions["KHR_lights_punctual"]["lights"][0]
+    assert light["extras"]["sunlit"]["lux_per_unit"][0] == pytest.approx(factor)
+
+    scene = load_scene(bundle_copy)
+    box = (100, 180, 140, 220)                                    # ground in front of the camera, frame 3
+    codes = read_ldr_codes(scene.frames.frames[3].file)[box[1]:box[3], box[0]:box[2]]
+    cd = float(np.mean(scene.camera.tone_curve.decode(codes) @ LUMA)) * factor
+    toml = bundle_copy / "scene.toml"
+    toml.write_text(toml.read_text().replace(f"exposure_ev = {ev}",
+                                             f"reference_luminance = {{ frame = 3, box = {list(box)}, cd_m2 = {cd!r} }}"))
+    r = _export(str(bundle_copy), "--out", str(tmp_path / "ref"), "--from", str(out), "--format", "json",
+                "--cache", str(cache), "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    by_ref = json.loads((tmp_path / "ref" / "lighting.json").read_text())
+    assert by_ref["units"]["photometric"]["source"] == "reference_luminance"
+    assert [f.get("lux_per_unit") for f in by_ref["frames"]] == pytest.approx([f.get("lux_per_unit") for f in by_ev["frames"]],
+                                                                              rel=1e-6)
+
+
+@pytest.mark.parametrize("keys, where", [
+    ("exposure_ev = 12\nreference_luminance = { frame = 0, box = [0, 0, 4, 4], cd_m2 = 100.0 }",
+     "camera.reference_luminance"),
+    ('exposure_ev = "bright"', "camera.exposure_ev"),
+    ("reference_luminance = { frame = 0, box = [0, 0, 400, 4], cd_m2 = 100.0 }", "camera.reference_luminance.box"),
+    ("reference_luminance = { frame = 99, box = [0, 0, 4, 4], cd_m2 = 100.0 }", "camera.reference_luminance.frame"),
+    ("reference_luminance = { frame = 0, box = [0, 0, 4, 4], cd_m2 = -1.0 }", "camera.reference_luminance.cd_m2"),
+    ("reference_luminance = { frame = 0, box = [0, 0, 4, 4], nits = 1.0 }", "camera.reference_luminance"),
+])
+def test_bad_photometry_is_exit_2(bundle_copy, tmp_path, keys, where):
+    _with_camera_keys(bundle_copy, keys)
+    r = _export(str(bundle_copy), "--out", str(tmp_path / "x"), "--format", "json", "--quiet", cwd=tmp_path)
+    assert r.returncode == 2 and where in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_sky_dome_gives_pa_and_keeps_the_ground(courtyard, cache):
+    """The ``sky`` dome variant: its upper hemisphere's irradiance at up is ``Pa`` (the sky distribution is
+    per unit ``Pa``; bilinear between bins), and below the horizon it is the re-lit panorama unchanged."""
+    from sunlit.conventions import equirect_directions, equirect_solid_angle
+    from sunlit.export_usd import sky_panorama
+    from sunlit.pipeline import Runner, frame_suns
+    from sunlit.scene import load_scene
+
+    scene = load_scene(courtyard)
+    runner = Runner(scene, cache_dir=cache, progress=False, composite=False)
+    sun = frame_suns(scene)[5]
+    pa, pd = np.array([0.15, 0.2, 0.3]), np.array([1.2, 1.1, 1.0])
+    relit = runner.relit_panorama(sun, pa, pd)
+    sky = sky_panorama(runner.sun_state(sun).sky, pa, relit, scene.envmap.heading_deg)
+    h = relit.shape[0]
+    d = equirect_directions(h, scene.envmap.heading_deg).reshape(-1, 3)
+    omega = np.repeat(equirect_solid_angle(h), 2 * h)
+    up = d[:, 2] > 0
+    e_up = (sky.reshape(-1, 3)[up] * (d[up, 2] * omega[up])[:, None]).sum(axis=0)
+    np.testing.assert_allclose(e_up, pa, rtol=0.01)
+    np.testing.assert_array_equal(sky.reshape(-1, 3)[~up], relit.reshape(-1, 3)[~up])
+    e_relit = (relit.reshape(-1, 3)[up] * (d[up, 2] * omega[up])[:, None]).sum(axis=0)
+    assert np.all(e_relit < e_up)                # the panorama's walls hide part of the sky

@@ -2,7 +2,7 @@
 compare it with sunlit's own composite (issue #13).
 
     python tools/blender_check.py SCENE EXPORT_DIR --bpy-python /path/to/venv-with-bpy/bin/python \\
-        [--frames 0,18,35] [--samples 256] [--picture docs/blender_export.png] [--json OUT.json]
+        [--frames 0,18,35] [--samples 256] [--dome panorama|sky] [--picture PNG] [--json OUT.json]
 
 ``EXPORT_DIR`` holds a ``sunlit export --format usd,exr`` (``scene.usda``, ``dome/``, ``layers/``).
 ``tools/blender_render.py`` renders each frame in Blender (the objects over a transparent film and the
@@ -32,10 +32,11 @@ import numpy as np
 TOOLS = Path(__file__).resolve().parent
 
 
-def render(bpy_python: str, usd: Path, out: Path, frames: list[int], size: tuple[int, int], samples: int) -> dict:
+def render(bpy_python: str, usd: Path, out: Path, frames: list[int], size: tuple[int, int], samples: int,
+           dome: str = "panorama") -> dict:
     cmd = [bpy_python, "-W", "ignore", str(TOOLS / "blender_render.py"), str(usd), "--out", str(out),
            "--frames", ",".join(map(str, frames)), "--width", str(size[0]), "--height", str(size[1]),
-           "--samples", str(samples)]
+           "--samples", str(samples), "--dome", dome]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError(f"blender_render failed ({r.returncode}): {(r.stderr or r.stdout)[-2000:]}")
@@ -109,19 +110,20 @@ def picture(path: Path, rows: list[tuple[int, list[np.ndarray]]], region: np.nda
 
 
 def check(scene_dir: Path, export_dir: Path, bpy_python: str | None, frames: list[int], samples: int,
-          render_dir: Path | None = None) -> tuple[dict, list, np.ndarray]:
+          render_dir: Path | None = None, dome: str = "panorama") -> tuple[dict, list, np.ndarray]:
     """Render (unless ``bpy_python`` is None: then read the renders already in ``render_dir``) and measure."""
     from sunlit.scene import load_scene
 
     scene = load_scene(scene_dir)
     truth = json.loads(scene.truth_path.read_text()) if scene.truth_path else None
     cam = scene.camera.camera
-    render_dir = render_dir or export_dir / "blender"
+    render_dir = render_dir or export_dir / f"blender_{dome}"
     if bpy_python is None:
         report = json.loads((render_dir / "render.json").read_text())
         samples = report["samples"]
     else:
-        report = render(bpy_python, export_dir / "scene.usda", render_dir, frames, (cam.width, cam.height), samples)
+        report = render(bpy_python, export_dir / "scene.usda", render_dir, frames, (cam.width, cam.height), samples,
+                        dome)
     lighting = {f["frame"]: f for f in json.loads((export_dir / "lighting.json").read_text())["frames"]}
     results, images, region = [], [], None
     for rec in report["frames"]:
@@ -131,7 +133,7 @@ def check(scene_dir: Path, export_dir: Path, bpy_python: str | None, frames: lis
         results.append(figs)
         images.append((i, images_i))
         region = changed if region is None else region | changed
-    summary = {"blender": report["blender"], "samples": samples, "imported_sun": report["imported_sun"],
+    summary = {"blender": report["blender"], "samples": samples, "dome": report.get("dome", dome), "imported_sun": report["imported_sun"],
                "frames": results}
     summary["median_shadow_iou"] = float(np.median([r["shadow_iou"] for r in results]))
     for key in [k for k in results[0] if k.startswith("psnr_")]:
@@ -146,14 +148,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("scene", type=Path)
     ap.add_argument("export_dir", type=Path)
     ap.add_argument("--bpy-python", help="a Python with bpy (Blender as a module); without it, the renders "
-                    "already in EXPORT_DIR/blender are measured again")
+                    "already in EXPORT_DIR/blender_DOME are measured again")
     ap.add_argument("--frames", default="0,18,35")
     ap.add_argument("--samples", type=int, default=256)
+    ap.add_argument("--dome", choices=("panorama", "sky"), default="panorama",
+                    help="which /World/Sky variant Blender renders")
     ap.add_argument("--picture", type=Path)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     summary, images, region = check(args.scene, args.export_dir, args.bpy_python,
-                            [int(f) for f in args.frames.split(",")], args.samples)
+                            [int(f) for f in args.frames.split(",")], args.samples, dome=args.dome)
     text = json.dumps(summary, indent=1)
     print(text)
     if args.json:

@@ -4,7 +4,7 @@ Run it with a Python that has ``bpy`` (Blender as a module, PyPI; ``pip install 
 own: its wheel pins its own numpy)::
 
     python tools/blender_render.py EXPORT/scene.usda --out DIR --frames 0,18,35 \\
-        --width 320 --height 240 [--samples 256] [--seed 0]
+        --width 320 --height 240 [--samples 256] [--seed 0] [--dome panorama|sky]
 
 It imports the stage with Blender's own USD importer (camera, sun, dome, meshes and their
 ``UsdPreviewSurface`` materials), makes the site a shadow catcher, and writes per frame
@@ -31,9 +31,10 @@ import sys
 from pathlib import Path
 
 
-def time_samples(text: str, attribute: str) -> dict[int, str]:
-    """``{time code: value text}`` of ``attribute.timeSamples = {...}`` in a ``.usda`` file's text."""
-    m = re.search(re.escape(attribute) + r"\.timeSamples = \{(.*?)\n\s*\}", text, re.S)
+def time_samples(text: str, attribute: str, start: int = 0) -> dict[int, str]:
+    """``{time code: value text}`` of the first ``attribute.timeSamples = {...}`` from ``start`` in a
+    ``.usda`` file's text."""
+    m = re.compile(re.escape(attribute) + r"\.timeSamples = \{(.*?)\n\s*\}", re.S).search(text, start)
     if m is None:
         return {}
     out = {}
@@ -103,19 +104,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, required=True)
     ap.add_argument("--samples", type=int, default=256)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--dome", choices=("panorama", "sky"), default="panorama",
+                    help="the /World/Sky variant to render (sunlit's stages have both)")
     args = ap.parse_args(argv)
     import bpy
 
     text = args.usd.read_text()
-    textures = time_samples(text, "asset inputs:texture:file")
+    usd = args.usd
+    if 'variantSet "dome"' in text:                    # choose the dome: the stage's selection, rewritten
+        text = re.sub(r'string dome = "\w+"', f'string dome = "{args.dome}"', text, count=1)
+        usd = args.usd.with_name(f".{args.usd.stem}_{args.dome}.usda")
+        usd.write_text(text)
+        at = text.index(f'"{args.dome}" {{', text.index('variantSet "dome"'))
+    else:
+        at = 0
+    textures = time_samples(text, "asset inputs:texture:file", at)
     strengths = time_samples(text, "float inputs:intensity")
     colours = time_samples(text, "color3f inputs:color")
     m = re.search(r"float inputs:angle = ([-+0-9.eE]+)", text)
     angle_deg = float(m.group(1)) if m else 0.53
-    scene, sun = setup(args.usd.resolve(), args.width, args.height, args.samples, args.seed)
+    scene, sun = setup(usd.resolve(), args.width, args.height, args.samples, args.seed)
     tex = world_image_node(scene)
     args.out.mkdir(parents=True, exist_ok=True)
-    report = {"blender": bpy.app.version_string, "samples": args.samples,
+    report = {"blender": bpy.app.version_string, "samples": args.samples, "dome": args.dome,
               "imported_sun": {"angle_deg": math.degrees(sun.data.angle), "normalize": bool(sun.data.normalize)},
               "frames": []}
     for frame in [int(f) for f in args.frames.split(",")]:

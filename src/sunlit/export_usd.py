@@ -13,7 +13,10 @@ units; with ``[camera] exposure_ev`` or ``reference_luminance`` also
 time code, the frame's re-lit panorama (``DIR/dome/NNNN.exr``, linear,
 camera units, the sun's disc replaced by the sky around it), turned by its
 transform from UsdLux's Y-pole latlong convention into the Z-up ENU stage
-at the panorama's heading (:func:`dome_rotation`). ``/World/Site``
+at the panorama's heading (:func:`dome_rotation`). Its variant set ``dome``
+chooses ``panorama`` (that, the default) or ``sky`` (``NNNN_sky.exr``:
+the sky alone above the horizon, :func:`sky_panorama`), the better dome
+where the site's meshes are rendered too. ``/World/Site``
 and ``/World/Objects/*`` are the meshes, their albedo per face as
 ``displayColor`` and a ``UsdPreviewSurface`` each (``/World/Looks``), the
 objects with their smooth normals; ``/World/Camera`` the camera with its
@@ -26,6 +29,7 @@ usd-core (``pxr``) writes it; it is imported only here.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +67,45 @@ def dome_rotation(heading_deg: float) -> NDArray[np.float64]:
     base = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])     # heading 0: (x, y, z) -> (-x, z, y)
     turn = np.array([[np.cos(h), np.sin(h), 0.0], [-np.sin(h), np.cos(h), 0.0], [0.0, 0.0, 1.0]])  # azimuth + h
     return turn @ base
+
+
+@functools.cache
+def _sky_lookup(height: int, heading_deg: float) -> tuple[NDArray, NDArray[np.bool_]]:
+    """For a (height, 2 height) panorama: each pixel's fractional (row, column) in the sky-bin grid
+    (columns padded by one on each side) and whether it looks above the horizon."""
+    from .conventions import equirect_directions
+    from .transfer import SKY_BINS_COLS, SKY_BINS_ROWS
+
+    d = equirect_directions(height, heading_deg).reshape(-1, 3)
+    theta = np.arccos(np.clip(d[:, 2], -1.0, 1.0))
+    az = np.arctan2(d[:, 0], d[:, 1])
+    row = theta * (SKY_BINS_ROWS / np.pi) - 0.5
+    col = ((az / (2 * np.pi)) + 0.5) * SKY_BINS_COLS - 0.5 + 1.0
+    return np.stack([row, col]), d[:, 2] > 0
+
+
+def sky_panorama(sky: NDArray, ambient: NDArray, relit: NDArray, heading_deg: float) -> NDArray[np.float32]:
+    """The ``sky`` dome: above the horizon the sky alone (``SunState.sky``, radiance per unit ``Pa`` per
+    upper bin, times ``Pa``, bilinear between bin centres), below it the re-lit panorama ``relit``. With the
+    site's meshes in the stage this is the dome a path tracer wants: the buildings the capture point saw
+    are geometry there, not texture (Blender's statue came out 1-4 % dark and blue-poor under the
+    ``panorama`` dome, matched to 0.3 % under this one)."""
+    from scipy.ndimage import map_coordinates
+
+    from .transfer import SKY_BINS_COLS, SKY_BINS_ROWS, upper_bins
+
+    h = relit.shape[0]
+    grid = np.zeros((SKY_BINS_ROWS * SKY_BINS_COLS, 3))
+    grid[upper_bins()] = np.asarray(sky) * np.asarray(ambient)[None, :]
+    grid = grid.reshape(SKY_BINS_ROWS, SKY_BINS_COLS, 3)
+    last_upper = SKY_BINS_ROWS // 2 - 1
+    grid[last_upper + 1:] = grid[last_upper]                  # no dark band where the bins meet the horizon
+    grid = np.concatenate([grid[:, -1:], grid, grid[:, :1]], axis=1)      # azimuth wraps
+    coords, up = _sky_lookup(h, float(heading_deg))
+    out = relit.reshape(-1, 3).copy()
+    for c in range(3):
+        out[up, c] = map_coordinates(grid[..., c], coords[:, up], order=1, mode="nearest")
+    return out.reshape(relit.shape).astype(np.float32)
 
 
 def _pxr():
@@ -133,64 +176,69 @@ def _camera(stage, UsdGeom, Gf, cam) -> None:
     c.CreateClippingRangeAttr(Gf.Vec2f(0.05, 10000.0))
 
 
-def export_usd(runner, rows: list[dict[str, Any]], out: Path) -> Path:
-    """``DIR/scene.usda`` (and ``DIR/dome/NNNN.exr``) for ``runner``'s scene and the estimate ``rows``."""
-    from .export import LUMA, object_parts, photometry, row_light, site_face_albedo, units_record
+DOME_VARIANTS = ("panorama", "sky")
+
+
+def _lights(pxr, stage, runner, rows: list[dict[str, Any]], out: Path) -> None:
+    """``/World/Sun`` and ``/World/Sky`` (its ``dome`` variant set) with their time samples; the dome
+    textures written to ``out/dome``."""
+    from .export import LUMA, photometry, row_light
     from .pipeline import frame_suns
 
-    Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt = _pxr()
+    Gf, Sdf, Usd, UsdGeom, UsdLux = pxr
     scene = runner.scene
-    out = Path(out)
-    (out / "dome").mkdir(parents=True, exist_ok=True)
     suns = frame_suns(scene)
-    stage = Usd.Stage.CreateInMemory()
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    frames = [int(r["frame"]) for r in rows]
     photo = photometry(scene, rows)
-    layer_data = {"sunlit:units": units_record(photo)["light"]}
-    if photo is not None:
-        layer_data["sunlit:photometric_source"] = photo[1]["source"]
-        layer_data["sunlit:lux_per_unit_at_0_stops"] = float(photo[1]["lux_per_unit_at_0_stops"])
-    stage.GetRootLayer().customLayerData = layer_data
-    stage.SetStartTimeCode(min(frames, default=0))
-    stage.SetEndTimeCode(max(frames, default=0))
-    world = UsdGeom.Xform.Define(stage, "/World")
-    stage.SetDefaultPrim(world.GetPrim())
     sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
     sun.CreateAngleAttr(SUN_ANGLE_DEG)
     sun.CreateNormalizeAttr(True)      # UsdLux: a normalized DistantLight's intensity is the irradiance it gives
     orient = UsdGeom.Xformable(sun).AddOrientOp()
     intensity, colour = sun.CreateIntensityAttr(), sun.CreateColorAttr()
     lux_attr = sun.GetPrim().CreateAttribute("sunlit:illuminanceLux", Sdf.ValueTypeNames.Float) if photo else None
+    textures: list[tuple[int, dict[str, str]]] = []
+    for k, row in enumerate(rows):
+        i = int(row["frame"])
+        pa, pd = row_light(row)
+        orient.Set(Gf.Quatf(*sun_orientation(suns[i])), Usd.TimeCode(i))
+        if not (np.all(np.isfinite(pa)) and np.all(np.isfinite(pd))):
+            continue
+        peak = float(max(pd.max(), 1e-12))
+        for t in ([Usd.TimeCode(i), Usd.TimeCode.Default()] if not textures else [Usd.TimeCode(i)]):
+            intensity.Set(peak, t)                     # the first frame's is also the default
+            colour.Set(Gf.Vec3f(*(pd / peak).tolist()), t)
+        if lux_attr is not None:
+            lux_attr.Set(float(LUMA @ pd * photo[0][k]), Usd.TimeCode(i))
+        relit = runner.relit_panorama(suns[i], pa, pd)
+        sky = sky_panorama(runner.sun_state(suns[i]).sky, pa, relit, scene.envmap.heading_deg)
+        names = {"panorama": f"dome/{i:04d}.exr", "sky": f"dome/{i:04d}_sky.exr"}
+        write_exr(out / names["panorama"], relit, half=True)
+        write_exr(out / names["sky"], sky, half=True)
+        textures.append((i, names))
     dome = UsdLux.DomeLight.Define(stage, "/World/Sky")
     dome.CreateTextureFormatAttr(UsdLux.Tokens.latlong)
     m = np.eye(4)
     m[:3, :3] = dome_rotation(float(scene.envmap.heading_deg)).T          # USD's row-vector matrices
     UsdGeom.Xformable(dome).AddTransformOp().Set(Gf.Matrix4d(m.tolist()))
     dome.CreateIntensityAttr(1.0)
-    texture = dome.CreateTextureFileAttr()
-    first = None
-    for k, row in enumerate(rows):
-        t = Usd.TimeCode(int(row["frame"]))
-        i = int(row["frame"])
-        pa, pd = row_light(row)
-        orient.Set(Gf.Quatf(*sun_orientation(suns[i])), t)
-        if not (np.all(np.isfinite(pa)) and np.all(np.isfinite(pd))):
-            continue
-        peak = float(max(pd.max(), 1e-12))
-        intensity.Set(peak, t)
-        if lux_attr is not None:
-            lux_attr.Set(float(LUMA @ pd * photo[0][k]), t)
-        colour.Set(Gf.Vec3f(*(pd / peak).tolist()), t)
-        rel = f"dome/{i:04d}.exr"
-        write_exr(out / rel, runner.relit_panorama(suns[i], pa, pd), half=True)
-        texture.Set(Sdf.AssetPath(rel), t)
-        if first is None:
-            first = rel
-            texture.Set(Sdf.AssetPath(rel))            # the default, for clients that read no time samples
-            intensity.Set(peak)
-            colour.Set(Gf.Vec3f(*(pd / peak).tolist()))
+    variants = dome.GetPrim().GetVariantSets().AddVariantSet("dome")
+    for name in DOME_VARIANTS:
+        variants.AddVariant(name)
+        variants.SetVariantSelection(name)
+        with variants.GetVariantEditContext():
+            texture = dome.CreateTextureFileAttr()
+            for n, (i, names) in enumerate(textures):
+                texture.Set(Sdf.AssetPath(names[name]), Usd.TimeCode(i))
+                if n == 0:
+                    texture.Set(Sdf.AssetPath(names[name]))      # the default, for clients that read no samples
+    variants.SetVariantSelection(DOME_VARIANTS[0])
+
+
+def _geometry(pxr, stage, runner) -> None:
+    """``/World/Site``, ``/World/Objects/*`` with their materials (``/World/Looks``), ``/World/Camera``."""
+    from .export import object_parts, site_face_albedo
+
+    Gf, Sdf, UsdGeom, UsdShade, Vt = pxr
+    scene = runner.scene
     site_albedo = site_face_albedo(scene.mesh, runner.prep.nodes, runner.prep.node_albedo)
     site = _mesh(stage, UsdGeom, Vt, "/World/Site", scene.mesh.vertices, scene.mesh.faces, site_albedo)
     _bind(UsdShade, site, _material(stage, Sdf, UsdShade, Gf, "/World/Looks/Site", site_albedo, None, 0.0))
@@ -201,10 +249,36 @@ def export_usd(runner, rows: list[dict[str, Any]], out: Path) -> Path:
         _bind(UsdShade, mesh, _material(stage, Sdf, UsdShade, Gf, f"/World/Looks/{name}", part.face_albedo,
                                         part.roughness, part.metallic))
     _camera(stage, UsdGeom, Gf, scene.camera.camera)
+
+
+def export_usd(runner, rows: list[dict[str, Any]], out: Path) -> Path:
+    """``DIR/scene.usda`` (and ``DIR/dome/NNNN.exr``, ``NNNN_sky.exr``) for ``runner``'s scene and the
+    estimate ``rows``."""
+    from .export import photometry, units_record
+
+    Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt = _pxr()
+    out = Path(out)
+    (out / "dome").mkdir(parents=True, exist_ok=True)
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    frames = [int(r["frame"]) for r in rows]
+    photo = photometry(runner.scene, rows)
+    layer_data = {"sunlit:units": units_record(photo)["light"]}
+    if photo is not None:
+        layer_data["sunlit:photometric_source"] = photo[1]["source"]
+        layer_data["sunlit:lux_per_unit_at_0_stops"] = float(photo[1]["lux_per_unit_at_0_stops"])
+    stage.GetRootLayer().customLayerData = layer_data
+    stage.SetStartTimeCode(min(frames, default=0))
+    stage.SetEndTimeCode(max(frames, default=0))
+    world = UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(world.GetPrim())
+    _lights((Gf, Sdf, Usd, UsdGeom, UsdLux), stage, runner, rows, out)
+    _geometry((Gf, Sdf, UsdGeom, UsdShade, Vt), stage, runner)
     path = out / "scene.usda"
     with atomic_path(path) as tmp:
         stage.GetRootLayer().Export(str(tmp))
     return path
 
 
-__all__ = ["export_usd", "sun_orientation", "dome_rotation", "SUN_ANGLE_DEG"]
+__all__ = ["export_usd", "sun_orientation", "dome_rotation", "sky_panorama", "SUN_ANGLE_DEG", "DOME_VARIANTS"]

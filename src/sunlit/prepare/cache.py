@@ -24,13 +24,16 @@ VIEW_ARRAYS = ("position", "normal", "depth", "sky_visibility", "sun_visibility"
 TRANSFER_NAMES = ("envmap", "camera", "nodes")
 
 
+ONLINE_CAMERA_KEYS = ("stabilize", "exposure_ev", "reference_luminance")
+
+
 def cache_key(scene: Scene) -> str:
     """Hash of everything the offline stage depends on."""
     h = hashlib.sha256()
     h.update(f"sunlit {__version__} cache {CACHE_FORMAT}".encode())
     relevant = {k: scene.raw.get(k) for k in ("site", "geometry", "envmap", "camera", "prepare")}
-    if relevant["camera"]:            # stabilisation is an online choice: the maps do not depend on it
-        relevant["camera"] = {k: v for k, v in relevant["camera"].items() if k != "stabilize"}
+    if relevant["camera"]:            # stabilisation and photometry are online: the maps do not depend on them
+        relevant["camera"] = {k: v for k, v in relevant["camera"].items() if k not in ONLINE_CAMERA_KEYS}
     h.update(json.dumps(relevant, sort_keys=True, default=str).encode())
     files = [scene.mesh_path, scene.envmap.path]
     for sec in ("envmap", "camera"):
