@@ -483,3 +483,19 @@ def test_sky_dome_gives_pa_and_keeps_the_ground(courtyard, cache):
     np.testing.assert_array_equal(sky.reshape(-1, 3)[~up], relit.reshape(-1, 3)[~up])
     e_relit = (relit.reshape(-1, 3)[up] * (d[up, 2] * omega[up])[:, None]).sum(axis=0)
     assert np.all(e_relit < e_up)                # the panorama's walls hide part of the sky
+
+
+def test_one_pass_export_equals_the_export_of_a_runs_rows(lighting, courtyard, cache, tmp_path):
+    """Without --from, each frame is exported as soon as it is estimated (one sun state per frame for every
+    format); from the same rows afterwards the files are the same."""
+    from sunlit.io.images import read_exr_channels
+
+    doc, out = lighting
+    r = _export(str(courtyard), "--out", str(tmp_path), "--from", str(out), "--format", "json,exr", "--cache",
+                str(cache), "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    again = json.loads((tmp_path / "lighting.json").read_text())
+    assert again["frames"] == doc["frames"] and again["probes"] == doc["probes"]
+    for i in (3, 26):
+        a, b = read_exr_channels(out / "layers" / f"{i:04d}.exr"), read_exr_channels(tmp_path / "layers" / f"{i:04d}.exr")
+        assert all(np.array_equal(a[k], b[k]) for k in a)

@@ -497,3 +497,39 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
               "machine": platform.platform(), "cpus": os.cpu_count()}
     _write_result(result, out)
     return 0
+
+
+def bench_export(*, repeats: int = 3, out: Path | None = None, small: bool = False) -> int:
+    """``sunlit export`` of all four formats, estimating the sequence itself, against ``sunlit run`` on
+    the same frames, in the same run: the courtyard resampled to 640x480 (panorama 1024x512), its 36
+    frames; each command timed whole as the CLI runs it (set-up included, the prepared cache not),
+    alternately, median of repeats (SPEC §14's bar: export within 2x of run)."""
+    from .export import FORMATS, export_sequence
+    from .pipeline import run_run
+
+    width, pano_h = (160, 64) if small else (640, 512)
+    with tempfile.TemporaryDirectory(prefix="sunlit-bench-export-") as tmp:
+        folder = _courtyard_at(Path(tmp) / "courtyard", width, pano_h)
+        scene = load_scene(folder)
+        cam = scene.camera.camera
+        cache = Path(tmp) / "cache"
+        print(f"benchmark: sunlit run against sunlit export --format {','.join(FORMATS)}; courtyard at "
+              f"{cam.width}x{cam.height}, panorama {2 * pano_h}x{pano_h}, {len(scene.frames.frames)} frames; "
+              "preparing (not timed) ...", flush=True)
+        Runner(scene, cache_dir=cache, progress=False)
+        times: dict[str, list[float]] = {"run_s": [], "export_s": []}
+        for r in range(repeats):
+            t = time.perf_counter()
+            run_run(scene, Path(tmp) / f"run{r}", cache_dir=cache, progress=False)
+            times["run_s"].append(time.perf_counter() - t)
+            t = time.perf_counter()
+            export_sequence(scene, Path(tmp) / f"export{r}", list(FORMATS), cache_dir=cache, progress=False)
+            times["export_s"].append(time.perf_counter() - t)
+            print(f"  repeat {r + 1}: run {times['run_s'][-1]:.2f} s, export {times['export_s'][-1]:.2f} s", flush=True)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    ratio = med["export_s"] / med["run_s"]
+    print(f"  median: run {med['run_s']:.2f} s, export {med['export_s']:.2f} s: {ratio:.2f}x (bar: 2x)")
+    _write_result({"benchmark": "export", "size": [cam.width, cam.height], "panorama": [2 * pano_h, pano_h],
+                   "frames": len(scene.frames.frames), "formats": list(FORMATS), "seconds": times, "medians": med,
+                   "export_over_run": ratio, "machine": platform.platform(), "cpus": os.cpu_count()}, out)
+    return 0

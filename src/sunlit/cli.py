@@ -15,15 +15,15 @@ from collections import Counter
 from pathlib import Path
 
 from . import __version__
-from .bench import bench_estimate, bench_prepare, bench_run
+from .bench import bench_estimate, bench_export, bench_prepare, bench_run
 from .calibrate import calibrate, read_pairs, scene_camera, write_pose
-from .export import check_formats, export_json, export_layers
+from .export import check_formats, export_sequence
 from .hdr import make_hdr, parse_exposures
 from .evaluate import run_eval, summary_lines
 from .init import init_bundle
 from .linalg import single_threaded_blas
 from .options import CompositeOptions, EstimationOptions, add_cli_flags, apply_cli_flags
-from .pipeline import Runner, output_folder, read_estimates, run_estimate, run_run
+from .pipeline import output_folder, read_estimates, run_estimate, run_run
 from .prepare import Prepared, default_cache_dir, prepare
 from .scene import Scene, bundled_scene, load_scene
 from .validate import InputError
@@ -146,7 +146,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.stage == "run":
         return bench_run(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small,
                          path_tracer=not args.no_path_tracer)
-    bench = bench_prepare if args.stage == "prepare" else bench_estimate
+    bench = {"prepare": bench_prepare, "estimate": bench_estimate, "export": bench_export}[args.stage]
     return bench(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small)
 
 
@@ -204,28 +204,12 @@ def cmd_export(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)
     out = output_folder(args.out)
     cache = Path(args.cache) if args.cache else None
-    if args.from_dir:
-        src = Path(args.from_dir)
-        if not (src / "estimates.jsonl").is_file():
-            raise InputError(src, "--from", "holds no estimates.jsonl: give a sunlit run or estimate output folder")
-        rows = read_estimates(src)
-    else:
-        rows = run_estimate(scene, out, cache_dir=cache, progress=not args.quiet)
-    runner = Runner(scene, cache_dir=cache, progress=not args.quiet)
-    if "json" in formats:
-        path = export_json(runner, rows, out)
-        print(f"wrote {path} ({len(rows)} frames)")
-    if "exr" in formats:
-        n = export_layers(runner, rows, out)
-        print(f"wrote {n} EXR layer files in {out / 'layers'} (R G B A premultiplied, shadow.R G B, mask)")
-    if "usd" in formats:
-        from .export_usd import export_usd
-
-        print(f"wrote {export_usd(runner, rows, out)} (DistantLight, DomeLight textures in {out / 'dome'})")
-    if "gltf" in formats:
-        from .export_gltf import export_gltf
-
-        print(f"wrote {export_gltf(runner, rows, out)} (KHR_lights_punctual sun, animated)")
+    src = Path(args.from_dir) if args.from_dir else None
+    if src is not None and not (src / "estimates.jsonl").is_file():
+        raise InputError(src, "--from", "holds no estimates.jsonl: give a sunlit run or estimate output folder")
+    rows = read_estimates(src) if src is not None else None
+    for line in export_sequence(scene, out, formats, cache_dir=cache, rows=rows, progress=not args.quiet):
+        print(line)
     return 0
 
 
@@ -389,8 +373,9 @@ def build_parser() -> argparse.ArgumentParser:
     sd.set_defaults(func=cmd_demo)
 
     sb = sub.add_parser("bench", help="speed benchmarks (median of repeats)")
-    sb.add_argument("stage", choices=("prepare", "estimate", "run"), help="prepare: the offline stage on a synthetic "
-                    "site; estimate: per-frame estimation at 640x480; run: the whole per-frame loop on the courtyard")
+    sb.add_argument("stage", choices=("prepare", "estimate", "run", "export"), help="prepare: the offline stage on a "
+                    "synthetic site; estimate: per-frame estimation at 640x480; run: the whole per-frame loop on the "
+                    "courtyard; export: sunlit export (all formats) against sunlit run, 640x480")
     sb.add_argument("--repeats", type=int, default=3, help="repeats of the timed runs (median reported)")
     sb.add_argument("--out", metavar="FILE", help="write the results as JSON")
     sb.add_argument("--small", action="store_true", help="a quick, small configuration (for smoke tests)")

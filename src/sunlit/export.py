@@ -71,30 +71,35 @@ LUMA = np.array([0.2126, 0.7152, 0.0722])      # luminance of linear Rec. 709 / 
 SATURATION_CD_M2_AT_EV0 = 1.2                   # ISO 12232 saturation: 78 / (ISO 100 * q 0.65) cd/m^2 at EV100 0
 
 
-def photometry(scene, rows: list[dict[str, Any]]) -> tuple[NDArray[np.float64], dict[str, Any]] | None:
-    """Lux (and cd/m^2) per camera unit for each of ``rows`` and how it was found, from ``[camera]
-    exposure_ev`` or ``reference_luminance``; None without either (the export stays in camera units).
+def photometry(scene) -> dict[str, Any] | None:
+    """How camera units become lux (and cd/m^2), from ``[camera] exposure_ev`` or ``reference_luminance``:
+    ``{"source", ..., "lux_per_unit_at_0_stops"}``, or None without either (the export stays in camera
+    units). :func:`lux_per_unit` gives a frame's factor.
 
     A camera unit is a decoded linear code value. At EV100 ``E`` a value of 1 (the clip point) is the
     saturation luminance ``1.2 * 2^E`` cd/m^2 (ISO 12232's saturation-based speed with a lens
     transmittance of 0.65, as Filament and Frostbite expose); a white Lambertian surface reading ``P/pi``
     under irradiance ``P`` (SPEC §1) is then lit by ``1.2 * 2^E * P`` lux, and radiance in camera units
     times the same factor is luminance in cd/m^2. A reference instead gives the factor directly:
-    ``cd_m2`` over the box's mean decoded luminance (Rec. 709 weights). A frame ``stops`` brighter than
-    its neighbours (the timestamps CSV's ``exposure``) gets ``2^-stops`` of the factor."""
+    ``cd_m2`` over the box's mean decoded luminance (Rec. 709 weights)."""
     ph = scene.camera.photometry
     if ph is None:
         return None
-    stops = np.array([scene.frames.frames[int(r["frame"])].exposure_stops or 0.0 for r in rows], np.float64)
     if ph.exposure_ev is not None:
         base = SATURATION_CD_M2_AT_EV0 * 2.0 ** ph.exposure_ev
-        how = {"source": "exposure_ev", "exposure_ev": ph.exposure_ev}
+        how: dict[str, Any] = {"source": "exposure_ev", "exposure_ev": ph.exposure_ev}
     else:
         base = _reference_scale(scene, ph) * 2.0 ** (scene.frames.frames[ph.reference_frame].exposure_stops or 0.0)
         how = {"source": "reference_luminance", "frame": ph.reference_frame, "box": list(ph.reference_box),
                "cd_m2": ph.reference_cd_m2}
     how["lux_per_unit_at_0_stops"] = base
-    return base * 2.0 ** -stops, how
+    return how
+
+
+def lux_per_unit(scene, photo: dict[str, Any], frame: int) -> float:
+    """Frame ``frame``'s factor: a frame ``stops`` brighter than its neighbours (the timestamps CSV's
+    ``exposure``) gets ``2^-stops`` of it."""
+    return float(photo["lux_per_unit_at_0_stops"] * 2.0 ** -(scene.frames.frames[frame].exposure_stops or 0.0))
 
 
 def _reference_scale(scene, ph) -> float:
@@ -186,46 +191,51 @@ def frame_record(row: dict[str, Any], sun_dir: NDArray, sky: NDArray, panorama: 
     return rec
 
 
-def export_json(runner, rows: list[dict[str, Any]], out: Path, *, environment: bool = True) -> Path:
-    """``OUT/lighting.json`` for the estimate ``rows`` of ``runner``'s scene (atomically)."""
-    from .pipeline import frame_suns
+class JsonExport:
+    """``OUT/lighting.json``, one frame at a time (:func:`export_all` drives it): :meth:`frame` with the
+    runner's sun state already at the frame's sun, :meth:`close` writes the file (atomically)."""
 
-    scene = runner.scene
-    suns = frame_suns(scene)
-    probes = runner.probes
-    doc: dict[str, Any] = {"format": FORMAT, "scene": str(scene.root), "conventions": CONVENTIONS,
-                           "site": {"latitude": scene.site.latitude, "longitude": scene.site.longitude,
-                                    "elevation_m": scene.site.elevation_m}}
-    if probes is not None:
-        doc["probes"] = {"positions_y_up": [[round(float(x), 6) for x in p] for p in to_y_up(probes.grid.positions)],
-                         "positions_enu": [[round(float(x), 6) for x in p] for p in probes.grid.positions]}
-    photo = photometry(scene, rows)
-    doc["units"] = units_record(photo)
-    frames = []
-    for k, row in enumerate(rows):
-        i = int(row["frame"])
-        sun = suns[i]
+    def __init__(self, runner, out: Path):
+        self.runner, self.out = runner, Path(out)
+        scene = runner.scene
+        probes = runner.probes
+        self.photo = photometry(scene)
+        self.doc: dict[str, Any] = {
+            "format": FORMAT, "scene": str(scene.root), "conventions": CONVENTIONS, "units": units_record(self.photo),
+            "site": {"latitude": scene.site.latitude, "longitude": scene.site.longitude,
+                     "elevation_m": scene.site.elevation_m}}
+        if probes is not None:
+            self.doc["probes"] = {
+                "positions_y_up": [[round(float(x), 6) for x in p] for p in to_y_up(probes.grid.positions)],
+                "positions_enu": [[round(float(x), 6) for x in p] for p in probes.grid.positions]}
+        self.frames: list[dict[str, Any]] = []
+
+    def frame(self, row: dict[str, Any], sun: NDArray, relit: NDArray | None) -> None:
+        """An estimate row; ``relit`` its re-lit panorama (None: no light)."""
         pa, pd = row_light(row)
         if not (np.all(np.isfinite(pa)) and np.all(np.isfinite(pd))):       # an unreadable frame: no light
-            frames.append({"frame": i, "time": row["time"], "status": row["status"], "sun": None, "sky": None})
-            continue
-        state = runner.sun_state(sun)                  # the probes follow the frame's sun too
-        pano = runner.relit_panorama(sun, pa, pd) if environment else None
-        coeff = probes.coefficients(pa, pd) if probes is not None else None
-        rec = frame_record(row, sun, state.sky, pano, scene.envmap.heading_deg, coeff)
-        if photo is not None:
-            lux = float(photo[0][k])
+            self.frames.append({"frame": int(row["frame"]), "time": row["time"], "status": row["status"],
+                                "sun": None, "sky": None})
+            return
+        runner = self.runner
+        state = runner.sun_state(sun)
+        coeff = runner.probes.coefficients(pa, pd) if runner.probes is not None else None
+        rec = frame_record(row, sun, state.sky, relit, runner.scene.envmap.heading_deg, coeff)
+        if self.photo is not None:
+            lux = lux_per_unit(runner.scene, self.photo, int(row["frame"]))
             rec["lux_per_unit"] = round(lux, 6)
             rec["sun"]["illuminance_lux"] = round(float(LUMA @ pd) * lux, 3)
             rec["sky"]["illuminance_lux"] = round(float(LUMA @ pa) * lux, 3)
-        frames.append(rec)
-    doc["frames"] = frames
-    path = Path(out) / "lighting.json"
-    write_text(path, json.dumps(doc) + "\n")
-    return path
+        self.frames.append(rec)
+
+    def close(self, rows: list[dict[str, Any]]) -> str:
+        self.doc["frames"] = sorted(self.frames, key=lambda f: f["frame"])
+        path = self.out / "lighting.json"
+        write_text(path, json.dumps(self.doc) + "\n")
+        return f"wrote {path} ({len(self.frames)} frames)"
 
 
-def units_record(photo: tuple[NDArray, dict[str, Any]] | None) -> dict[str, Any]:
+def units_record(photo: dict[str, Any] | None) -> dict[str, Any]:
     """``lighting.json``'s ``units``: camera units always; with :func:`photometry`, how lux follow."""
     rec: dict[str, Any] = {"light": "camera units (decoded linear code values; a white Lambertian surface "
                                     "under irradiance P reads P/pi)"}
@@ -234,7 +244,7 @@ def units_record(photo: tuple[NDArray, dict[str, Any]] | None) -> dict[str, Any]
         rec["note"] = ("no [camera] exposure_ev or reference_luminance was given: the light is in camera units "
                        "only, with the camera's unknown exposure inside them")
     else:
-        rec["photometric"] = photo[1]
+        rec["photometric"] = photo
         rec["note"] = ("per frame, lux_per_unit turns camera-unit irradiance (sun.irradiance, sky.irradiance_up, "
                        "SH irradiance) into lux and camera-unit radiance (the SH coefficients, the USD dome) "
                        "into cd/m^2; sun.illuminance_lux and sky.illuminance_lux are those, luminance-weighted")
@@ -246,32 +256,104 @@ def layers_path(out: Path, index: int) -> Path:
     return Path(out) / "layers" / f"{index:04d}.exr"
 
 
-def export_layers(runner, rows: list[dict[str, Any]], out: Path) -> int:
+class LayerExport:
     """Per frame ``DIR/layers/NNNN.exr`` (linear float, ZIP): the objects' RGBA premultiplied, the ratio
     ``shadow.RGB`` by which they change the scene's light, and ``mask`` (their coverage, = A), so that
     ``comp = plate * shadow * (1 - A) + RGB`` in linear light rebuilds sunlit's composite (without
     ``[composite] grain``; with ``[camera] stabilize`` the layers are in the first frame's view).
-    Returns the frames written (a frame that cannot be read, or has no light, has none)."""
-    from .io.images import write_exr
-    from .pipeline import frame_source, frame_suns
+    A frame that cannot be read, or has no light, has none."""
 
-    scene = runner.scene
-    if runner.compositor is None:
-        raise InputError(scene.file, "objects", "EXR layers need [[objects]] to composite")
-    suns = frame_suns(scene)
-    light = {int(r["frame"]): row_light(r) for r in rows}
-    written = 0
-    for i, (frame, codes, _) in enumerate(frame_source(scene)):
-        if codes is None or i not in light or not np.all(np.isfinite(np.concatenate(light[i]))):
-            continue
-        runner.sun_state(suns[i])
-        rgba, shadow = runner.compositor.layers(codes, *light[i], scene.camera.tone_curve)
-        layers = np.concatenate([rgba, shadow, rgba[..., 3:]], axis=-1)
-        path = layers_path(out, i)
+    needs_codes = True
+
+    def __init__(self, runner, out: Path):
+        if runner.compositor is None:
+            raise InputError(runner.scene.file, "objects", "EXR layers need [[objects]] to composite")
+        self.runner, self.out, self.written = runner, Path(out), 0
+
+    def frame(self, row: dict[str, Any], sun: NDArray, codes: NDArray | None) -> None:
+        from .io.images import write_exr
+
+        pa, pd = row_light(row)
+        if codes is None or not np.all(np.isfinite(np.concatenate([pa, pd]))):
+            return
+        runner = self.runner
+        runner.sun_state(sun)
+        rgba, shadow = runner.compositor.layers(codes, pa, pd, runner.scene.camera.tone_curve)
+        path = layers_path(self.out, int(row["frame"]))
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_exr(path, layers, channels=LAYER_CHANNELS)
-        written += 1
-    return written
+        write_exr(path, np.concatenate([rgba, shadow, rgba[..., 3:]], axis=-1), channels=LAYER_CHANNELS)
+        self.written += 1
+
+    def close(self, rows: list[dict[str, Any]]) -> str:
+        return (f"wrote {self.written} EXR layer files in {self.out / 'layers'} (R G B A premultiplied, "
+                f"shadow.R G B, mask)")
+
+
+class Exporter:
+    """The formats of ``formats`` written as the frames come (:meth:`frame`, in any order; each frame's
+    sun state made once and its re-lit panorama once for all the formats), then finished by :meth:`close`.
+    ``sunlit export`` feeds it from the estimation pass itself, or from a run's rows (:func:`export_all`)."""
+
+    def __init__(self, runner, out: Path, formats: list[str]):
+        from .export_gltf import GltfExport
+        from .export_usd import UsdExport
+
+        makers = {"json": JsonExport, "exr": LayerExport, "usd": UsdExport, "gltf": GltfExport}
+        self.runner = runner
+        self.writers = [makers[f](runner, out) for f in FORMATS if f in formats]
+        self.needs_codes = any(isinstance(w, LayerExport) for w in self.writers)
+        self.relit = any(isinstance(w, (JsonExport, UsdExport)) for w in self.writers)
+
+    def frame(self, row: dict[str, Any], codes: NDArray | None) -> None:
+        """One estimate row and its frame's code values (None: unreadable, or not needed)."""
+        runner = self.runner
+        sun = runner.suns[int(row["frame"])]
+        pa, pd = row_light(row)
+        relit = None
+        if self.relit and np.all(np.isfinite(pa)) and np.all(np.isfinite(pd)):
+            relit = runner.relit_panorama(sun, pa, pd)
+        for w in self.writers:
+            w.frame(row, sun, codes if isinstance(w, LayerExport) else relit)
+
+    def close(self, rows: list[dict[str, Any]]) -> list[str]:
+        """Finish every format; a line each saying what was written."""
+        rows = sorted(rows, key=lambda r: int(r["frame"]))
+        return [w.close(rows) for w in self.writers]
+
+
+def export_all(runner, rows: list[dict[str, Any]], out: Path, formats: list[str], *,
+               progress: bool = False) -> list[str]:
+    """Every format of ``formats`` for a run's estimate ``rows`` in one pass over the frames."""
+    from .pipeline import frame_source
+    from .progress import Steps
+
+    exporter = Exporter(runner, out, formats)
+    by_frame = {int(r["frame"]): r for r in rows}
+    if exporter.needs_codes:
+        frames = ((f.index, codes) for f, codes, _ in frame_source(runner.scene))
+    else:
+        frames = ((i, None) for i in sorted(by_frame))
+    with Steps(enabled=progress).step(f"export {', '.join(formats)}", total=len(rows)) as advance:
+        for i, codes in frames:
+            if i in by_frame:
+                exporter.frame(by_frame[i], codes)
+                advance(1)
+    return exporter.close(rows)
+
+
+def export_sequence(scene, out: Path, formats: list[str], *, cache_dir: Path | None = None,
+                    rows: list[dict[str, Any]] | None = None, progress: bool = True) -> list[str]:
+    """``sunlit export``: the formats of ``formats`` for a run's estimate ``rows`` or, without them, for the
+    sequence estimated here (into ``out``, as ``sunlit estimate`` writes it), each frame exported as soon as
+    it is estimated. A line per format saying what was written."""
+    from .pipeline import Runner, run_estimate
+
+    runner = Runner(scene, cache_dir=cache_dir, progress=progress)
+    if rows is not None:
+        return export_all(runner, rows, out, formats, progress=progress)
+    exporter = Exporter(runner, out, formats)
+    rows = run_estimate(scene, out, runner=runner, progress=progress, on_frame=exporter.frame)
+    return exporter.close(rows)
 
 
 @dataclass
@@ -349,6 +431,6 @@ def check_formats(text: str) -> list[str]:
 
 
 __all__ = ["FORMAT", "FORMATS", "CONVENTIONS", "to_y_up", "project_sh9", "irradiance_sh9", "enu_to_y_up_sh",
-           "sky_sh9", "panorama_sh9", "row_light", "frame_record", "export_json", "export_layers", "layers_path",
+           "sky_sh9", "panorama_sh9", "row_light", "frame_record", "JsonExport", "LayerExport", "Exporter", "export_all", "export_sequence", "lux_per_unit", "layers_path",
            "LAYER_CHANNELS", "check_formats", "site_face_albedo",
            "ObjectPart", "object_parts", "photometry", "units_record", "LUMA"]

@@ -96,7 +96,7 @@ def _mesh_node(g, gl, buf: _Buffer, name: str, vertices: NDArray, faces: NDArray
 
 def export_gltf(runner, rows: list[dict[str, Any]], out: Path) -> Path:
     """``DIR/scene.glb`` for ``runner``'s scene and the estimate ``rows``."""
-    from .export import object_parts, photometry, row_light, site_face_albedo, to_y_up, units_record
+    from .export import lux_per_unit, object_parts, photometry, row_light, site_face_albedo, to_y_up, units_record
     from .export_usd import sun_orientation
     from .pipeline import frame_suns
 
@@ -111,8 +111,7 @@ def export_gltf(runner, rows: list[dict[str, Any]], out: Path) -> Path:
         roots.append(_mesh_node(g, gl, buf, f"Object_{part.index}", part.vertices, part.faces, part.face_albedo,
                                 part.roughness, part.metallic, part.normals))
     keys = [(int(r["frame"]),) + row_light(r) for r in rows]
-    photo = photometry(scene, rows)
-    lux = {int(r["frame"]): float(photo[0][k]) for k, r in enumerate(rows)} if photo else {}
+    photo = photometry(scene)
     keys = [(i, pa, pd) for i, pa, pd in keys if np.all(np.isfinite(pd))]
     times = np.array([float(i) for i, _, _ in keys], np.float32)
     quats = np.array([_xyzw(sun_orientation(to_y_up(suns[i]))) for i, _, _ in keys], np.float32)
@@ -122,7 +121,7 @@ def export_gltf(runner, rows: list[dict[str, Any]], out: Path) -> Path:
     g.extensionsUsed = ["KHR_lights_punctual", "KHR_animation_pointer", "KHR_materials_ior"]
     units = {"units": units_record(photo)["light"], "frames": [i for i, _, _ in keys]}
     if photo is not None:
-        units["lux_per_unit"] = [lux[i] for i, _, _ in keys]
+        units["lux_per_unit"] = [lux_per_unit(scene, photo, i) for i, _, _ in keys]
     g.extensions = {"KHR_lights_punctual": {"lights": [{"name": "Sun", "type": "directional",
                                                        "color": (first[2] / max(first[2].max(), 1e-12)).tolist(),
                                                        "intensity": float(max(first[2].max(), 1e-12)),
@@ -151,9 +150,24 @@ def export_gltf(runner, rows: list[dict[str, Any]], out: Path) -> Path:
     return path
 
 
+class GltfExport:
+    """:func:`export_gltf` as :func:`sunlit.export.export_all` drives a format: it needs the rows only,
+    so :meth:`frame` has nothing to do and :meth:`close` writes the file."""
+
+    def __init__(self, runner, out: Path):
+        _gltf()                                          # a missing pygltflib is an error before any work
+        self.runner, self.out = runner, Path(out)
+
+    def frame(self, row: dict[str, Any], sun: NDArray, relit: NDArray | None) -> None:
+        pass
+
+    def close(self, rows: list[dict[str, Any]]) -> str:
+        return f"wrote {export_gltf(self.runner, rows, self.out)} (KHR_lights_punctual sun, animated)"
+
+
 def _xyzw(wxyz: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
     w, x, y, z = wxyz
     return (x, y, z, w)
 
 
-__all__ = ["export_gltf"]
+__all__ = ["export_gltf", "GltfExport"]

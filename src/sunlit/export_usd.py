@@ -179,58 +179,94 @@ def _camera(stage, UsdGeom, Gf, cam) -> None:
 DOME_VARIANTS = ("panorama", "sky")
 
 
-def _lights(pxr, stage, runner, rows: list[dict[str, Any]], out: Path) -> None:
-    """``/World/Sun`` and ``/World/Sky`` (its ``dome`` variant set) with their time samples; the dome
-    textures written to ``out/dome``."""
-    from .export import LUMA, photometry, row_light
-    from .pipeline import frame_suns
+class UsdExport:
+    """``DIR/scene.usda`` (and ``DIR/dome/NNNN.exr``, ``NNNN_sky.exr``), one frame at a time
+    (:func:`sunlit.export.export_all` drives it): :meth:`frame` authors the frame's time samples and
+    writes its dome textures, :meth:`close` the dome's variants, the meshes, the camera and the file."""
 
-    Gf, Sdf, Usd, UsdGeom, UsdLux = pxr
-    scene = runner.scene
-    suns = frame_suns(scene)
-    photo = photometry(scene, rows)
-    sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
-    sun.CreateAngleAttr(SUN_ANGLE_DEG)
-    sun.CreateNormalizeAttr(True)      # UsdLux: a normalized DistantLight's intensity is the irradiance it gives
-    orient = UsdGeom.Xformable(sun).AddOrientOp()
-    intensity, colour = sun.CreateIntensityAttr(), sun.CreateColorAttr()
-    lux_attr = sun.GetPrim().CreateAttribute("sunlit:illuminanceLux", Sdf.ValueTypeNames.Float) if photo else None
-    textures: list[tuple[int, dict[str, str]]] = []
-    for k, row in enumerate(rows):
+    def __init__(self, runner, out: Path):
+        from .export import photometry, units_record
+
+        self.pxr = _pxr()
+        Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt = self.pxr
+        self.runner, self.out = runner, Path(out)
+        (self.out / "dome").mkdir(parents=True, exist_ok=True)
+        self.stage = stage = Usd.Stage.CreateInMemory()
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+        self.photo = photometry(runner.scene)
+        layer_data = {"sunlit:units": units_record(self.photo)["light"]}
+        if self.photo is not None:
+            layer_data["sunlit:photometric_source"] = self.photo["source"]
+            layer_data["sunlit:lux_per_unit_at_0_stops"] = float(self.photo["lux_per_unit_at_0_stops"])
+        stage.GetRootLayer().customLayerData = layer_data
+        stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+        sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
+        sun.CreateAngleAttr(SUN_ANGLE_DEG)
+        sun.CreateNormalizeAttr(True)    # UsdLux: a normalized DistantLight's intensity is the irradiance it gives
+        self.orient = UsdGeom.Xformable(sun).AddOrientOp()
+        self.intensity, self.colour = sun.CreateIntensityAttr(), sun.CreateColorAttr()
+        self.lux = (sun.GetPrim().CreateAttribute("sunlit:illuminanceLux", Sdf.ValueTypeNames.Float)
+                    if self.photo else None)
+        self.textures: list[tuple[int, dict[str, str]]] = []
+
+    def frame(self, row: dict[str, Any], sun: NDArray, relit: NDArray | None) -> None:
+        from .export import LUMA, lux_per_unit, row_light
+
+        Gf, Sdf, Usd = self.pxr[:3]
         i = int(row["frame"])
         pa, pd = row_light(row)
-        orient.Set(Gf.Quatf(*sun_orientation(suns[i])), Usd.TimeCode(i))
-        if not (np.all(np.isfinite(pa)) and np.all(np.isfinite(pd))):
-            continue
+        self.orient.Set(Gf.Quatf(*sun_orientation(sun)), Usd.TimeCode(i))
+        if relit is None:                                      # no light this frame
+            return
         peak = float(max(pd.max(), 1e-12))
-        for t in ([Usd.TimeCode(i), Usd.TimeCode.Default()] if not textures else [Usd.TimeCode(i)]):
-            intensity.Set(peak, t)                     # the first frame's is also the default
-            colour.Set(Gf.Vec3f(*(pd / peak).tolist()), t)
-        if lux_attr is not None:
-            lux_attr.Set(float(LUMA @ pd * photo[0][k]), Usd.TimeCode(i))
-        relit = runner.relit_panorama(suns[i], pa, pd)
-        sky = sky_panorama(runner.sun_state(suns[i]).sky, pa, relit, scene.envmap.heading_deg)
+        self.intensity.Set(peak, Usd.TimeCode(i))
+        self.colour.Set(Gf.Vec3f(*(pd / peak).tolist()), Usd.TimeCode(i))
+        if self.lux is not None:
+            self.lux.Set(float(LUMA @ pd) * lux_per_unit(self.runner.scene, self.photo, i), Usd.TimeCode(i))
+        runner = self.runner
+        sky = sky_panorama(runner.sun_state(sun).sky, pa, relit, runner.scene.envmap.heading_deg)
         names = {"panorama": f"dome/{i:04d}.exr", "sky": f"dome/{i:04d}_sky.exr"}
-        write_exr(out / names["panorama"], relit, half=True)
-        write_exr(out / names["sky"], sky, half=True)
-        textures.append((i, names))
-    dome = UsdLux.DomeLight.Define(stage, "/World/Sky")
-    dome.CreateTextureFormatAttr(UsdLux.Tokens.latlong)
-    m = np.eye(4)
-    m[:3, :3] = dome_rotation(float(scene.envmap.heading_deg)).T          # USD's row-vector matrices
-    UsdGeom.Xformable(dome).AddTransformOp().Set(Gf.Matrix4d(m.tolist()))
-    dome.CreateIntensityAttr(1.0)
-    variants = dome.GetPrim().GetVariantSets().AddVariantSet("dome")
-    for name in DOME_VARIANTS:
-        variants.AddVariant(name)
-        variants.SetVariantSelection(name)
-        with variants.GetVariantEditContext():
-            texture = dome.CreateTextureFileAttr()
-            for n, (i, names) in enumerate(textures):
-                texture.Set(Sdf.AssetPath(names[name]), Usd.TimeCode(i))
-                if n == 0:
-                    texture.Set(Sdf.AssetPath(names[name]))      # the default, for clients that read no samples
-    variants.SetVariantSelection(DOME_VARIANTS[0])
+        write_exr(self.out / names["panorama"], relit, half=True)
+        write_exr(self.out / names["sky"], sky, half=True)
+        self.textures.append((i, names))
+
+    def _dome(self) -> None:
+        """``/World/Sky`` with its ``dome`` variant set over the textures written."""
+        Gf, Sdf, Usd, UsdGeom, UsdLux = self.pxr[:5]
+        dome = UsdLux.DomeLight.Define(self.stage, "/World/Sky")
+        dome.CreateTextureFormatAttr(UsdLux.Tokens.latlong)
+        m = np.eye(4)
+        m[:3, :3] = dome_rotation(float(self.runner.scene.envmap.heading_deg)).T      # USD's row-vector matrices
+        UsdGeom.Xformable(dome).AddTransformOp().Set(Gf.Matrix4d(m.tolist()))
+        dome.CreateIntensityAttr(1.0)
+        variants = dome.GetPrim().GetVariantSets().AddVariantSet("dome")
+        for name in DOME_VARIANTS:
+            variants.AddVariant(name)
+            variants.SetVariantSelection(name)
+            with variants.GetVariantEditContext():
+                texture = dome.CreateTextureFileAttr()
+                for n, (i, names) in enumerate(sorted(self.textures)):
+                    texture.Set(Sdf.AssetPath(names[name]), Usd.TimeCode(i))
+                    if n == 0:
+                        texture.Set(Sdf.AssetPath(names[name]))   # the default, for clients that read no samples
+        variants.SetVariantSelection(DOME_VARIANTS[0])
+
+    def close(self, rows: list[dict[str, Any]]) -> str:
+        Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt = self.pxr
+        frames = [int(r["frame"]) for r in rows]
+        self.stage.SetStartTimeCode(min(frames, default=0))
+        self.stage.SetEndTimeCode(max(frames, default=0))
+        if self.textures:                                      # the first frame's light is also the default
+            first = min(i for i, _ in self.textures)
+            self.intensity.Set(self.intensity.Get(first))
+            self.colour.Set(self.colour.Get(first))
+        self._dome()
+        _geometry((Gf, Sdf, UsdGeom, UsdShade, Vt), self.stage, self.runner)
+        path = self.out / "scene.usda"
+        with atomic_path(path) as tmp:
+            self.stage.GetRootLayer().Export(str(tmp))
+        return f"wrote {path} (DistantLight, DomeLight textures in {self.out / 'dome'})"
 
 
 def _geometry(pxr, stage, runner) -> None:
@@ -251,34 +287,4 @@ def _geometry(pxr, stage, runner) -> None:
     _camera(stage, UsdGeom, Gf, scene.camera.camera)
 
 
-def export_usd(runner, rows: list[dict[str, Any]], out: Path) -> Path:
-    """``DIR/scene.usda`` (and ``DIR/dome/NNNN.exr``, ``NNNN_sky.exr``) for ``runner``'s scene and the
-    estimate ``rows``."""
-    from .export import photometry, units_record
-
-    Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt = _pxr()
-    out = Path(out)
-    (out / "dome").mkdir(parents=True, exist_ok=True)
-    stage = Usd.Stage.CreateInMemory()
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    frames = [int(r["frame"]) for r in rows]
-    photo = photometry(runner.scene, rows)
-    layer_data = {"sunlit:units": units_record(photo)["light"]}
-    if photo is not None:
-        layer_data["sunlit:photometric_source"] = photo[1]["source"]
-        layer_data["sunlit:lux_per_unit_at_0_stops"] = float(photo[1]["lux_per_unit_at_0_stops"])
-    stage.GetRootLayer().customLayerData = layer_data
-    stage.SetStartTimeCode(min(frames, default=0))
-    stage.SetEndTimeCode(max(frames, default=0))
-    world = UsdGeom.Xform.Define(stage, "/World")
-    stage.SetDefaultPrim(world.GetPrim())
-    _lights((Gf, Sdf, Usd, UsdGeom, UsdLux), stage, runner, rows, out)
-    _geometry((Gf, Sdf, UsdGeom, UsdShade, Vt), stage, runner)
-    path = out / "scene.usda"
-    with atomic_path(path) as tmp:
-        stage.GetRootLayer().Export(str(tmp))
-    return path
-
-
-__all__ = ["export_usd", "sun_orientation", "dome_rotation", "sky_panorama", "SUN_ANGLE_DEG", "DOME_VARIANTS"]
+__all__ = ["UsdExport", "sun_orientation", "dome_rotation", "sky_panorama", "SUN_ANGLE_DEG", "DOME_VARIANTS"]

@@ -15,7 +15,7 @@ import sys
 from dataclasses import replace
 from datetime import datetime, timedelta
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 from numpy.typing import NDArray
@@ -232,8 +232,9 @@ class Runner:
         return state
 
     def process(self, frame: Frame, codes: NDArray | None, sun: NDArray, *, error: str | None = None,
-                reconstruction: bool = True) -> tuple[FrameEstimate, NDArray | None]:
-        """Estimate one frame and composite the objects into it: (estimate, composite codes or None)."""
+                reconstruction: bool = True, composite: bool = True) -> tuple[FrameEstimate, NDArray | None]:
+        """Estimate one frame and (with ``composite``) composite the objects into it: (estimate, composite
+        codes, the frame's own without ``composite``, or None)."""
         est = self.estimator
         aligned, reg = stabilized(self.stabilizer, codes)
         state = self.sun.at(sun) if codes is not None else self.sun.state    # no sun work for an unreadable frame
@@ -246,7 +247,7 @@ class Runner:
             rec.recon_mean_levels, rec.recon_std_levels = m, s
         else:
             rec.recon_mean_levels = rec.recon_std_levels = np.nan
-        if not good:              # unreadable: nothing; no estimate yet: the frame as it is (no light to shade with)
+        if not good or not composite:    # unreadable: nothing; no estimate yet: the frame as it is
             return rec, codes
         return rec, self.composite(codes, sun, rec.ambient, rec.direct, aligned=aligned, registration=reg)
 
@@ -428,7 +429,8 @@ class _Output:
 def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: bool = False,
                  cache_dir: Path | None = None, model: str | None = None, albedo_path: str | Path | None = None,
                  options: EstimationOptions | None = None, progress: bool = True, resume: bool = False,
-                 reconstruction: bool = True, runner: Runner | None = None) -> list[dict]:
+                 reconstruction: bool = True, runner: Runner | None = None,
+                 on_frame: Callable[[dict, NDArray | None], None] | None = None) -> list[dict]:
     """Estimate (and with ``composite`` re-light, shade and composite) every frame of a scene.
 
     Writes under ``out_dir``: ``estimates.csv``, ``.jsonl`` (appended per
@@ -436,7 +438,9 @@ def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: b
     ``save_frames`` ``composite/NNNN.png``. With ``resume``, frames already
     in ``estimates.jsonl`` keep their estimates (their composites are redone
     from them, not re-estimated) and the estimator continues from the last.
-    An interrupted run (Ctrl-C) still closes a valid MP4 of the frames done.
+    An interrupted run (Ctrl-C) still closes a valid MP4 of the frames done. ``on_frame(row, codes)``
+    is called for each frame once it is estimated, while the runner's sun state is that frame's
+    (``sunlit export`` writes its formats so, without a second pass).
     """
     out_dir = output_folder(out_dir)
     albedo = load_albedo_override(scene, albedo_path) if albedo_path else None   # bad input first
@@ -451,7 +455,7 @@ def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: b
     _continue_from(runner.estimator, rows)
     try:
         _run_frames(runner, out_dir, rows, composite=composite, save_frames=save_frames,
-                    reconstruction=reconstruction, progress=progress)
+                    reconstruction=reconstruction, progress=progress, on_frame=on_frame)
     except KeyboardInterrupt:
         rows.sort(key=lambda r: r["frame"])
         write_estimates(rows, out_dir)          # the frames done stay valid; --resume goes on from them
@@ -463,7 +467,8 @@ def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: b
 
 
 def _run_frames(runner: Runner, out_dir: Path, rows: list[dict], *, composite: bool, save_frames: bool,
-                reconstruction: bool, progress: bool) -> None:
+                reconstruction: bool, progress: bool,
+                on_frame: Callable[[dict, NDArray | None], None] | None = None) -> None:
     """Every frame in order: estimated (rows appended to ``rows``) or, when already in ``rows``
     (a resumed run), composited from its estimate."""
     scene = runner.scene
@@ -475,14 +480,18 @@ def _run_frames(runner: Runner, out_dir: Path, rows: list[dict], *, composite: b
             sun = runner.suns[frame.index]
             if frame.index in done:
                 out_codes = codes
-                pa, pd = _light_of(done[frame.index])
+                row = done[frame.index]
+                pa, pd = _light_of(row)
                 if composite and codes is not None and np.all(np.isfinite(pa)):
                     out_codes = runner.composite(codes, sun, pa, pd)
             else:
-                rec, out_codes = runner.process(frame, codes, sun, error=error, reconstruction=reconstruction)
+                rec, out_codes = runner.process(frame, codes, sun, error=error, reconstruction=reconstruction,
+                                                composite=composite)
                 row = rec.row(frame, sun)
                 rows.append(row)
                 out.row(row)
+            if on_frame is not None:
+                on_frame(row, codes)
             if composite:
                 out.frame(frame.index, out_codes)
             advance(1)
