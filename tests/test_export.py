@@ -499,3 +499,25 @@ def test_one_pass_export_equals_the_export_of_a_runs_rows(lighting, courtyard, c
     for i in (3, 26):
         a, b = read_exr_channels(out / "layers" / f"{i:04d}.exr"), read_exr_channels(tmp_path / "layers" / f"{i:04d}.exr")
         assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_filament_conversion_note_gives_filaments_shader_irradiance():
+    """The conversion written into lighting.json for Filament: iblSH = FILAMENT_FACTORS * sh9, put through
+    Filament's Irradiance_SphericalHarmonics polynomial (as its shader source writes it, returning E/pi),
+    gives sunlit's irradiance over pi at any normal; ARCore's factors (their signs on 1, 3, 5, 7) applied to
+    the Condon-Shortley coefficients give the same."""
+    from sunlit.export import CONDON_SHORTLEY, CONVENTIONS, FILAMENT_FACTORS
+
+    rng = np.random.default_rng(3)
+    sh9 = rng.normal(size=(9, 3))
+    ibl = np.array(FILAMENT_FACTORS)[:, None] * sh9
+    n = to_y_up(sphere_directions(50))
+    x, y, z = n[:, 0:1], n[:, 1:2], n[:, 2:3]
+    filament = (ibl[0] + ibl[1] * y + ibl[2] * z + ibl[3] * x + ibl[4] * (y * x) + ibl[5] * (y * z)
+                + ibl[6] * (3 * z * z - 1) + ibl[7] * (z * x) + ibl[8] * (x * x - y * y))
+    np.testing.assert_allclose(filament, irradiance_sh9(sh9, n) / np.pi, atol=2e-6 * np.abs(sh9).max())
+    arcore_factors = np.array(FILAMENT_FACTORS) * np.array(CONDON_SHORTLEY)   # Google's published table
+    np.testing.assert_allclose(arcore_factors, [0.282095, -0.325735, 0.325735, -0.325735, 0.273137, -0.273137,
+                                                0.078848, -0.273137, 0.136569])
+    np.testing.assert_allclose(arcore_factors[:, None] * (np.array(CONDON_SHORTLEY)[:, None] * sh9), ibl)
+    assert "0.325735" in CONVENTIONS["arcore_filament"]

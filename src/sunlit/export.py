@@ -43,6 +43,10 @@ FORMATS = ("json", "exr", "usd", "gltf")
 LAYER_CHANNELS = ["R", "G", "B", "A", "shadow.R", "shadow.G", "shadow.B", "mask"]
 ENU_TO_YUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
+# Filament's shader-ready irradiance SH from this file's radiance SH9: basis constant x cosine lobe / pi
+FILAMENT_FACTORS = (0.282095, 0.325735, 0.325735, 0.325735, 0.273137, 0.273137, 0.078848, 0.273137, 0.136569)
+CONDON_SHORTLEY = (1, -1, 1, -1, 1, -1, 1, -1, 1)       # ARCore's and Filament's radiance SH: these signs
+
 CONVENTIONS = {
     "axes_enu": "x east, y true north, z up (metres)",
     "axes_y_up": "glTF / three.js: (x, y, z)_yup = (x_enu, z_enu, -y_enu); -z_yup is north",
@@ -57,11 +61,16 @@ CONVENTIONS = {
     "probes": "irradiance probes: positions in Y-up metres, sh9 each (the light at that point, objects absent)",
     "units": ("camera units: the linear values the camera's tone curve decodes code values to; with [camera] "
               "exposure_ev or reference_luminance, units.photometric and each frame's lux_per_unit give lux"),
-    "arcore_filament": ("Filament's IndirectLight::irradiance (and ARCore's environmental HDR, which feeds it) "
-                        "takes SH9 pre-scaled for rendering: coefficient k times its basis constant times the "
-                        "band's cosine convolution (pi, 2pi/3, pi/4) over pi, with the Y00 and Y20 constant terms "
-                        "folded together; and its cmgen tool mirrors the environment unless given --no-mirror. "
-                        "Check the sign of the band-1 terms against a known bright direction before use"),
+    "arcore_filament": ("Filament's IndirectLight::Builder::irradiance(3, sh) takes SH pre-scaled for its shader "
+                        "(Irradiance_SphericalHarmonics: iblSH[0] + iblSH[1] y + iblSH[2] z + iblSH[3] x + iblSH[4] yx "
+                        "+ iblSH[5] yz + iblSH[6] (3z^2 - 1) + iblSH[7] zx + iblSH[8] (x^2 - y^2), which returns E/pi): "
+                        "iblSH[k] = F[k] * sh9[k] with F = " + ", ".join(f"{v:.6f}" for v in FILAMENT_FACTORS) + " "
+                        "(basis constant times the band's cosine lobe pi, 2pi/3, pi/4, over pi). ARCore's "
+                        "environmental HDR SH and Filament's own radiance SH use the Condon-Shortley phase: their "
+                        "coefficients 1, 3, 5, 7 (y, x, yz, xz) are this file's negated, which is why ARCore's "
+                        "factors for Filament carry minus signs there (Sceneform's ARCore-to-Filament conversion also "
+                        "swaps coefficients 6 and 7: check the order your ARCore release documents). Axes are the "
+                        "same Y-up ones"),
     "webxr": ("XRLightProbe.sphericalHarmonicsCoefficients is 27 floats, coefficient-major [r0, g0, b0, r1, ...], "
               "the same basis as three.js: this file's sh9 flattened"),
 }
@@ -433,4 +442,4 @@ def check_formats(text: str) -> list[str]:
 __all__ = ["FORMAT", "FORMATS", "CONVENTIONS", "to_y_up", "project_sh9", "irradiance_sh9", "enu_to_y_up_sh",
            "sky_sh9", "panorama_sh9", "row_light", "frame_record", "JsonExport", "LayerExport", "Exporter", "export_all", "export_sequence", "lux_per_unit", "layers_path",
            "LAYER_CHANNELS", "check_formats", "site_face_albedo",
-           "ObjectPart", "object_parts", "photometry", "units_record", "LUMA"]
+           "ObjectPart", "object_parts", "photometry", "units_record", "LUMA", "FILAMENT_FACTORS", "CONDON_SHORTLEY"]
