@@ -218,6 +218,12 @@ def test_usd_stage_has_the_sun_at_every_time_code(lighting, courtyard, cache, tm
         assert (tmp_path / tex.path).is_file()
     print(f"USD DistantLight +Z vs the exported sun: max {worst:.2e} deg")
     assert worst < 0.05
+    default = Usd.TimeCode.Default()          # for clients that read no time samples: the first frame's sun
+    m = UsdGeom.Xformable(sun).GetLocalTransformation(default)
+    np.testing.assert_allclose(np.array(m.TransformDir(Gf.Vec3d(0, 0, 1))), doc["frames"][0]["sun"]["direction_enu"],
+                               atol=1e-5)
+    assert light.GetIntensityAttr().Get(default) == pytest.approx(light.GetIntensityAttr().Get(0))
+    assert sun.GetAttribute("inputs:normalize").Get() is True
     from sunlit.export_usd import dome_rotation
     from sunlit.scene import load_scene
 
@@ -521,3 +527,34 @@ def test_filament_conversion_note_gives_filaments_shader_irradiance():
                                                 0.078848, -0.273137, 0.136569])
     np.testing.assert_allclose(arcore_factors[:, None] * (np.array(CONDON_SHORTLEY)[:, None] * sh9), ibl)
     assert "0.325735" in CONVENTIONS["arcore_filament"]
+
+
+def test_one_pass_export_keeps_the_estimates_through_an_unreadable_frame(bundle_copy, cache, tmp_path):
+    """An unreadable frame: the one-pass export does no sun work for it (that would move the sun tracker the
+    estimator reads), so its estimates equal `sunlit estimate`'s, and the frame has no light in the file."""
+    (bundle_copy / "frames" / "0005.png").write_bytes(b"not a png")
+    for cmd, out in (("estimate", tmp_path / "est"), ("export", tmp_path / "exp")):
+        r = subprocess.run([sys.executable, "-m", "sunlit", cmd, str(bundle_copy), "--out", str(out), "--cache",
+                            str(cache), "--quiet"] + (["--format", "json,usd"] if cmd == "export" else []),
+                           capture_output=True, text=True, timeout=900, cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+    assert (tmp_path / "est" / "estimates.csv").read_text() == (tmp_path / "exp" / "estimates.csv").read_text()
+    frames = json.loads((tmp_path / "exp" / "lighting.json").read_text())["frames"]
+    assert frames[5]["status"] == "unreadable" and frames[5]["sun"] is None and frames[6]["sun"] is not None
+
+
+def test_from_a_run_of_another_scene_is_exit_2(lighting, bundle_copy, tmp_path):
+    """--from rows that are not this scene's frames (a different frame count or times) or a damaged
+    estimates.jsonl: exit 2 naming the file, before any work."""
+    _, out = lighting
+    run = tmp_path / "run"
+    shutil.copytree(out, run, ignore=shutil.ignore_patterns("layers", "dome"))
+    toml = bundle_copy / "scene.toml"
+    toml.write_text(toml.read_text().replace('timestamps = "frames.csv"', 'timestamps = "frames.csv"\ncount = 20'))
+    r = _export(str(bundle_copy), "--out", str(tmp_path / "x"), "--from", str(run), "--quiet", cwd=tmp_path)
+    assert r.returncode == 2 and "estimates.jsonl" in r.stderr and "--from" in r.stderr and "20 frames" in r.stderr
+    toml.write_text(toml.read_text().replace("count = 20\n", ""))
+    lines = (run / "estimates.jsonl").read_text().splitlines()
+    (run / "estimates.jsonl").write_text("\n".join(lines[:3] + ["{broken"] + lines[4:]) + "\n")
+    r = _export(str(bundle_copy), "--out", str(tmp_path / "y"), "--from", str(run), "--quiet", cwd=tmp_path)
+    assert r.returncode == 2 and "line 4" in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -4,7 +4,10 @@ compare it with sunlit's own composite (issue #13).
     python tools/blender_check.py SCENE EXPORT_DIR --bpy-python /path/to/venv-with-bpy/bin/python \\
         [--frames 0,18,35] [--samples 256] [--dome panorama|sky] [--picture PNG] [--json OUT.json]
 
-``EXPORT_DIR`` holds a ``sunlit export --format usd,exr`` (``scene.usda``, ``dome/``, ``layers/``).
+``EXPORT_DIR`` holds a ``sunlit export --format json,exr,usd`` (``lighting.json``, ``scene.usda``,
+``dome/``, ``layers/``): the scene needs ``[[objects]]``. Frames default to the first, middle and last.
+With ``[camera] stabilize`` the layers are in the first frame's view and the plate is not: use a scene
+without it.
 ``tools/blender_render.py`` renders each frame in Blender (the objects over a transparent film and the
 site as a shadow catcher); both composites are built the same way, ``plate * shadow * (1 - A) + RGB`` in
 linear light, from sunlit's EXR layers and from Blender's passes, then encoded with the scene's tone
@@ -47,6 +50,18 @@ def _rgb(ch: dict, prefix: str) -> np.ndarray:
     return np.stack([ch[f"{prefix}{c}"] for c in "RGB"], -1)
 
 
+def frame_codes(scene, frame: int) -> np.ndarray:
+    """The frame's code values, from a still or the video."""
+    from sunlit.pipeline import frame_source
+
+    for f, codes, error in frame_source(scene):
+        if f.index == frame:
+            if codes is None:
+                raise SystemExit(f"frame {frame} cannot be read ({error})")
+            return codes
+    raise SystemExit(f"the scene has no frame {frame}")
+
+
 def frame_figures(scene, truth: dict | None, export_dir: Path, render_dir: Path, frame: int, sun_enu: np.ndarray,
                   blender_sun: np.ndarray) -> tuple[dict, list[np.ndarray], np.ndarray]:
     """The figures of one frame, the composites (sunlit's, Blender's and the truth's where there is one;
@@ -55,7 +70,7 @@ def frame_figures(scene, truth: dict | None, export_dir: Path, render_dir: Path,
     from sunlit.io.images import read_exr_channels, read_ldr_codes
 
     tone = scene.camera.tone_curve
-    codes = read_ldr_codes(scene.frames.frames[frame].file)
+    codes = frame_codes(scene, frame)
     plate = tone.decode(codes)
     ours = read_exr_channels(export_dir / "layers" / f"{frame:04d}.exr")
     theirs = read_exr_channels(render_dir / f"{frame:04d}.exr")
@@ -79,6 +94,8 @@ def frame_figures(scene, truth: dict | None, export_dir: Path, render_dir: Path,
     deep_ours, deep_theirs = site & (shadow_ours.mean(-1) < 0.7), site & (shadow_theirs.mean(-1) < 0.7)
     union = (deep_ours | deep_theirs).sum()
     cos = float(np.clip(sun_enu @ blender_sun / np.linalg.norm(sun_enu) / np.linalg.norm(blender_sun), -1, 1))
+    if not objects.any():
+        raise SystemExit(f"frame {frame}: no object pixels in either render (does the scene have [[objects]]?)")
     figures = {"frame": frame, "sun_angle_deg": float(np.degrees(np.arccos(cos))),
                "shadow_iou": float((deep_ours & deep_theirs).sum() / union) if union else 1.0,
                "pixels": {k: int(v.sum()) for k, v in regions.items()},
@@ -136,9 +153,10 @@ def check(scene_dir: Path, export_dir: Path, bpy_python: str | None, frames: lis
     summary = {"blender": report["blender"], "samples": samples, "dome": report.get("dome", dome), "imported_sun": report["imported_sun"],
                "frames": results}
     summary["median_shadow_iou"] = float(np.median([r["shadow_iou"] for r in results]))
-    for key in [k for k in results[0] if k.startswith("psnr_")]:
-        summary[f"median_{key}"] = {region: float(np.median([r[key][region] for r in results]))
-                                    for region in results[0][key]}
+    for key in sorted({k for r in results for k in r if k.startswith("psnr_")}):
+        regions = sorted({g for r in results for g in r.get(key, {})})
+        summary[f"median_{key}"] = {g: float(np.median([r[key][g] for r in results if g in r.get(key, {})]))
+                                    for g in regions}
     summary["max_sun_angle_deg"] = max(r["sun_angle_deg"] for r in results)
     return summary, images, region
 
@@ -149,15 +167,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("export_dir", type=Path)
     ap.add_argument("--bpy-python", help="a Python with bpy (Blender as a module); without it, the renders "
                     "already in EXPORT_DIR/blender_DOME are measured again")
-    ap.add_argument("--frames", default="0,18,35")
+    ap.add_argument("--frames", help="comma-separated frame indices (default: the first, middle and last)")
     ap.add_argument("--samples", type=int, default=256)
     ap.add_argument("--dome", choices=("panorama", "sky"), default="panorama",
                     help="which /World/Sky variant Blender renders")
     ap.add_argument("--picture", type=Path)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
-    summary, images, region = check(args.scene, args.export_dir, args.bpy_python,
-                            [int(f) for f in args.frames.split(",")], args.samples, dome=args.dome)
+    if args.frames:
+        frames = [int(f) for f in args.frames.split(",")]
+    else:
+        from sunlit.scene import load_scene
+
+        n = len(load_scene(args.scene).frames.frames)
+        frames = sorted({0, n // 2, n - 1})
+    summary, images, region = check(args.scene, args.export_dir, args.bpy_python, frames, args.samples,
+                                    dome=args.dome)
     text = json.dumps(summary, indent=1)
     print(text)
     if args.json:

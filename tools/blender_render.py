@@ -95,6 +95,15 @@ def world_image_node(scene):
     raise SystemExit("the importer made no environment texture from the DomeLight")
 
 
+def _mapping_rotation(tex) -> list[float] | None:
+    """The rotation of the Mapping node the importer put before the environment texture, if any."""
+    links = tex.inputs[0].links
+    node = links[0].from_node if links else None
+    if node is None or "Rotation" not in node.inputs:
+        return None
+    return list(node.inputs["Rotation"].default_value)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("usd", type=Path)
@@ -111,17 +120,29 @@ def main(argv: list[str] | None = None) -> int:
 
     text = args.usd.read_text()
     usd = args.usd
+    dome_at = text.find("def DomeLight")
     if 'variantSet "dome"' in text:                    # choose the dome: the stage's selection, rewritten
+        block = text.find(f'"{args.dome}" {{', text.index('variantSet "dome"'))
+        if block < 0:
+            raise SystemExit(f"{args.usd}: its dome variant set has no variant {args.dome!r}")
         text = re.sub(r'string dome = "\w+"', f'string dome = "{args.dome}"', text, count=1)
         usd = args.usd.with_name(f".{args.usd.stem}_{args.dome}.usda")
         usd.write_text(text)
-        at = text.index(f'"{args.dome}" {{', text.index('variantSet "dome"'))
-    else:
-        at = 0
-    textures = time_samples(text, "asset inputs:texture:file", at)
-    strengths = time_samples(text, "float inputs:intensity")
-    colours = time_samples(text, "color3f inputs:color")
-    m = re.search(r"float inputs:angle = ([-+0-9.eE]+)", text)
+        dome_at = block
+    elif args.dome != "panorama":
+        raise SystemExit(f"{args.usd} has no dome variant set: only its one dome can be rendered (--dome panorama)")
+    if dome_at < 0:
+        raise SystemExit(f"{args.usd} has no DomeLight")
+    textures = time_samples(text, "asset inputs:texture:file", dome_at)
+    if not textures:                                   # a dome with one texture for every frame
+        m = re.compile(r"asset inputs:texture:file = (@[^@]*@)").search(text, dome_at)
+        textures = {} if m is None else {None: m.group(1)}
+    sun_at = text.find("def DistantLight")
+    if sun_at < 0:
+        raise SystemExit(f"{args.usd} has no DistantLight")
+    strengths = time_samples(text, "float inputs:intensity", sun_at)
+    colours = time_samples(text, "color3f inputs:color", sun_at)
+    m = re.compile(r"float inputs:angle = ([-+0-9.eE]+)").search(text, sun_at)
     angle_deg = float(m.group(1)) if m else 0.53
     scene, sun = setup(usd.resolve(), args.width, args.height, args.samples, args.seed)
     tex = world_image_node(scene)
@@ -130,10 +151,10 @@ def main(argv: list[str] | None = None) -> int:
               "imported_sun": {"angle_deg": math.degrees(sun.data.angle), "normalize": bool(sun.data.normalize)},
               "frames": []}
     for frame in [int(f) for f in args.frames.split(",")]:
-        if frame not in textures:
-            raise SystemExit(f"{args.usd} has no dome texture at time code {frame}")
+        if frame not in textures and None not in textures or frame not in strengths:
+            raise SystemExit(f"{args.usd} has no light at time code {frame} (no estimate for that frame?)")
         scene.frame_set(frame)
-        rel = textures[frame].strip("@")
+        rel = textures.get(frame, textures.get(None)).strip("@")
         tex.image = bpy.data.images.load(str((args.usd.parent / rel).resolve()), check_existing=True)
         sun.data.energy = float(strengths[frame])
         sun.data.color = numbers(colours[frame])[:3]
@@ -145,8 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         report["frames"].append({"frame": frame, "dome": rel, "sun_strength": sun.data.energy,
                                  "sun_colour": list(sun.data.color), "sun_toward": [z.x, z.y, z.z],
                                  "sun_angle_deg": math.degrees(sun.data.angle),
-                                 "world_rotation": list(tex.inputs[0].links[0].from_node.inputs["Rotation"].default_value)
-                                 if tex.inputs[0].links else None})
+                                 "world_rotation": _mapping_rotation(tex)})
         print(f"rendered frame {frame}", flush=True)
     (args.out / "render.json").write_text(json.dumps(report, indent=1) + "\n")
     return 0

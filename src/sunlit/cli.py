@@ -23,7 +23,7 @@ from .evaluate import run_eval, summary_lines
 from .init import init_bundle
 from .linalg import single_threaded_blas
 from .options import CompositeOptions, EstimationOptions, add_cli_flags, apply_cli_flags
-from .pipeline import output_folder, read_estimates, run_estimate, run_run
+from .pipeline import output_folder, run_estimate, run_run, scene_rows
 from .prepare import Prepared, default_cache_dir, prepare
 from .scene import Scene, bundled_scene, load_scene
 from .validate import InputError
@@ -207,7 +207,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     src = Path(args.from_dir) if args.from_dir else None
     if src is not None and not (src / "estimates.jsonl").is_file():
         raise InputError(src, "--from", "holds no estimates.jsonl: give a sunlit run or estimate output folder")
-    rows = read_estimates(src) if src is not None else None
+    rows = scene_rows(scene, src, "--from") if src is not None else None
     for line in export_sequence(scene, out, formats, cache_dir=cache, rows=rows, progress=not args.quiet):
         print(line)
     return 0

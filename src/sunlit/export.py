@@ -85,8 +85,8 @@ def photometry(scene) -> dict[str, Any] | None:
     ``{"source", ..., "lux_per_unit_at_0_stops"}``, or None without either (the export stays in camera
     units). :func:`lux_per_unit` gives a frame's factor.
 
-    A camera unit is a decoded linear code value. At EV100 ``E`` a value of 1 (the clip point) is the
-    saturation luminance ``1.2 * 2^E`` cd/m^2 (ISO 12232's saturation-based speed with a lens
+    A camera unit is a decoded linear code value. At EV100 ``E`` the clip code (decoding to 1 with the
+    built-in curves; a response-curve file's last value otherwise) is the saturation luminance ``1.2 * 2^E`` cd/m^2 (ISO 12232's saturation-based speed with a lens
     transmittance of 0.65, as Filament and Frostbite expose); a white Lambertian surface reading ``P/pi``
     under irradiance ``P`` (SPEC §1) is then lit by ``1.2 * 2^E * P`` lux, and radiance in camera units
     times the same factor is luminance in cd/m^2. A reference instead gives the factor directly:
@@ -94,8 +94,9 @@ def photometry(scene) -> dict[str, Any] | None:
     ph = scene.camera.photometry
     if ph is None:
         return None
-    if ph.exposure_ev is not None:
-        base = SATURATION_CD_M2_AT_EV0 * 2.0 ** ph.exposure_ev
+    if ph.exposure_ev is not None:               # the clip code is the saturation luminance
+        clip = float(scene.camera.tone_curve.decode(np.ones(1, np.float32))[0])
+        base = SATURATION_CD_M2_AT_EV0 * 2.0 ** ph.exposure_ev / clip
         how: dict[str, Any] = {"source": "exposure_ev", "exposure_ev": ph.exposure_ev}
     else:
         base = _reference_scale(scene, ph) * 2.0 ** (scene.frames.frames[ph.reference_frame].exposure_stops or 0.0)
@@ -178,6 +179,16 @@ def row_light(row: dict[str, Any]) -> tuple[NDArray, NDArray]:
             np.array([float(row[f"direct_{c}"]) for c in "rgb"]))
 
 
+def frame_light(row: dict[str, Any]) -> tuple[NDArray, NDArray] | None:
+    """``Pa``, ``Pd`` of a row the export gives light for, else None: no finite light, or an unreadable
+    frame (its row holds the last light, but nothing was measured, and the export does no sun work for
+    it, which would move the sun tracker the estimator reads in a one-pass export)."""
+    pa, pd = row_light(row)
+    if row.get("status") == "unreadable" or not (np.all(np.isfinite(pa)) and np.all(np.isfinite(pd))):
+        return None
+    return pa, pd
+
+
 def frame_record(row: dict[str, Any], sun_dir: NDArray, sky: NDArray, panorama: NDArray | None,
                  heading_deg: float, probes: NDArray | None) -> dict[str, Any]:
     """One frame of ``lighting.json`` from its estimate row, sun direction, sky distribution, re-lit
@@ -204,11 +215,11 @@ class JsonExport:
     """``OUT/lighting.json``, one frame at a time (:func:`export_all` drives it): :meth:`frame` with the
     runner's sun state already at the frame's sun, :meth:`close` writes the file (atomically)."""
 
-    def __init__(self, runner, out: Path):
+    def __init__(self, runner, out: Path, photo: dict[str, Any] | None):
         self.runner, self.out = runner, Path(out)
         scene = runner.scene
         probes = runner.probes
-        self.photo = photometry(scene)
+        self.photo = photo
         self.doc: dict[str, Any] = {
             "format": FORMAT, "scene": str(scene.root), "conventions": CONVENTIONS, "units": units_record(self.photo),
             "site": {"latitude": scene.site.latitude, "longitude": scene.site.longitude,
@@ -221,11 +232,12 @@ class JsonExport:
 
     def frame(self, row: dict[str, Any], sun: NDArray, relit: NDArray | None) -> None:
         """An estimate row; ``relit`` its re-lit panorama (None: no light)."""
-        pa, pd = row_light(row)
-        if not (np.all(np.isfinite(pa)) and np.all(np.isfinite(pd))):       # an unreadable frame: no light
+        light = frame_light(row)
+        if light is None:                                    # no light for this frame
             self.frames.append({"frame": int(row["frame"]), "time": row["time"], "status": row["status"],
                                 "sun": None, "sky": None})
             return
+        pa, pd = light
         runner = self.runner
         state = runner.sun_state(sun)
         coeff = runner.probes.coefficients(pa, pd) if runner.probes is not None else None
@@ -274,7 +286,7 @@ class LayerExport:
 
     needs_codes = True
 
-    def __init__(self, runner, out: Path):
+    def __init__(self, runner, out: Path, photo: dict[str, Any] | None = None):
         if runner.compositor is None:
             raise InputError(runner.scene.file, "objects", "EXR layers need [[objects]] to composite")
         self.runner, self.out, self.written = runner, Path(out), 0
@@ -282,9 +294,10 @@ class LayerExport:
     def frame(self, row: dict[str, Any], sun: NDArray, codes: NDArray | None) -> None:
         from .io.images import write_exr
 
-        pa, pd = row_light(row)
-        if codes is None or not np.all(np.isfinite(np.concatenate([pa, pd]))):
+        light = frame_light(row)
+        if codes is None or light is None:
             return
+        pa, pd = light
         runner = self.runner
         runner.sun_state(sun)
         rgba, shadow = runner.compositor.layers(codes, pa, pd, runner.scene.camera.tone_curve)
@@ -309,7 +322,8 @@ class Exporter:
 
         makers = {"json": JsonExport, "exr": LayerExport, "usd": UsdExport, "gltf": GltfExport}
         self.runner = runner
-        self.writers = [makers[f](runner, out) for f in FORMATS if f in formats]
+        photo = photometry(runner.scene)                     # once (a reference reads its frame)
+        self.writers = [makers[f](runner, out, photo) for f in FORMATS if f in formats]
         self.needs_codes = any(isinstance(w, LayerExport) for w in self.writers)
         self.relit = any(isinstance(w, (JsonExport, UsdExport)) for w in self.writers)
 
@@ -317,10 +331,8 @@ class Exporter:
         """One estimate row and its frame's code values (None: unreadable, or not needed)."""
         runner = self.runner
         sun = runner.suns[int(row["frame"])]
-        pa, pd = row_light(row)
-        relit = None
-        if self.relit and np.all(np.isfinite(pa)) and np.all(np.isfinite(pd)):
-            relit = runner.relit_panorama(sun, pa, pd)
+        light = frame_light(row)
+        relit = runner.relit_panorama(sun, *light) if self.relit and light is not None else None
         for w in self.writers:
             w.frame(row, sun, codes if isinstance(w, LayerExport) else relit)
 
@@ -440,6 +452,6 @@ def check_formats(text: str) -> list[str]:
 
 
 __all__ = ["FORMAT", "FORMATS", "CONVENTIONS", "to_y_up", "project_sh9", "irradiance_sh9", "enu_to_y_up_sh",
-           "sky_sh9", "panorama_sh9", "row_light", "frame_record", "JsonExport", "LayerExport", "Exporter", "export_all", "export_sequence", "lux_per_unit", "layers_path",
+           "sky_sh9", "panorama_sh9", "row_light", "frame_record", "JsonExport", "LayerExport", "Exporter", "frame_light", "export_all", "export_sequence", "lux_per_unit", "layers_path",
            "LAYER_CHANNELS", "check_formats", "site_face_albedo",
            "ObjectPart", "object_parts", "photometry", "units_record", "LUMA", "FILAMENT_FACTORS", "CONDON_SHORTLEY"]

@@ -94,9 +94,9 @@ def _mesh_node(g, gl, buf: _Buffer, name: str, vertices: NDArray, faces: NDArray
     return len(g.nodes) - 1
 
 
-def export_gltf(runner, rows: list[dict[str, Any]], out: Path) -> Path:
+def export_gltf(runner, rows: list[dict[str, Any]], out: Path, photo: dict[str, Any] | None = None) -> Path:
     """``DIR/scene.glb`` for ``runner``'s scene and the estimate ``rows``."""
-    from .export import lux_per_unit, object_parts, photometry, row_light, site_face_albedo, to_y_up, units_record
+    from .export import frame_light, lux_per_unit, object_parts, site_face_albedo, to_y_up, units_record
     from .export_usd import sun_orientation
     from .pipeline import frame_suns
 
@@ -110,9 +110,7 @@ def export_gltf(runner, rows: list[dict[str, Any]], out: Path) -> Path:
     for part in object_parts(runner.placed):
         roots.append(_mesh_node(g, gl, buf, f"Object_{part.index}", part.vertices, part.faces, part.face_albedo,
                                 part.roughness, part.metallic, part.normals))
-    keys = [(int(r["frame"]),) + row_light(r) for r in rows]
-    photo = photometry(scene)
-    keys = [(i, pa, pd) for i, pa, pd in keys if np.all(np.isfinite(pd))]
+    keys = [(int(r["frame"]),) + light for r in rows if (light := frame_light(r)) is not None]
     times = np.array([float(i) for i, _, _ in keys], np.float32)
     quats = np.array([_xyzw(sun_orientation(to_y_up(suns[i]))) for i, _, _ in keys], np.float32)
     peaks = np.array([max(float(pd.max()), 1e-12) for _, _, pd in keys], np.float32)
@@ -154,15 +152,15 @@ class GltfExport:
     """:func:`export_gltf` as :func:`sunlit.export.export_all` drives a format: it needs the rows only,
     so :meth:`frame` has nothing to do and :meth:`close` writes the file."""
 
-    def __init__(self, runner, out: Path):
+    def __init__(self, runner, out: Path, photo: dict[str, Any] | None):
         _gltf()                                          # a missing pygltflib is an error before any work
-        self.runner, self.out = runner, Path(out)
+        self.runner, self.out, self.photo = runner, Path(out), photo
 
     def frame(self, row: dict[str, Any], sun: NDArray, relit: NDArray | None) -> None:
         pass
 
     def close(self, rows: list[dict[str, Any]]) -> str:
-        return f"wrote {export_gltf(self.runner, rows, self.out)} (KHR_lights_punctual sun, animated)"
+        return f"wrote {export_gltf(self.runner, rows, self.out, self.photo)} (KHR_lights_punctual sun, animated)"
 
 
 def _xyzw(wxyz: tuple[float, float, float, float]) -> tuple[float, float, float, float]:

@@ -184,8 +184,8 @@ class UsdExport:
     (:func:`sunlit.export.export_all` drives it): :meth:`frame` authors the frame's time samples and
     writes its dome textures, :meth:`close` the dome's variants, the meshes, the camera and the file."""
 
-    def __init__(self, runner, out: Path):
-        from .export import photometry, units_record
+    def __init__(self, runner, out: Path, photo: dict[str, Any] | None):
+        from .export import units_record
 
         self.pxr = _pxr()
         Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt = self.pxr
@@ -194,7 +194,7 @@ class UsdExport:
         self.stage = stage = Usd.Stage.CreateInMemory()
         UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
         UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-        self.photo = photometry(runner.scene)
+        self.photo = photo
         layer_data = {"sunlit:units": units_record(self.photo)["light"]}
         if self.photo is not None:
             layer_data["sunlit:photometric_source"] = self.photo["source"]
@@ -211,14 +211,15 @@ class UsdExport:
         self.textures: list[tuple[int, dict[str, str]]] = []
 
     def frame(self, row: dict[str, Any], sun: NDArray, relit: NDArray | None) -> None:
-        from .export import LUMA, lux_per_unit, row_light
+        from .export import LUMA, frame_light, lux_per_unit
 
         Gf, Sdf, Usd = self.pxr[:3]
         i = int(row["frame"])
-        pa, pd = row_light(row)
         self.orient.Set(Gf.Quatf(*sun_orientation(sun)), Usd.TimeCode(i))
-        if relit is None:                                      # no light this frame
+        light = frame_light(row)
+        if relit is None or light is None:                     # no light this frame
             return
+        pa, pd = light
         peak = float(max(pd.max(), 1e-12))
         self.intensity.Set(peak, Usd.TimeCode(i))
         self.colour.Set(Gf.Vec3f(*(pd / peak).tolist()), Usd.TimeCode(i))
@@ -257,10 +258,13 @@ class UsdExport:
         frames = [int(r["frame"]) for r in rows]
         self.stage.SetStartTimeCode(min(frames, default=0))
         self.stage.SetEndTimeCode(max(frames, default=0))
-        if self.textures:                                      # the first frame's light is also the default
+        if frames:                                             # the first frame's sun is also the default
+            self.orient.Set(self.orient.Get(min(frames)))
+        if self.textures:                                      # and the first lit frame's light
             first = min(i for i, _ in self.textures)
-            self.intensity.Set(self.intensity.Get(first))
-            self.colour.Set(self.colour.Get(first))
+            for attr in (self.intensity, self.colour, self.lux):
+                if attr is not None:
+                    attr.Set(attr.Get(first))
         self._dome()
         _geometry((Gf, Sdf, UsdGeom, UsdShade, Vt), self.stage, self.runner)
         path = self.out / "scene.usda"

@@ -338,21 +338,33 @@ def _record_shift(rec: FrameEstimate, reg: Registration | None) -> None:
 
 
 def _resume_rows(scene: Scene, out_dir: Path) -> list[dict]:
-    """Rows already in ``out_dir/estimates.jsonl`` that a resumed run keeps.
+    """Rows already in ``out_dir/estimates.jsonl`` that a resumed run keeps (:func:`scene_rows`)."""
+    return scene_rows(scene, out_dir, "--resume", keep_extra=True)
+
+
+def scene_rows(scene: Scene, out_dir: Path, flag: str, *, keep_extra: bool = False) -> list[dict]:
+    """The rows of ``out_dir/estimates.jsonl``, checked to be this scene's frames.
 
     Raises
     ------
     InputError
-        When the rows are not this scene's frames (another scene's output folder): a frame
-        whose time differs from this scene's frame of the same index.
+        Naming ``flag``, when they are not (another scene's output folder): a frame whose time differs
+        from this scene's frame of the same index, or (unless ``keep_extra``: a resumed run drops them)
+        a frame past the scene's last.
     """
     frames = scene.frames.frames
-    rows = [r for r in read_estimates(out_dir) if r["frame"] < len(frames)]
+    rows = read_estimates(out_dir)
+    where = out_dir / "estimates.jsonl"
+    extra = [r for r in rows if not 0 <= int(r["frame"]) < len(frames)]
+    if extra and not keep_extra:
+        raise InputError(where, flag, f"holds frame {int(extra[0]['frame'])}, this scene has {len(frames)} frames: "
+                         "give the folder of a run of this scene")
+    rows = [r for r in rows if 0 <= int(r["frame"]) < len(frames)]
     for r in rows:
         here = frames[int(r["frame"])].time.isoformat()
         if r.get("time") != here:
-            raise InputError(out_dir / "estimates.jsonl", "--resume", f"holds another sequence's estimates "
-                             f"(frame {r['frame']} at {r.get('time')}, this scene's at {here}): give another --out")
+            raise InputError(where, flag, f"holds another sequence's estimates (frame {r['frame']} at "
+                             f"{r.get('time')}, this scene's at {here})")
     return rows
 
 
@@ -439,8 +451,9 @@ def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: b
     in ``estimates.jsonl`` keep their estimates (their composites are redone
     from them, not re-estimated) and the estimator continues from the last.
     An interrupted run (Ctrl-C) still closes a valid MP4 of the frames done. ``on_frame(row, codes)``
-    is called for each frame once it is estimated, while the runner's sun state is that frame's
-    (``sunlit export`` writes its formats so, without a second pass).
+    is called for each frame once it is estimated, its sun state current unless the frame was
+    unreadable (``sunlit export`` writes its formats so, without a second pass; it does no sun work
+    for an unreadable frame, which would move the tracker the estimator reads).
     """
     out_dir = output_folder(out_dir)
     albedo = load_albedo_override(scene, albedo_path) if albedo_path else None   # bad input first

@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from ..conventions import vector_to_azimuth_elevation
 from ..io.atomic import write_text
+from ..validate import InputError
 from .samples import Samples
 
 SPEC_COLUMNS = ["frame", "time", "sun_azimuth_deg", "sun_elevation_deg", "ambient_r", "ambient_g", "ambient_b",
@@ -144,6 +145,6 @@ def read_estimates(out_dir: Path) -> list[dict]:
         except json.JSONDecodeError:
             if n == len(lines) - 1:          # a last line cut short (the run was killed while writing it)
                 break
-            raise
+            raise InputError(Path(out_dir) / "estimates.jsonl", f"line {n + 1}", "is not JSON (a damaged file?)") from None
         rows.append({k: (np.nan if v is None and k not in ("advice",) else v) for k, v in r.items()})
     return rows

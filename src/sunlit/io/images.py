@@ -101,13 +101,16 @@ def _read_exr(path: Path) -> NDArray[np.float32]:
 
 
 def read_exr_channels(path: str | Path) -> dict[str, NDArray[np.float32]]:
-    """Every channel of an EXR by name, float32 (H, W), over all its parts (a multi-part file, such as
-    Blender's multilayer render, names each pass's channels ``Layer.Pass.R`` and so on)."""
+    """Every channel of an EXR by name, float32 (H, W). A multi-part file's channels are named
+    ``PART.CHANNEL`` unless they already start with their part's name (as Blender's multilayer render
+    writes them: ``ViewLayer.Combined.R`` in the part ``ViewLayer.Combined``)."""
     out: dict[str, NDArray[np.float32]] = {}
     with OpenEXR.File(str(path), separate_channels=True) as exr:
+        many = len(exr.parts) > 1
         for part in exr.parts:
+            prefix = f"{part.name()}." if many else ""
             for n, c in part.channels.items():
-                out[n if n not in out else f"{part.name()}.{n}"] = np.asarray(c.pixels, dtype=np.float32)
+                out[n if n.startswith(prefix) else prefix + n] = np.asarray(c.pixels, dtype=np.float32)
     return out
 
 
