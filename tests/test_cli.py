@@ -1,6 +1,7 @@
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from sunlit.cli import build_parser, main
@@ -70,6 +71,29 @@ def test_bench_estimate_and_run_smoke(tmp_path):
     assert e["derivation_samples_used_median"] >= 0.9 * e["derivation_samples"]
     assert r["frames"]["sun_move"] >= 3 and r["frames"]["sun_move_new_basis"] >= 2
     assert r["medians"]["sun_move_new_basis_ms"] > 0 and r["sun_move_mean_over_a_basis_ms"] > 0
+
+
+def test_bench_export_smoke_and_sizes(tmp_path):
+    # bench export on a tiny courtyard: the harness runs both commands and records the ratio (no speed asserted);
+    # bench run --size crops the 4:3 frames with the same camera (a model point moves by the crop's offset only)
+    import json
+
+    from sunlit.bench import _courtyard_at
+    from sunlit.conventions import project
+    from sunlit.scene import load_scene
+
+    out = tmp_path / "export.json"
+    assert main(["bench", "export", "--small", "--repeats", "1", "--out", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["export_over_run"] > 0 and len(record["seconds"]["export_s"]) == 1
+    cropped = load_scene(_courtyard_at(tmp_path / "c", 320, 64, 180)).camera.camera
+    full = load_scene(_courtyard_at(tmp_path / "f", 320, 64)).camera.camera
+    points = np.array([[3.0, 10.0, 1.0], [-3.0, 5.0, 7.0], [8.0, 0.0, 2.0]])
+    (u1, v1), (u0, v0) = project(cropped, points)[:2], project(full, points)[:2]
+    np.testing.assert_allclose(u1, u0, atol=1e-9)
+    np.testing.assert_allclose(v1, v0 - 30.0, atol=1e-9)
+    for bad in ("19x20", "1920", "axb"):
+        assert main(["bench", "run", "--size", bad]) == 2
 
 
 def test_out_naming_a_file_is_exit_2_before_any_work(bundle_copy, tmp_path, capsys):

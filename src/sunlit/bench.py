@@ -321,18 +321,27 @@ def bench_estimate(*, repeats: int = 3, out: Path | None = None, small: bool = F
     return 0
 
 
-def _courtyard_at(folder: Path, width: int, pano_height: int) -> Path:
-    """A copy of the bundled courtyard with its frames, camera and panorama resampled to the given size."""
+def _courtyard_at(folder: Path, width: int, pano_height: int, height: int | None = None) -> Path:
+    """A copy of the bundled courtyard with its frames, camera and panorama resampled to the given size.
+
+    The frames are scaled to ``width`` at the courtyard's 4:3; another ``height`` (16:9, say) is a centred
+    crop of that, with the camera given as the same focal length and a centred principal point, so the
+    model still lines up with the frames."""
     import cv2   # heavy: imported where used (ARCHITECTURE.md)
 
     src = bundled_scene()
     shutil.copytree(src, folder, ignore=shutil.ignore_patterns(".sunlit", "truth"))
-    height = width * 3 // 4
+    full = width * 3 // 4
+    height = full if height is None else height
+    if not 0 < height <= full:
+        raise ValueError(f"height {height}: at most {full} (a crop of the courtyard's 4:3 at width {width})")
+    top = (full - height) // 2
     for f in sorted((folder / "frames").glob("*.png")):
-        codes = read_ldr_codes(f)
-        write_png(f, np.rint(cv2.resize(codes, (width, height), interpolation=cv2.INTER_LINEAR) * 255).astype(np.uint8))
+        codes = cv2.resize(read_ldr_codes(f), (width, full), interpolation=cv2.INTER_LINEAR)[top:top + height]
+        write_png(f, np.rint(codes * 255).astype(np.uint8))
     mask = read_mask(folder / "camera_diffuse.png").astype(np.float32)
-    write_png(folder / "camera_diffuse.png", cv2.resize(mask, (width, height), interpolation=cv2.INTER_NEAREST))
+    write_png(folder / "camera_diffuse.png",
+              cv2.resize(mask, (width, full), interpolation=cv2.INTER_NEAREST)[top:top + height])
     pano = read_hdr(folder / "envmap.exr")
     write_exr(folder / "envmap.exr", cv2.resize(pano, (2 * pano_height, pano_height), interpolation=cv2.INTER_LINEAR))
     emask = read_mask(folder / "envmap_diffuse.png").astype(np.float32)
@@ -340,6 +349,10 @@ def _courtyard_at(folder: Path, width: int, pano_height: int) -> Path:
                                                         interpolation=cv2.INTER_NEAREST))
     toml = (folder / "scene.toml").read_text()
     toml = toml.replace("width = 320", f"width = {width}").replace("height = 240", f"height = {height}")
+    if height != full:                       # the same camera, cropped: its focal length and a centred centre
+        fov = float(load_scene(src).raw["camera"]["fov_deg"])
+        fx = float(width / 2 / np.tan(np.radians(fov) / 2))
+        toml = toml.replace(f"fov_deg = {fov}", f"fx = {fx!r}\nfy = {fx!r}\ncx = {width / 2!r}\ncy = {height / 2!r}")
     toml = "\n".join(line for line in toml.splitlines() if not line.startswith("[truth]") and "truth.json" not in line)
     (folder / "scene.toml").write_text(toml + "\n")
     return folder
@@ -445,7 +458,7 @@ def _print_run(med: dict[str, float], counts: dict[str, int], cam, pano_h: int, 
 
 
 def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
-              path_tracer: bool = True) -> int:
+              path_tracer: bool = True, size: tuple[int, int] | None = None) -> int:
     """The per-frame loop of ``sunlit run``: estimate, probe update, shading, compositing.
 
     On the bundled courtyard resampled to 640x480 (panorama 1024x512) with its
@@ -455,12 +468,16 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
     after it) and frames with a
     sun-move update are reported apart; re-lighting the panorama for display;
     and, as the comparison, the path tracer's time for the same frame at the
-    same resolution (the fixture renderer, Mitsuba 3, 256 samples per pixel).
+    same resolution (the fixture renderer, Mitsuba 3, 256 samples per pixel). ``size``: another frame
+    size (``sunlit bench run --size 1920x1080``; not 4:3, a centred crop of the 4:3 frames).
     """
     width, pano_h = (160, 64) if small else (640, 512)
+    height = None
+    if size is not None:
+        width, height = size
     n_frames = 8 if small else max(20, 10 * repeats)
     with tempfile.TemporaryDirectory(prefix="sunlit-bench-run-") as tmp:
-        folder = _courtyard_at(Path(tmp) / "courtyard", width, pano_h)
+        folder = _courtyard_at(Path(tmp) / "courtyard", width, pano_h, height)
         scene = load_scene(folder)
         cam = scene.camera.camera
         print(f"benchmark: courtyard at {cam.width}x{cam.height}, panorama {2 * pano_h}x{pano_h}, "

@@ -142,10 +142,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _size(text: str) -> tuple[int, int]:
+    """``--size WxH``: a width and a height that crops the courtyard's 4:3 at that width (exit 2 otherwise)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(None, "--size", f"expected WIDTHxHEIGHT, e.g. 1920x1080, got {text!r}") from None
+    if not (16 <= w <= 8192 and 0 < h <= w * 3 // 4):
+        raise InputError(None, "--size", f"{w}x{h}: width 16..8192 and a height of at most 3/4 of it")
+    return w, h
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.stage == "run":
         return bench_run(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small,
-                         path_tracer=not args.no_path_tracer)
+                         path_tracer=not args.no_path_tracer, size=_size(args.size) if args.size else None)
     bench = {"prepare": bench_prepare, "estimate": bench_estimate, "export": bench_export}[args.stage]
     return bench(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small)
 
@@ -380,6 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
     sb.add_argument("--out", metavar="FILE", help="write the results as JSON")
     sb.add_argument("--small", action="store_true", help="a quick, small configuration (for smoke tests)")
     sb.add_argument("--no-path-tracer", action="store_true", help="bench run: skip the Mitsuba comparison")
+    sb.add_argument("--size", metavar="WxH", help="bench run: the frame size (default 640x480; another aspect is a "
+                    "centred crop of the courtyard's 4:3 frames at width W)")
     sb.set_defaults(func=cmd_bench)
     return p
 

@@ -355,16 +355,17 @@ def scene_rows(scene: Scene, out_dir: Path, flag: str, *, keep_extra: bool = Fal
     frames = scene.frames.frames
     rows = read_estimates(out_dir)
     where = out_dir / "estimates.jsonl"
+    advice = "give another --out" if flag == "--resume" else "give the folder of a run of this scene"
     extra = [r for r in rows if not 0 <= int(r["frame"]) < len(frames)]
     if extra and not keep_extra:
         raise InputError(where, flag, f"holds frame {int(extra[0]['frame'])}, this scene has {len(frames)} frames: "
-                         "give the folder of a run of this scene")
+                         + advice)
     rows = [r for r in rows if 0 <= int(r["frame"]) < len(frames)]
     for r in rows:
         here = frames[int(r["frame"])].time.isoformat()
         if r.get("time") != here:
             raise InputError(where, flag, f"holds another sequence's estimates (frame {r['frame']} at "
-                             f"{r.get('time')}, this scene's at {here})")
+                             f"{r.get('time')}, this scene's at {here}): {advice}")
     return rows
 
 

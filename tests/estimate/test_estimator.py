@@ -10,6 +10,7 @@ import pytest
 from sunlit.estimate import COLUMNS, SPEC_COLUMNS, Estimator, FrameEstimate
 from sunlit.estimate.estimator import deviation
 from sunlit.scene import EstimationOptions
+from sunlit.validate import InputError
 
 
 def _estimator(synthetic, **options):
@@ -104,7 +105,7 @@ def test_estimates_file_with_a_last_line_cut_short_reads_the_rest(tmp_path):
     rows = read_estimates(tmp_path)
     assert len(rows) == 1 and rows[0]["frame"] == 0 and np.isnan(rows[0]["residual"])
     (tmp_path / "estimates.jsonl").write_text('{"frame": 1, "ti\n' + json.dumps(good) + "\n")
-    with pytest.raises(json.JSONDecodeError):                 # a damaged row in the middle is not skipped
+    with pytest.raises(InputError, match="line 1"):             # a damaged row in the middle is not skipped
         read_estimates(tmp_path)
 
 
