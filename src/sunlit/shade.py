@@ -429,8 +429,10 @@ class Compositor:
             effect = np.abs((amb + ref * dirc) / (amb0 + ref * dir0) - 1.0).max(axis=1)
         keep = ~(effect <= PRUNE_EFFECT)
         self.affected = affected[keep]
-        self.num = LinearLight(amb[keep], dirc[keep])
-        self.den = LinearLight(amb0[keep], dir0[keep])
+        f32 = np.float32         # per frame these are read once per touched pixel: half the bytes of float64
+        self.num = LinearLight(amb[keep].astype(f32), dirc[keep].astype(f32))
+        self.den = LinearLight(amb0[keep].astype(f32), dir0[keep].astype(f32))
+        self.object_light = LinearLight(self.object_light.ambient.astype(f32), self.object_light.direct.astype(f32))
         self.touched = _union(self.affected, self.object_pixels, len(self.surface))
         self._ia = np.searchsorted(self.touched, self.affected)
         self._io = np.searchsorted(self.touched, self.object_pixels)
@@ -481,9 +483,9 @@ class Compositor:
                      tone_curve: ToneCurve) -> tuple[NDArray, NDArray, NDArray]:
         """Per touched pixel, the plate's linear value and its ratio-rule scale, and per object pixel the
         objects' light, premultiplied by their coverage (linear)."""
-        pa, pd = np.asarray(ambient, np.float64), np.asarray(direct, np.float64)
-        linear = tone_curve.decode(codes.reshape(-1, 3)[self.touched]).astype(np.float64)
-        scale = np.ones((len(self.touched), 3))
+        pa, pd = np.asarray(ambient, np.float32), np.asarray(direct, np.float32)
+        linear = tone_curve.decode(codes.reshape(-1, 3)[self.touched]).astype(np.float32, copy=False)
+        scale = np.ones((len(self.touched), 3), np.float32)
         num = self.num.at(pa, pd)
         den = self.den.at(pa, pd)
         with np.errstate(divide="ignore", invalid="ignore"):
