@@ -211,15 +211,33 @@ def frame_record(row: dict[str, Any], sun_dir: NDArray, sky: NDArray, panorama: 
     return rec
 
 
+class ExportContext:
+    """What every format of one export shares: the runner, the output folder, and, made once on first
+    use, the photometry (a reference reads its frame) and the site's per-face albedo (a k-d tree query
+    per face point; the USD and the glTF both write it)."""
+
+    def __init__(self, runner, out: Path):
+        self.runner, self.out = runner, Path(out)
+
+    @functools.cached_property
+    def photo(self) -> dict[str, Any] | None:
+        return photometry(self.runner.scene)
+
+    @functools.cached_property
+    def site_albedo(self) -> NDArray[np.float32]:
+        runner = self.runner
+        return site_face_albedo(runner.scene.mesh, runner.prep.nodes, runner.prep.node_albedo)
+
+
 class JsonExport:
     """``OUT/lighting.json``, one frame at a time (:func:`export_all` drives it): :meth:`frame` with the
     runner's sun state already at the frame's sun, :meth:`close` writes the file (atomically)."""
 
-    def __init__(self, runner, out: Path, photo: dict[str, Any] | None):
-        self.runner, self.out = runner, Path(out)
+    def __init__(self, ctx: ExportContext):
+        runner = ctx.runner
+        self.runner, self.out, self.photo = runner, ctx.out, ctx.photo
         scene = runner.scene
         probes = runner.probes
-        self.photo = photo
         self.doc: dict[str, Any] = {
             "format": FORMAT, "scene": str(scene.root), "conventions": CONVENTIONS, "units": units_record(self.photo),
             "site": {"latitude": scene.site.latitude, "longitude": scene.site.longitude,
@@ -286,10 +304,10 @@ class LayerExport:
 
     needs_codes = True
 
-    def __init__(self, runner, out: Path, photo: dict[str, Any] | None = None):
-        if runner.compositor is None:
-            raise InputError(runner.scene.file, "objects", "EXR layers need [[objects]] to composite")
-        self.runner, self.out, self.written = runner, Path(out), 0
+    def __init__(self, ctx: ExportContext):
+        if ctx.runner.compositor is None:
+            raise InputError(ctx.runner.scene.file, "objects", "EXR layers need [[objects]] to composite")
+        self.runner, self.out, self.written = ctx.runner, ctx.out, 0
 
     def frame(self, row: dict[str, Any], sun: NDArray, codes: NDArray | None) -> None:
         from .io.images import write_exr
@@ -322,8 +340,8 @@ class Exporter:
 
         makers = {"json": JsonExport, "exr": LayerExport, "usd": UsdExport, "gltf": GltfExport}
         self.runner = runner
-        photo = photometry(runner.scene)                     # once (a reference reads its frame)
-        self.writers = [makers[f](runner, out, photo) for f in FORMATS if f in formats]
+        ctx = ExportContext(runner, out)
+        self.writers = [makers[f](ctx) for f in FORMATS if f in formats]
         self.needs_codes = any(isinstance(w, LayerExport) for w in self.writers)
         self.relit = any(isinstance(w, (JsonExport, UsdExport)) for w in self.writers)
 
@@ -452,6 +470,6 @@ def check_formats(text: str) -> list[str]:
 
 
 __all__ = ["FORMAT", "FORMATS", "CONVENTIONS", "to_y_up", "project_sh9", "irradiance_sh9", "enu_to_y_up_sh",
-           "sky_sh9", "panorama_sh9", "row_light", "frame_record", "JsonExport", "LayerExport", "Exporter", "frame_light", "export_all", "export_sequence", "lux_per_unit", "layers_path",
+           "sky_sh9", "panorama_sh9", "row_light", "frame_record", "ExportContext", "JsonExport", "LayerExport", "Exporter", "frame_light", "export_all", "export_sequence", "lux_per_unit", "layers_path",
            "LAYER_CHANNELS", "check_formats", "site_face_albedo",
            "ObjectPart", "object_parts", "photometry", "units_record", "LUMA", "FILAMENT_FACTORS", "CONDON_SHORTLEY"]

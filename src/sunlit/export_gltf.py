@@ -66,7 +66,8 @@ def _mesh_node(g, gl, buf: _Buffer, name: str, vertices: NDArray, faces: NDArray
     """A mesh node with a metallic-roughness material: one base colour where the faces share one, else
     the per-face albedo as ``COLOR_0`` (each face given its own three vertices). sunlit's Lambertian
     surfaces are roughness 1 with ``KHR_materials_ior`` 1 (no specular: F0 = 0)."""
-    to_y_up = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+    from .export import to_y_up
+
     face_albedo = np.asarray(face_albedo, np.float32)
     uniform = np.ptp(face_albedo, axis=0).max() < 1e-6
     vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
@@ -75,9 +76,9 @@ def _mesh_node(g, gl, buf: _Buffer, name: str, vertices: NDArray, faces: NDArray
         vertices, normals = vertices[faces.ravel()], None if normals is None else normals[faces.ravel()]
         attributes["COLOR_0"] = buf.add(np.repeat(face_albedo, 3, axis=0), "VEC3", gl.ARRAY_BUFFER)
         faces = np.arange(len(vertices)).reshape(-1, 3)
-    attributes["POSITION"] = buf.add((vertices @ to_y_up.T).astype(np.float32), "VEC3", gl.ARRAY_BUFFER)
+    attributes["POSITION"] = buf.add(to_y_up(vertices).astype(np.float32), "VEC3", gl.ARRAY_BUFFER)
     if normals is not None:
-        n = np.asarray(normals, np.float64) @ to_y_up.T
+        n = to_y_up(normals)
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         attributes["NORMAL"] = buf.add(n.astype(np.float32), "VEC3", gl.ARRAY_BUFFER)
     idx = buf.add(faces.astype(np.uint32).ravel(), "SCALAR", gl.ELEMENT_ARRAY_BUFFER)
@@ -94,19 +95,20 @@ def _mesh_node(g, gl, buf: _Buffer, name: str, vertices: NDArray, faces: NDArray
     return len(g.nodes) - 1
 
 
-def export_gltf(runner, rows: list[dict[str, Any]], out: Path, photo: dict[str, Any] | None = None) -> Path:
-    """``DIR/scene.glb`` for ``runner``'s scene and the estimate ``rows``."""
-    from .export import frame_light, lux_per_unit, object_parts, site_face_albedo, to_y_up, units_record
+def export_gltf(ctx, rows: list[dict[str, Any]]) -> Path:
+    """``CTX.out/scene.glb`` for the scene of an :class:`~sunlit.export.ExportContext` and the estimate
+    ``rows``."""
+    from .export import frame_light, lux_per_unit, object_parts, to_y_up, units_record
     from .export_usd import sun_orientation
     from .pipeline import frame_suns
 
     gl = _gltf()
+    runner, photo = ctx.runner, ctx.photo
     scene = runner.scene
     suns = frame_suns(scene)
     g = gl.GLTF2(asset=gl.Asset(generator="sunlit", version="2.0"), scenes=[gl.Scene(nodes=[])], scene=0)
     buf = _Buffer(g, gl)
-    roots = [_mesh_node(g, gl, buf, "Site", scene.mesh.vertices, scene.mesh.faces,
-                        site_face_albedo(scene.mesh, runner.prep.nodes, runner.prep.node_albedo))]
+    roots = [_mesh_node(g, gl, buf, "Site", scene.mesh.vertices, scene.mesh.faces, ctx.site_albedo)]
     for part in object_parts(runner.placed):
         roots.append(_mesh_node(g, gl, buf, f"Object_{part.index}", part.vertices, part.faces, part.face_albedo,
                                 part.roughness, part.metallic, part.normals))
@@ -142,25 +144,25 @@ def export_gltf(runner, rows: list[dict[str, Any]], out: Path, photo: dict[str, 
     g.scenes[0].nodes = roots
     g.buffers.append(gl.Buffer(byteLength=len(buf.data)))
     g.set_binary_blob(bytes(buf.data))
-    path = Path(out) / "scene.glb"
+    path = ctx.out / "scene.glb"
     with atomic_path(path) as tmp:
         g.save_binary(str(tmp))
     return path
 
 
 class GltfExport:
-    """:func:`export_gltf` as :func:`sunlit.export.export_all` drives a format: it needs the rows only,
+    """:func:`export_gltf` as :class:`sunlit.export.Exporter` drives a format: it needs the rows only,
     so :meth:`frame` has nothing to do and :meth:`close` writes the file."""
 
-    def __init__(self, runner, out: Path, photo: dict[str, Any] | None):
+    def __init__(self, ctx):
         _gltf()                                          # a missing pygltflib is an error before any work
-        self.runner, self.out, self.photo = runner, Path(out), photo
+        self.ctx = ctx
 
     def frame(self, row: dict[str, Any], sun: NDArray, relit: NDArray | None) -> None:
         pass
 
     def close(self, rows: list[dict[str, Any]]) -> str:
-        return f"wrote {export_gltf(self.runner, rows, self.out, self.photo)} (KHR_lights_punctual sun, animated)"
+        return f"wrote {export_gltf(self.ctx, rows)} (KHR_lights_punctual sun, animated)"
 
 
 def _xyzw(wxyz: tuple[float, float, float, float]) -> tuple[float, float, float, float]:

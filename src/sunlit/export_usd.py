@@ -30,7 +30,6 @@ usd-core (``pxr``) writes it; it is imported only here.
 from __future__ import annotations
 
 import functools
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -71,25 +70,23 @@ def dome_rotation(heading_deg: float) -> NDArray[np.float64]:
 
 @functools.cache
 def _sky_lookup(height: int, heading_deg: float) -> tuple[NDArray, NDArray[np.bool_]]:
-    """For a (height, 2 height) panorama: each pixel's fractional (row, column) in the sky-bin grid
-    (columns padded by one on each side) and whether it looks above the horizon."""
+    """For a (height, 2 height) panorama: each pixel's fractional (row, column) in the sky-bin grid,
+    measured from bin centres (columns padded by one on each side), and whether it looks above the
+    horizon."""
     from .conventions import equirect_directions
-    from .transfer import SKY_BINS_COLS, SKY_BINS_ROWS
+    from .transfer import sky_bin_coordinates
 
     d = equirect_directions(height, heading_deg).reshape(-1, 3)
-    theta = np.arccos(np.clip(d[:, 2], -1.0, 1.0))
-    az = np.arctan2(d[:, 0], d[:, 1])
-    row = theta * (SKY_BINS_ROWS / np.pi) - 0.5
-    col = ((az / (2 * np.pi)) + 0.5) * SKY_BINS_COLS - 0.5 + 1.0
-    return np.stack([row, col]), d[:, 2] > 0
+    row, col = sky_bin_coordinates(d)
+    return np.stack([row - 0.5, col - 0.5 + 1.0]), d[:, 2] > 0
 
 
 def sky_panorama(sky: NDArray, ambient: NDArray, relit: NDArray, heading_deg: float) -> NDArray[np.float32]:
     """The ``sky`` dome: above the horizon the sky alone (``SunState.sky``, radiance per unit ``Pa`` per
     upper bin, times ``Pa``, bilinear between bin centres), below it the re-lit panorama ``relit``. With the
     site's meshes in the stage this is the dome a path tracer wants: the buildings the capture point saw
-    are geometry there, not texture (Blender's statue came out 1-4 % dark and blue-poor under the
-    ``panorama`` dome, matched to 0.3 % under this one)."""
+    are geometry there, not texture (Blender's statue came out 0-4 % dark and blue-poor under the
+    ``panorama`` dome, and at a median ratio of 1.00 per channel under this one)."""
     from scipy.ndimage import map_coordinates
 
     from .transfer import SKY_BINS_COLS, SKY_BINS_ROWS, upper_bins
@@ -181,20 +178,21 @@ DOME_VARIANTS = ("panorama", "sky")
 
 class UsdExport:
     """``DIR/scene.usda`` (and ``DIR/dome/NNNN.exr``, ``NNNN_sky.exr``), one frame at a time
-    (:func:`sunlit.export.export_all` drives it): :meth:`frame` authors the frame's time samples and
+    (:class:`sunlit.export.Exporter` drives it, with its :class:`~sunlit.export.ExportContext`): :meth:`frame` authors the frame's time samples and
     writes its dome textures, :meth:`close` the dome's variants, the meshes, the camera and the file."""
 
-    def __init__(self, runner, out: Path, photo: dict[str, Any] | None):
+    def __init__(self, ctx):
         from .export import units_record
 
         self.pxr = _pxr()
         Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt = self.pxr
-        self.runner, self.out = runner, Path(out)
+        self.ctx = ctx
+        self.runner, self.out = ctx.runner, ctx.out
         (self.out / "dome").mkdir(parents=True, exist_ok=True)
         self.stage = stage = Usd.Stage.CreateInMemory()
         UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
         UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-        self.photo = photo
+        self.photo = ctx.photo
         layer_data = {"sunlit:units": units_record(self.photo)["light"]}
         if self.photo is not None:
             layer_data["sunlit:photometric_source"] = self.photo["source"]
@@ -266,20 +264,20 @@ class UsdExport:
                 if attr is not None:
                     attr.Set(attr.Get(first))
         self._dome()
-        _geometry((Gf, Sdf, UsdGeom, UsdShade, Vt), self.stage, self.runner)
+        _geometry((Gf, Sdf, UsdGeom, UsdShade, Vt), self.stage, self.runner, self.ctx.site_albedo)
         path = self.out / "scene.usda"
         with atomic_path(path) as tmp:
             self.stage.GetRootLayer().Export(str(tmp))
         return f"wrote {path} (DistantLight, DomeLight textures in {self.out / 'dome'})"
 
 
-def _geometry(pxr, stage, runner) -> None:
-    """``/World/Site``, ``/World/Objects/*`` with their materials (``/World/Looks``), ``/World/Camera``."""
-    from .export import object_parts, site_face_albedo
+def _geometry(pxr, stage, runner, site_albedo: NDArray) -> None:
+    """``/World/Site`` (with its per-face albedo), ``/World/Objects/*`` with their materials
+    (``/World/Looks``), ``/World/Camera``."""
+    from .export import object_parts
 
     Gf, Sdf, UsdGeom, UsdShade, Vt = pxr
     scene = runner.scene
-    site_albedo = site_face_albedo(scene.mesh, runner.prep.nodes, runner.prep.node_albedo)
     site = _mesh(stage, UsdGeom, Vt, "/World/Site", scene.mesh.vertices, scene.mesh.faces, site_albedo)
     _bind(UsdShade, site, _material(stage, Sdf, UsdShade, Gf, "/World/Looks/Site", site_albedo, None, 0.0))
     for part in object_parts(runner.placed):

@@ -41,8 +41,9 @@ SKY_BINS_COLS = 2 * SKY_BINS_ROWS   # an equirect grid (SPEC §3, heading 0)
 # ---------------------------------------------------------------- sky bins
 
 
-def sky_bin_index(directions: NDArray) -> NDArray[np.int64]:
-    """Bin of each world direction, (N,) int64 in ``[0, rows*cols)``.
+def sky_bin_coordinates(directions: NDArray) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Each world direction's place in the sky-bin grid, in bins: (row, column), (N,) each, bin ``r``'s
+    rows in ``[r, r + 1)`` and bin ``c``'s columns in ``[c, c + 1)`` (columns in ``[0, cols]``).
 
     Bins are an equirect grid with heading 0: row ``r`` spans polar angles
     ``[r, r+1) * pi/rows`` from the zenith, column ``c`` spans azimuths
@@ -51,8 +52,14 @@ def sky_bin_index(directions: NDArray) -> NDArray[np.int64]:
     d = np.asarray(directions)
     theta = np.arccos(np.clip(d[:, 2], -1.0, 1.0))
     az = np.arctan2(d[:, 0], d[:, 1])
-    row = np.minimum((theta * (SKY_BINS_ROWS / np.pi)).astype(np.int64), SKY_BINS_ROWS - 1)
-    col = (((az / (2 * np.pi)) + 0.5) * SKY_BINS_COLS).astype(np.int64) % SKY_BINS_COLS
+    return theta * (SKY_BINS_ROWS / np.pi), ((az / (2 * np.pi)) + 0.5) * SKY_BINS_COLS
+
+
+def sky_bin_index(directions: NDArray) -> NDArray[np.int64]:
+    """Bin of each world direction, (N,) int64 in ``[0, rows*cols)`` (:func:`sky_bin_coordinates`)."""
+    row_f, col_f = sky_bin_coordinates(directions)
+    row = np.minimum(row_f.astype(np.int64), SKY_BINS_ROWS - 1)
+    col = col_f.astype(np.int64) % SKY_BINS_COLS
     return row * SKY_BINS_COLS + col
 
 
