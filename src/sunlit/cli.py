@@ -21,6 +21,8 @@ from .export import check_formats, export_sequence
 from .hdr import make_hdr, parse_exposures
 from .evaluate import run_eval, summary_lines
 from .init import init_bundle
+from .io.stream import Backoff
+from .live import live_options, run_live
 from .linalg import single_threaded_blas
 from .options import CompositeOptions, EstimationOptions, add_cli_flags, apply_cli_flags
 from .pipeline import output_folder, run_estimate, run_run, scene_rows
@@ -98,6 +100,8 @@ def _with_composite_flags(scene: Scene, args: argparse.Namespace) -> Scene:
 
 def cmd_run(args: argparse.Namespace) -> int:
     scene = _with_composite_flags(load_scene(args.scene), args)
+    if args.live:
+        return _run_live(scene, args)
     out = output_folder(args.out)
     if not scene.objects:
         print("sunlit run: the scene has no [[objects]]: the composite is the input sequence", file=sys.stderr)
@@ -108,6 +112,30 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"  {out / 'composite.mp4'}")
     if args.save_frames:
         print(f"  {out / 'composite'}/NNNN.png")
+    return 0
+
+
+def _run_live(scene: Scene, args: argparse.Namespace) -> int:
+    """``sunlit run --live URL``: the stream's frames as they come (SPEC §15)."""
+    if args.save_frames:
+        raise InputError(None, "--save-frames", "is for a bundle's frames; a live run writes DIR/segments/ and "
+                         "DIR/latest.jpg")
+    opts = live_options(scene, clock=args.clock, start=args.start, speed=args.speed, duration=args.duration,
+                        segment_seconds=args.segment_seconds, resume=args.resume,
+                        backoff=Backoff(give_up=args.give_up))
+    out = output_folder(args.out)
+    try:
+        stats = run_live(scene, out, args.live, opts, cache_dir=Path(args.cache) if args.cache else None,
+                         estimation=_estimation_options(scene, args), progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"stopped; the frames done are in {out / 'estimates.csv'} and {out / 'segments'}", file=sys.stderr)
+        return 0
+    lat = stats.latency_ms or {}
+    print(f"live: {stats.frames} frames in {stats.seconds:.1f} s ({stats.fps:.1f} frames/s), {stats.dropped} "
+          f"dropped, {stats.connections} connection(s), {stats.sun_moves} sun moves; latency p50 {lat.get('p50')} "
+          f"ms, p99 {lat.get('p99')} ms")
+    for name in ("estimates.csv", "estimates.jsonl", "segments.csv", "latest.jpg", "live.json"):
+        print(f"  {out / name}")
     return 0
 
 
@@ -325,6 +353,23 @@ def _add_init(sub: argparse._SubParsersAction) -> None:
     si.set_defaults(func=cmd_init)
 
 
+def _add_live_flags(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--live", metavar="URL", help="read a stream instead of the bundle's frames: anything FFmpeg "
+                   "opens (rtsp://, http://, tcp://, udp://, a device, a file at its own pace); rows are appended as "
+                   "frames come, the composites go to DIR/segments/NNNNNN.mp4 and DIR/latest.jpg")
+    s.add_argument("--clock", default="wall", choices=("wall", "stream"), help="--live: a frame's time is when it "
+                   "arrived (wall), or --start + --speed x its stream time (stream)")
+    s.add_argument("--start", metavar="ISO", help="--live --clock stream: the first frame's time (default the "
+                   "scene's first frame's)")
+    s.add_argument("--speed", type=float, default=1.0, help="--live --clock stream: scene seconds per stream second")
+    s.add_argument("--duration", type=float, metavar="SECONDS", help="--live: stop after this many seconds (exit 0; "
+                   "default: until Ctrl-C or a file's end)")
+    s.add_argument("--segment-seconds", type=float, default=60.0, help="--live: length of each MP4 segment")
+    s.add_argument("--give-up", type=float, default=30.0, metavar="SECONDS", help="--live: a URL that gives no "
+                   "frame for this long from the start is an error (a stream that drops later is reopened until "
+                   "--duration ends)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sunlit", description="Keep an outdoor scene's lighting up to date "
                                 "from a camera and light virtual objects with it.")
@@ -359,6 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("--resume", action="store_true", help="keep the frames already in DIR and go on")
         if name == "run":
             s.add_argument("--save-frames", action="store_true", help="also write DIR/composite/NNNN.png")
+            _add_live_flags(s)
         s.set_defaults(func=func)
     sv = sub.add_parser("view", help="web viewer on localhost: playback, live [estimation] knobs, composite with "
                         "the sample points, re-lit environment map, Pa/Pd plots, 3D scene with a movable object")

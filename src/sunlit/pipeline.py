@@ -9,10 +9,11 @@ stage takes what it needs from it.
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import math
 import sys
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
@@ -21,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .estimate import Estimator, FrameEstimate
+from .estimate.samples import SamplePool
 from .estimate.record import jsonable, read_estimates, write_estimates
 from .geometry import RayCaster
 from .io.frames import FrameReader, FrameSource
@@ -40,7 +42,7 @@ from .validate import InputError
 
 STILLS_FPS = 8.0   # composite.mp4 frame rate for a sequence of stills
 
-__all__ = ["Runner", "SunTracker", "frame_source", "FrameReader", "make_light", "make_estimator",
+__all__ = ["Runner", "StagedSun", "SunTracker", "frame_source", "FrameReader", "make_light", "make_estimator",
            "make_stabilizer", "iter_estimates", "read_estimates", "write_estimates", "run_sequence",
            "run_estimate", "run_run", "sun_at", "frame_suns", "sun_path", "composite_path",
            "replace_camera_flags", "load_albedo_override", "stabilized"]
@@ -114,6 +116,17 @@ def make_estimator(scene: Scene, prep: Prepared, light: LightModel, *, albedo: N
     cam_albedo = albedo if albedo is not None else prep.camera.albedo
     return Estimator(prep.camera, cam_albedo, scene.camera.diffuse_mask, scene.camera.tone_curve, opts,
                      initial_ratio=light.capture_ratio(), seed=scene.prepare.seed)
+
+
+@dataclass(frozen=True)
+class StagedSun:
+    """A sun move's new state for every stage (:meth:`Runner.stage_sun`): the :class:`SunState`, the
+    estimator's sample pool, and (with objects) the probes and compositor holding it."""
+
+    state: SunState
+    pool: SamplePool
+    probes: Probes | None
+    compositor: Compositor | None
 
 
 class Runner:
@@ -230,6 +243,31 @@ class Runner:
             self.probes.update_sun(state)
             comp.update_sun(state)
         return state
+
+    def stage_sun(self, sun_dir: NDArray) -> StagedSun:
+        """Everything a sun move to ``sun_dir`` changes, built beside the stages in use and not yet
+        theirs (a live run builds it in a thread while frames flow; :meth:`take_sun` swaps it in).
+
+        The estimator's sample pool, the probes and the compositor are shallow copies given the new
+        state: their ``update_sun`` only rebinds attributes, so the ones in use stay as they are."""
+        state = self.light.sun_state(np.asarray(sun_dir, np.float64), nodes=self.sun.nodes)
+        pool = copy.copy(self.estimator.samples)
+        pool.update_sun(state.camera, self.options.penumbra_px)
+        probes = comp = None
+        if self.compositor is not None:
+            probes = copy.copy(self.probes)
+            probes.update_sun(state)
+            comp = copy.copy(self.compositor)
+            comp.probes = probes
+            comp.update_sun(state)
+        return StagedSun(state, pool, probes, comp)
+
+    def take_sun(self, staged: StagedSun) -> None:
+        """Make a :meth:`stage_sun` result the current sun state of every stage (a few assignments)."""
+        self.sun.state = staged.state
+        self.estimator.take_sun(staged.state, staged.pool)
+        if staged.compositor is not None:
+            self.probes, self.compositor = staged.probes, staged.compositor
 
     def process(self, frame: Frame, codes: NDArray | None, sun: NDArray, *, error: str | None = None,
                 reconstruction: bool = True, composite: bool = True) -> tuple[FrameEstimate, NDArray | None]:

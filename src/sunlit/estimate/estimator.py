@@ -132,6 +132,10 @@ class Estimator:
         self.sun = sun
         return True
 
+    def take_sun(self, sun: SunState, pool: SamplePool) -> None:
+        """A sun state whose sample pool was refreshed elsewhere (off the frame path)."""
+        self.samples, self.sun = pool, sun
+
     # ---------------------------------------------------------- per frame
 
     def process(self, codes: NDArray | None, sun: SunState | None, *, exposure_stops: float | None = None,

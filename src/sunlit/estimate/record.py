@@ -135,6 +135,34 @@ def write_estimates(rows: list[dict], out_dir: Path) -> None:
     write_text(out_dir / "estimates.jsonl", "".join(json.dumps(jsonable(r)) + "\n" for r in rows))
 
 
+class LiveRows:
+    """``estimates.csv`` and ``.jsonl`` appended a row at a time (a live run: SPEC §15), each line flushed
+    as it is written, so that a reader sees every frame done and a killed run keeps them."""
+
+    def __init__(self, out_dir: Path, *, append: bool):
+        csv_path = Path(out_dir) / "estimates.csv"
+        header = not (append and csv_path.is_file() and csv_path.stat().st_size > 0)
+        mode = "a" if append else "w"
+        self._jsonl = open(Path(out_dir) / "estimates.jsonl", mode)
+        self._csv_file = open(csv_path, mode, newline="")
+        self._csv = csv.writer(self._csv_file, lineterminator="\n")
+        if header:
+            self._csv.writerow(COLUMNS)
+
+    def write(self, row: dict) -> None:
+        self._jsonl.write(json.dumps(jsonable(row)) + "\n")
+        self._csv.writerow([_fmt(row.get(c)) for c in COLUMNS])
+        self._jsonl.flush()
+        self._csv_file.flush()
+
+    def __enter__(self) -> "LiveRows":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._jsonl.close()
+        self._csv_file.close()
+
+
 def read_estimates(out_dir: Path) -> list[dict]:
     """Rows of ``estimates.jsonl`` (NaN restored where JSON holds null)."""
     rows = []

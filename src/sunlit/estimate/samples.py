@@ -23,6 +23,7 @@ from .solver import design_products, observations
 
 PATCH_NORMAL_COS = 0.995  # a sample patch lies on one flat surface: normals within ~6 degrees
 CODE_LEVEL_SLACK = 1e-3   # code values within this of a multiple of 1/255 (in levels) are 8-bit codes
+RECON_SAMPLES = 16384     # pool samples a frame's reconstruction error is measured over (evenly spread)
 
 SAMPLE_REJECTED = 0   # drawn and examined, then rejected (a mask, Delta or an inconsistent region)
 SAMPLE_DIRECT = 1     # used, in sunlight: carries Pd and Pa
@@ -173,6 +174,8 @@ class SamplePool:
         self.pool = np.nonzero(pool)[0]                       # indices into the surface pixels
         self.pixel_index = np.flatnonzero(self.surface)[self.pool]   # flat image indices
         self.albedo = surf_albedo[self.pool].astype(np.float64)
+        self._recon_idx = np.unique(np.linspace(0, len(self.pool) - 1, min(len(self.pool), RECON_SAMPLES))
+                                    .astype(np.int64)) if len(self.pool) else np.zeros(0, np.int64)
         self.pixel_albedo = albedo[self.surface][self.pool].astype(np.float64)
         # a patch as 27 flat indices (9 pixels x 3 channels) and its channel means as one product
         # (a reduction over the middle axis of (M, 9, 3) costs 15x more)
@@ -249,8 +252,12 @@ class SamplePool:
     def reconstruction_levels(self, codes: NDArray, ambient: NDArray, direct: NDArray,
                               exposure_stops: float | None = None) -> tuple[float, float, int]:
         """Signed mean and std of (reconstruction - frame) in 8-bit levels over the accepted pixels
-        of the whole frame (SPEC §9), for an estimate in the frame's units; and their number."""
-        all_idx = np.arange(len(self))
+        of the whole frame (SPEC §9), for an estimate in the frame's units; and their number.
+
+        Over at most :data:`RECON_SAMPLES` pool samples spread evenly over the pool (raster order, so
+        over the frame): the standard error of the mean is then a few hundredths of a level, and a
+        1080p frame costs milliseconds, not most of a second over its ~1.5 million samples."""
+        all_idx = self._recon_idx
         scale = float(2.0 ** exposure_stops) if exposure_stops is not None else 1.0
         ref = (np.asarray(ambient) / scale, np.asarray(direct) / scale)
         ok = self.accept(codes.reshape(-1, 3), all_idx, scale, reference=ref).ok

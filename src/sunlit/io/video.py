@@ -63,11 +63,35 @@ def iter_video_codes(path: str | Path) -> Iterator[NDArray[np.float32]]:
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         for frame in container.decode(stream):
-            matrix = _tag(frame.colorspace, 1)            # 1 = BT.709
-            rng = int(frame.color_range) if int(frame.color_range or 0) in (1, 2) else 1  # 1 = limited
-            rgb = frame.reformat(format="rgb24", src_colorspace=matrix, src_color_range=rng,
-                                 dst_color_range=2).to_ndarray()
-            yield rgb.astype(np.float32) / np.float32(255.0)
+            yield rgb24(frame).astype(np.float32) / np.float32(255.0)
+
+
+def _exact_scaling() -> int:
+    """swscale's flags for colour conversion without bias: accurate rounding and full chroma
+    interpolation. Its defaults darken every frame by about one 8-bit level per conversion (-1.1, -1.4,
+    -1.2 levels in R, G, B over a courtyard frame's round trip through yuv420p, 0.03 with these): some
+    5 % of ``Pa`` in shadows that sit at ~40 levels."""
+    from av.video.reformatter import Interpolation as sws
+
+    return int(sws.BILINEAR | sws.ACCURATE_RND | sws.FULL_CHR_H_INT | sws.FULL_CHR_H_INP)
+
+
+def rgb24(frame) -> NDArray[np.uint8]:
+    """A decoded video frame as (H, W, 3) uint8 RGB code values, converted with its tagged matrix and
+    range (an untagged one as BT.709, limited range: SPEC §3)."""
+    matrix = _tag(frame.colorspace, 1)            # 1 = BT.709
+    rng = int(frame.color_range) if int(frame.color_range or 0) in (1, 2) else 1  # 1 = limited
+    return frame.reformat(format="rgb24", src_colorspace=matrix, src_color_range=rng, dst_color_range=2,
+                          interpolation=_exact_scaling()).to_ndarray()
+
+
+def yuv420p(img: NDArray[np.uint8]):
+    """(H, W, 3) uint8 RGB as a BT.709 limited-range yuv420p ``av.VideoFrame`` (SPEC §3), converted without
+    bias (:func:`_exact_scaling`)."""
+    import av
+
+    frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+    return frame.reformat(format="yuv420p", dst_colorspace=1, dst_color_range=1, interpolation=_exact_scaling())
 
 
 class _NoFrames(Exception):
@@ -101,7 +125,6 @@ class VideoWriter:
         return self
 
     def write(self, codes: NDArray) -> None:
-        import av
         img = np.asarray(codes)
         if img.dtype != np.uint8:
             img = np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
@@ -116,9 +139,7 @@ class VideoWriter:
             cc.colorspace, cc.color_range = 1, 1
             cc.color_primaries, cc.color_trc = 1, 1
             self._stream = s
-        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img[: self._stream.height, : self._stream.width]),
-                                           format="rgb24")
-        frame = frame.reformat(format="yuv420p", dst_colorspace=1, dst_color_range=1)
+        frame = yuv420p(img[: self._stream.height, : self._stream.width])
         for packet in self._stream.encode(frame):
             self._container.mux(packet)
 

@@ -1,0 +1,323 @@
+"""``sunlit run SCENE --out DIR --live URL`` (SPEC §15): the pipeline on a stream, frame by frame as it comes.
+
+Three threads carry the frames: the reader (:class:`~sunlit.io.stream.LiveSource`), this loop
+(estimate, composite), and the encoder (:class:`~sunlit.io.stream.SegmentWriter`). A fourth,
+:class:`SunAhead`'s, builds the next sun move's state (visibility, bounce terms, probe sets, the
+objects' light and shadows) before it is due, so that no frame waits for a sun move: the sun's path
+is known in advance.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .estimate.record import LiveRows, read_estimates
+from .io.atomic import write_text
+from .io.stream import Backoff, LiveFrame, LiveSource, SegmentWriter
+from .pipeline import Runner, StagedSun, output_folder, sun_at
+from .scene import EstimationOptions, Frame, Scene
+from .validate import InputError
+
+SUN_KNOT_S = 60.0           # the sun's direction is interpolated between pvlib's at this step (s of scene time)
+STATS_EVERY_S = 5.0         # live.json is rewritten this often
+
+
+class LiveClock:
+    """A frame's time (SPEC §15). ``wall``: when it arrived (UTC). ``stream``: ``start + speed * (t - t0)``
+    with ``t`` its stream time and ``t0`` the first frame's; a reconnected stream goes on from the last
+    frame's time plus the wall time between, times ``speed``."""
+
+    def __init__(self, kind: str, start: datetime | None, speed: float = 1.0):
+        self.kind, self.start, self.speed = kind, start, speed
+        self._anchor: tuple[int, float, datetime] | None = None    # connection, its first stream time, its time
+        self._last: tuple[datetime, float] | None = None           # the last frame's time and arrival
+
+    def time(self, frame: LiveFrame) -> datetime:
+        if self.kind == "wall":
+            t = frame.wall
+        else:
+            if self._anchor is None or self._anchor[0] != frame.connection:
+                base = self.start if self._last is None else \
+                    self._last[0] + timedelta(seconds=self.speed * (frame.arrived - self._last[1]))
+                self._anchor = (frame.connection, frame.connection_start if self._last is None
+                                else frame.stream_time, base)
+            _, t0, base = self._anchor
+            t = base + timedelta(seconds=self.speed * (frame.stream_time - t0))
+        self._last = (t, frame.arrived)
+        return t
+
+
+class SunPath:
+    """The sun's direction at any time of the run: SPA (pvlib) at :data:`SUN_KNOT_S` knots, an hour of
+    them at a time, and linear between (the sun's path bends by far less than a millidegree in a minute)."""
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self._hour: datetime | None = None
+        self._knots: NDArray | None = None
+
+    def _ensure(self, t: datetime) -> None:
+        hour = t.astimezone(timezone.utc).replace(minute=0, second=0, microsecond=0)
+        if hour != self._hour:
+            n = int(3600 / SUN_KNOT_S) + 2
+            self._knots = sun_at(self.scene, [hour + timedelta(seconds=SUN_KNOT_S * k) for k in range(n)])
+            self._hour = hour
+
+    def at(self, t: datetime) -> NDArray[np.float64]:
+        self._ensure(t)
+        s = (t - self._hour).total_seconds() / SUN_KNOT_S
+        k = min(int(s), len(self._knots) - 2)
+        d = self._knots[k] * (k + 1 - s) + self._knots[k + 1] * (s - k)
+        return d / np.linalg.norm(d)
+
+    def when_moved(self, sun_dir: NDArray, after: datetime, tolerance_deg: float, *,
+                   horizon_s: float = 6 * 3600.0) -> datetime:
+        """The first time after ``after`` (to a second) at which the sun is more than ``tolerance_deg`` from
+        ``sun_dir``: when the next sun state is due."""
+        step, t = 30.0, after
+        while (t - after).total_seconds() < horizon_s:
+            nxt = t + timedelta(seconds=step)
+            if _angle_deg(self.at(nxt), sun_dir) > tolerance_deg:
+                lo, hi = t, nxt
+                while (hi - lo).total_seconds() > 1.0:
+                    mid = lo + (hi - lo) / 2
+                    lo, hi = (mid, hi) if _angle_deg(self.at(mid), sun_dir) <= tolerance_deg else (lo, mid)
+                return hi
+            t = nxt
+        return t
+
+
+def _angle_deg(a: NDArray, b: NDArray) -> float:
+    return math.degrees(math.acos(min(max(float(np.dot(a, b)), -1.0), 1.0)))
+
+
+class SunAhead:
+    """Sun moves off the frame path: while frames flow, a worker thread builds the state of the next
+    move (:meth:`Runner.stage_sun`) for the time it is due; the first frame at or past that time swaps it
+    in (:meth:`Runner.take_sun`). A state not ready when due is swapped in at the first frame after it
+    is (the frames between keep the last one, counted as ``late_frames``); no frame waits for one."""
+
+    def __init__(self, runner: Runner, path: SunPath, tolerance_deg: float):
+        self.runner, self.path, self.tolerance_deg = runner, path, tolerance_deg
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sunlit-sun-ahead")
+        self.job: Future | None = None
+        self.due: datetime | None = None
+        self.moves = 0
+        self.late_frames = 0
+        self.build_s: list[float] = []
+        self._step = 0.0            # scene seconds between frames (the last two frames')
+        self._last: datetime | None = None
+
+    def begin(self, t: datetime) -> None:
+        """The state of the sun at ``t``, built now (before the first frame), and the next one started."""
+        staged = self.runner.stage_sun(self.path.at(t))
+        self.runner.take_sun(staged)
+        self._next(t)
+
+    def frame(self, t: datetime) -> None:
+        """Called with each frame's time before it is processed: swap the next state in when due and ready."""
+        if self._last is not None:
+            self._step = max((t - self._last).total_seconds(), 0.0)
+        self._last = t
+        if self.due is None or t < self.due - timedelta(seconds=self._step / 2):
+            return
+        if not self.job.done():
+            self.late_frames += 1
+            return
+        staged, seconds = self.job.result()
+        self.build_s.append(seconds)
+        self.runner.take_sun(staged)
+        self.moves += 1
+        self._next(max(t, self.due))
+
+    def _next(self, t: datetime) -> None:
+        """Start building the next state: for when the sun will have moved ``tolerance_deg`` or, when frames
+        are further apart than that (a time-lapse replayed), for the next frame's time."""
+        current = self.runner.sun.state.sun_dir
+        due = max(self.path.when_moved(current, t, self.tolerance_deg), t + timedelta(seconds=self._step))
+        self.due = due
+        self.job = self.pool.submit(self._build, self.path.at(due))
+
+    def _build(self, sun_dir: NDArray) -> tuple[StagedSun, float]:
+        t0 = time.perf_counter()
+        return self.runner.stage_sun(sun_dir), time.perf_counter() - t0
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+@dataclass
+class LiveStats:
+    """``live.json``: what a live run did, rewritten every few seconds and at its end."""
+
+    url: str
+    clock: str
+    frames: int = 0
+    dropped: int = 0              # frames decoded that were never processed or never encoded
+    dropped_reader: int = 0
+    dropped_writer: int = 0
+    connections: int = 0
+    sun_moves: int = 0
+    sun_late_frames: int = 0
+    sun_build_ms_median: float | None = None
+    seconds: float = 0.0
+    fps: float = 0.0
+    process_ms_median: float | None = None
+    latency_ms: dict | None = None
+    events: list | None = None
+
+
+def _median_ms(values: list[float]) -> float | None:
+    return float(np.median(values) * 1e3) if values else None
+
+
+@dataclass
+class LiveOptions:
+    """How a live run reads and what it writes: ``clock`` ``wall`` or ``stream`` (with ``start`` and
+    ``speed``), ``duration`` in wall seconds (None: until Ctrl-C), the segments' length, the estimates'
+    per-frame reconstruction error, the reader's backoff, and whether to go on from DIR's rows."""
+
+    clock: str = "wall"
+    start: datetime | None = None
+    speed: float = 1.0
+    duration: float | None = None
+    segment_seconds: float = 60.0
+    reconstruction: bool = True
+    backoff: Backoff | None = None
+    resume: bool = False
+    fps: float = 30.0
+
+
+def live_options(scene: Scene, *, clock: str = "wall", start: str | None = None, speed: float = 1.0,
+                 duration: float | None = None, **kwargs) -> LiveOptions:
+    """The command line's live flags checked (an :class:`InputError` naming the flag)."""
+    if clock not in ("wall", "stream"):
+        raise InputError(scene.root, "--clock", f"is {clock!r}: give wall or stream")
+    if not (speed > 0 and math.isfinite(speed)):
+        raise InputError(scene.root, "--speed", f"is {speed}: give a positive number")
+    if duration is not None and not duration > 0:
+        raise InputError(scene.root, "--duration", f"is {duration}: give a positive number of seconds")
+    t0 = None
+    if start is not None:
+        from .solar import parse_time
+        try:
+            t0 = parse_time(start, timezone=scene.site.timezone, what="--start")
+        except ValueError as exc:
+            raise InputError(scene.root, "--start", str(exc)) from None
+    elif clock == "stream":
+        t0 = scene.frames.frames[0].time       # the scene's first frame: a recorded day replayed
+    return LiveOptions(clock=clock, start=t0, speed=speed, duration=duration, **kwargs)
+
+
+def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cache_dir: Path | None = None,
+             estimation: EstimationOptions | None = None, progress: bool = True, runner: Runner | None = None,
+             log=None) -> LiveStats:
+    """Estimate and composite the frames of ``url`` as they come, until ``options.duration`` or Ctrl-C.
+
+    Writes under ``out_dir``: ``estimates.csv`` and ``.jsonl`` appended per frame, ``segments/NNNNNN.mp4``
+    (listed in ``segments.csv``), ``latest.jpg``, and ``live.json`` (:class:`LiveStats`).
+
+    Raises
+    ------
+    InputError
+        When the URL never gives a frame within the backoff's ``give_up`` seconds, or its frames are not
+        the camera's size.
+    """
+    log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+    out_dir = output_folder(out_dir)
+    cam = scene.camera.camera
+    if runner is None:
+        runner = Runner(scene, cache_dir=cache_dir, options=estimation, progress=progress)
+    for w in runner.warnings:
+        log(f"warning: {w}")
+    first_index = 0
+    if options.resume and (out_dir / "estimates.jsonl").is_file():
+        done = read_estimates(out_dir)
+        first_index = int(done[-1]["frame"]) + 1 if done else 0
+    clock = LiveClock(options.clock, options.start, options.speed)
+    path = SunPath(scene)
+    ahead = SunAhead(runner, path, runner.options.sun_tolerance_deg)
+    stats = LiveStats(url=url, clock=options.clock)
+    ahead.begin(options.start or datetime.now(timezone.utc))       # the first sun state, before any frame
+    source = LiveSource(url, backoff=options.backoff, log=log).start()
+    writer = SegmentWriter(out_dir, options.fps, segment_seconds=options.segment_seconds)
+    process_s: list[float] = []
+    began = time.monotonic()
+    last_stats = began
+    n = first_index
+    with LiveRows(out_dir, append=first_index > 0) as rows:
+        try:
+            writer.start()
+            while options.duration is None or time.monotonic() - began < options.duration:
+                f = source.frames.get(timeout=0.25)
+                if f is None:
+                    if source.frames.closed:
+                        break
+                    continue
+                if f.codes.shape[:2] != (cam.height, cam.width):
+                    raise InputError(url, "--live", f"frames are {f.codes.shape[1]}x{f.codes.shape[0]}, the "
+                                     f"camera is {cam.width}x{cam.height}: give the camera's stream")
+                t0 = time.perf_counter()
+                t = clock.time(f)
+                ahead.frame(t)
+                frame = Frame(index=n, time=t)
+                codes = f.codes.astype(np.float32) * np.float32(1.0 / 255.0)
+                rec, out = runner.process(frame, codes, runner.sun.state.sun_dir,
+                                          reconstruction=options.reconstruction)
+                rows.write(rec.row(frame, path.at(t)))
+                writer.put(_to_u8(out), f.arrived)
+                process_s.append(time.perf_counter() - t0)
+                del process_s[:-1000]
+                n += 1
+                if time.monotonic() - last_stats > STATS_EVERY_S:
+                    _write_stats(out_dir, _fill(stats, n - first_index, began, source, writer, ahead, process_s))
+                    last_stats = time.monotonic()
+        finally:
+            source.stop()
+            writer.close()
+            ahead.close()
+            _write_stats(out_dir, _fill(stats, n - first_index, began, source, writer, ahead, process_s))
+    if source.error and stats.frames == 0:
+        raise InputError(url, "--live", source.error)
+    if writer.error is not None:
+        raise writer.error
+    return stats
+
+
+def _to_u8(codes: NDArray) -> NDArray[np.uint8]:
+    if codes.dtype == np.uint8:
+        return codes
+    return (np.clip(codes, 0.0, 1.0) * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
+
+
+def _fill(stats: LiveStats, frames: int, began: float, source: LiveSource, writer: SegmentWriter,
+          ahead: SunAhead, process_s: list[float]) -> LiveStats:
+    stats.frames = frames
+    stats.seconds = time.monotonic() - began
+    stats.fps = frames / stats.seconds if stats.seconds > 0 else 0.0
+    stats.dropped_reader, stats.dropped_writer = source.dropped, writer.dropped
+    stats.dropped = source.dropped + writer.dropped
+    stats.connections = source.stats.connections
+    stats.sun_moves, stats.sun_late_frames = ahead.moves, ahead.late_frames
+    stats.sun_build_ms_median = _median_ms(ahead.build_s[-100:])
+    stats.process_ms_median = _median_ms(process_s)
+    stats.latency_ms = writer.stats.latency.summary()
+    stats.events = list(source.stats.events)
+    return stats
+
+
+def _write_stats(out_dir: Path, stats: LiveStats) -> None:
+    write_text(out_dir / "live.json", json.dumps(asdict(stats), indent=2) + "\n")
+
+
+__all__ = ["LiveClock", "SunPath", "SunAhead", "LiveStats", "LiveOptions", "live_options", "run_live"]
