@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -170,8 +171,9 @@ class LiveStats:
     sun_moves: int = 0
     sun_late_frames: int = 0
     sun_build_ms_median: float | None = None
-    seconds: float = 0.0
-    fps: float = 0.0
+    seconds: float = 0.0          # since the run began (connecting included)
+    fps: float = 0.0              # frames processed over the time since the first one arrived
+    rss_mb: dict | None = None    # the process's resident memory at the first frame and now
     process_ms_median: float | None = None
     latency_ms: dict | None = None
     events: list | None = None
@@ -255,6 +257,7 @@ def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cac
     began = time.monotonic()
     last_stats = began
     n = first_index
+    first = None                  # the first frame's arrival and the memory then
     with LiveRows(out_dir, append=first_index > 0) as rows:
         try:
             writer.start()
@@ -267,11 +270,12 @@ def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cac
                 if f.codes.shape[:2] != (cam.height, cam.width):
                     raise InputError(url, "--live", f"frames are {f.codes.shape[1]}x{f.codes.shape[0]}, the "
                                      f"camera is {cam.width}x{cam.height}: give the camera's stream")
+                first = first or (f.arrived, _rss_mb())
                 t0 = time.perf_counter()
                 t = clock.time(f)
                 ahead.frame(t)
                 frame = Frame(index=n, time=t)
-                codes = f.codes.astype(np.float32) * np.float32(1.0 / 255.0)
+                codes = f.codes if runner.stabilizer is None else f.codes * np.float32(1.0 / 255.0)
                 rec, out = runner.process(frame, codes, runner.sun.state.sun_dir,
                                           reconstruction=options.reconstruction)
                 rows.write(rec.row(frame, path.at(t)))
@@ -280,13 +284,13 @@ def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cac
                 del process_s[:-1000]
                 n += 1
                 if time.monotonic() - last_stats > STATS_EVERY_S:
-                    _write_stats(out_dir, _fill(stats, n - first_index, began, source, writer, ahead, process_s))
+                    _write_stats(out_dir, _fill(stats, n - first_index, began, first, source, writer, ahead, process_s))
                     last_stats = time.monotonic()
         finally:
             source.stop()
             writer.close()
             ahead.close()
-            _write_stats(out_dir, _fill(stats, n - first_index, began, source, writer, ahead, process_s))
+            _write_stats(out_dir, _fill(stats, n - first_index, began, first, source, writer, ahead, process_s))
     if source.error and stats.frames == 0:
         raise InputError(url, "--live", source.error)
     if writer.error is not None:
@@ -300,11 +304,21 @@ def _to_u8(codes: NDArray) -> NDArray[np.uint8]:
     return (np.clip(codes, 0.0, 1.0) * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
 
 
-def _fill(stats: LiveStats, frames: int, began: float, source: LiveSource, writer: SegmentWriter,
-          ahead: SunAhead, process_s: list[float]) -> LiveStats:
+def _rss_mb() -> float:
+    """The process's resident memory now (Linux's /proc; NaN elsewhere)."""
+    try:
+        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return math.nan
+
+
+def _fill(stats: LiveStats, frames: int, began: float, first: tuple[float, float] | None, source: LiveSource,
+          writer: SegmentWriter, ahead: SunAhead, process_s: list[float]) -> LiveStats:
+    now = time.monotonic()
     stats.frames = frames
-    stats.seconds = time.monotonic() - began
-    stats.fps = frames / stats.seconds if stats.seconds > 0 else 0.0
+    stats.seconds = now - began
+    stats.fps = frames / (now - first[0]) if first is not None and now > first[0] else 0.0
+    stats.rss_mb = {"first_frame": first[1], "now": _rss_mb()} if first is not None else None
     stats.dropped_reader, stats.dropped_writer = source.dropped, writer.dropped
     stats.dropped = source.dropped + writer.dropped
     stats.connections = source.stats.connections

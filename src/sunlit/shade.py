@@ -484,7 +484,11 @@ class Compositor:
         """Per touched pixel, the plate's linear value and its ratio-rule scale, and per object pixel the
         objects' light, premultiplied by their coverage (linear)."""
         pa, pd = np.asarray(ambient, np.float32), np.asarray(direct, np.float32)
-        linear = tone_curve.decode(codes.reshape(-1, 3)[self.touched]).astype(np.float32, copy=False)
+        plate = codes.reshape(-1, 3)[self.touched]
+        if plate.dtype == np.uint8:            # 8-bit levels (a live stream's frames): a table
+            linear = np.take(tone_curve.decode(np.arange(256, dtype=np.float32) / np.float32(255.0)), plate)
+        else:
+            linear = tone_curve.decode(plate).astype(np.float32, copy=False)
         scale = np.ones((len(self.touched), 3), np.float32)
         num = self.num.at(pa, pd)
         den = self.den.at(pa, pd)
@@ -494,7 +498,8 @@ class Compositor:
 
     def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray, tone_curve: ToneCurve) -> NDArray:
         """The frame's code values (H, W, 3) in [0, 1] with the objects in; untouched pixels unchanged:
-        ``plate * shadow * (1 - a) + object`` in linear light (:meth:`layers`), encoded."""
+        ``plate * shadow * (1 - a) + object`` in linear light (:meth:`layers`), encoded. A frame of uint8
+        levels gives uint8 levels (rounded)."""
         h, w = self.camera.height, self.camera.width
         out = codes.reshape(-1, 3).copy()
         linear, scale, obj = self._frame_parts(codes, ambient, direct, tone_curve)
@@ -505,7 +510,10 @@ class Compositor:
         if self.grain:          # the plate's noise on the objects' share of their pixels
             sigma = plate_noise(codes)
             encoded[io] += self._grain_rng.standard_normal((len(io), 3)) * sigma * self.coverage[:, None]
-        out[self.touched] = np.clip(encoded, 0.0, 1.0)
+        encoded = np.clip(encoded, 0.0, 1.0)
+        if out.dtype == np.uint8:
+            encoded = encoded * np.float32(255.0) + np.float32(0.5)
+        out[self.touched] = encoded
         return out.reshape(h, w, 3)
 
     def layers(self, codes: NDArray, ambient: NDArray, direct: NDArray,
@@ -535,8 +543,10 @@ def plate_noise(codes: NDArray) -> NDArray[np.float64]:
     cancels any locally planar image, over every other pixel, with the median absolute response
     (``0.6745 * 6 sigma`` for Gaussian noise) so that edges and texture weigh little."""
     out = np.zeros(3)
+    unit = np.float32(1.0 / 255.0) if codes.dtype == np.uint8 else np.float32(1.0)
     for c in range(3):
-        resp = cv2.filter2D(np.ascontiguousarray(codes[..., c], np.float32), -1, NOISE_KERNEL)[1:-1:2, 1:-1:2]
+        plane = np.ascontiguousarray(codes[..., c], np.float32) * unit
+        resp = cv2.filter2D(plane, -1, NOISE_KERNEL)[1:-1:2, 1:-1:2]
         out[c] = float(np.median(np.abs(resp))) / (0.6745 * 6.0)
     return out
 

@@ -23,7 +23,7 @@ from .solver import design_products, observations
 
 PATCH_NORMAL_COS = 0.995  # a sample patch lies on one flat surface: normals within ~6 degrees
 CODE_LEVEL_SLACK = 1e-3   # code values within this of a multiple of 1/255 (in levels) are 8-bit codes
-RECON_SAMPLES = 16384     # pool samples a frame's reconstruction error is measured over (evenly spread)
+RECON_SAMPLES = 4096      # pool samples a frame's reconstruction error is measured over (evenly spread)
 
 SAMPLE_REJECTED = 0   # drawn and examined, then rejected (a mask, Delta or an inconsistent region)
 SAMPLE_DIRECT = 1     # used, in sunlight: carries Pd and Pa
@@ -228,11 +228,17 @@ class SamplePool:
     def accept(self, codes_flat: NDArray, idx: NDArray, exposure_scale: float,
                reference: tuple[NDArray, NDArray] | None = None) -> Accepted:
         """Acceptance at pool samples ``idx``: ``delta & kappa``, and ``Delta`` against
-        ``reference = (Pa, Pd)`` when given."""
+        ``reference = (Pa, Pd)`` when given. ``codes_flat``: code values in [0, 1], or uint8 levels."""
         codes = codes_flat.reshape(-1)[(self.pixel_index[idx] * 3)[:, None] + self._patch_channels]   # (M, 27)
-        probe = codes.reshape(-1)[:256] * 255.0
-        if np.all(np.abs(probe - np.rint(probe)) < CODE_LEVEL_SLACK):   # 8-bit codes (checked on a few): tables
-            q = (codes * 255.0 + 0.5).astype(np.intp)
+        q = None
+        if codes.dtype == np.uint8:            # a decoded video frame's own levels (a live stream)
+            q = codes.astype(np.intp)
+            codes = codes * np.float32(1.0 / 255.0)
+        else:
+            probe = codes.reshape(-1)[:256] * 255.0
+            if np.all(np.abs(probe - np.rint(probe)) < CODE_LEVEL_SLACK):   # 8-bit codes (checked on a few)
+                q = (codes * 255.0 + 0.5).astype(np.intp)
+        if q is not None:                      # 8-bit codes: tables
             # a code outside the saturation range decodes to NaN, and NaN stays in its channel's mean
             linear = np.take(self._lut_in_range, q) @ self._patch_mean / exposure_scale
             delta = np.isfinite(linear @ self._ones3)
@@ -266,7 +272,7 @@ class SamplePool:
         sel = all_idx[ok]
         pred = predict(self.pixel_albedo[sel], self.coefficients(sel), ambient, direct)   # each pixel's own albedo
         pred_codes = self.tone_curve.encode(pred) * 255.0
-        obs = codes.reshape(-1, 3)[self.pixel_index[all_idx[ok]]] * 255.0
+        obs = codes.reshape(-1, 3)[self.pixel_index[all_idx[ok]]] * (1.0 if codes.dtype == np.uint8 else 255.0)
         err = (pred_codes - obs).ravel()
         return float(err.mean()), float(err.std()), int(ok.sum())
 

@@ -22,9 +22,9 @@ from typing import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from .video import rgb24, yuv420p
+from .video import _exact_scaling as _exact, rgb24, yuv420p
 
-LOW_DELAY_INPUT = {"fflags": "nobuffer", "analyzeduration": "200000"}   # probe 0.2 s of a stream, not 5 s
+LOW_DELAY_INPUT = {"analyzeduration": "100000", "fpsprobesize": "0"}   # start at once (no GOP held back while probing)
 ENCODER_OPTIONS = {"preset": "ultrafast", "tune": "zerolatency", "crf": "20"}   # x264 for a live output
 
 
@@ -359,7 +359,8 @@ def serve_file(path: str | Path, port: int, *, rate: float, seconds: float, host
         codec = probe.streams.video[0]
         template = dict(codec_name=codec.codec_context.name, width=codec.width, height=codec.height,
                         extradata=codec.codec_context.extradata)
-    out = av.open(f"tcp://{host}:{port}", "w", format="mpegts", options={"listen": "1"})
+    out = av.open(f"tcp://{host}:{port}", "w", format="mpegts",
+                  options={"listen": "1", "flush_packets": "1", "max_delay": "0"})   # each frame sent as muxed
     try:
         stream = out.add_stream(template["codec_name"], rate=Fraction(rate).limit_denominator(1001))
         stream.width, stream.height = template["width"], template["height"]
@@ -388,21 +389,26 @@ def serve_file(path: str | Path, port: int, *, rate: float, seconds: float, host
             pass
 
 
-def encode_fixture(frames: list[NDArray[np.uint8]], path: str | Path, *, fps: float) -> Path:
-    """An H.264 MPEG-TS of ``frames`` (uint8 RGB), every frame a key frame (looping, and a late reader,
-    start anywhere), for :func:`serve_file`."""
+def encode_fixture(frames: list[NDArray[np.uint8]], path: str | Path, *, fps: float, lossless: bool = False) -> Path:
+    """An H.264 MPEG-TS of ``frames`` (uint8 RGB) with a key frame a second (as IP cameras send), for
+    :func:`serve_file` (which starts every connection at the first). ``lossless``: 4:4:4 at quantiser 0, so
+    that what a reader decodes is the frames to a level (a test of what comes after the codec)."""
     import av
 
     path = Path(path)
     with av.open(str(path), "w", format="mpegts") as out:
         s = out.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
         h, w = frames[0].shape[:2]
-        s.width, s.height, s.pix_fmt = w - w % 2, h - h % 2, "yuv420p"
-        s.options = {"preset": "veryfast", "crf": "18", "g": "1"}
+        s.width, s.height, s.pix_fmt = w - w % 2, h - h % 2, "yuv444p" if lossless else "yuv420p"
+        s.options = {"preset": "veryfast", "g": str(max(1, round(fps))), "bf": "0",
+                     **({"qp": "0"} if lossless else {"crf": "18"})}
         cc = s.codec_context
         cc.colorspace, cc.color_range, cc.color_primaries, cc.color_trc = 1, 1, 1, 1
         for img in frames:
-            for p in s.encode(yuv420p(img[: s.height, : s.width])):
+            img = img[: s.height, : s.width]
+            frame = yuv420p(img) if not lossless else av.VideoFrame.from_ndarray(np.ascontiguousarray(img), "rgb24") \
+                .reformat(format="yuv444p", dst_colorspace=1, dst_color_range=1, interpolation=_exact())
+            for p in s.encode(frame):
                 out.mux(p)
         for p in s.encode():
             out.mux(p)
