@@ -96,6 +96,19 @@ def test_bench_export_smoke_and_sizes(tmp_path):
         assert main(["bench", "run", "--size", bad]) == 2
 
 
+def test_bench_live_smoke(tmp_path):
+    # bench live on a tiny courtyard for a few seconds: both runs happen and every SPEC §15 key is there
+    import json
+
+    out = tmp_path / "live.json"
+    assert main(["bench", "live", "--small", "--seconds", "4", "--fps", "10", "--out", str(out)]) == 0
+    record = json.loads(out.read_text())
+    for key in ("sunlit_fps", "transcode_fps", "dropped", "sun_moves"):
+        assert isinstance(record[key], (int, float)), key
+    assert set(record["latency_ms"]) >= {"p50", "p99", "max"}
+    assert record["transcode_fps"] > 0 and record["sunlit_fps"] > 0 and record["sun_moves"] >= 1
+
+
 def test_out_naming_a_file_is_exit_2_before_any_work(bundle_copy, tmp_path, capsys):
     target = tmp_path / "results.txt"
     target.write_text("mine")

@@ -380,7 +380,10 @@ def serve_file(path: str | Path, port: int, *, rate: float, seconds: float, host
                 wait = k / rate - (time.monotonic() - t_start)
                 if wait > 0:
                     time.sleep(wait)
-            out.mux(pkt)
+            try:
+                out.mux(pkt)
+            except (av.error.FFmpegError, OSError):     # the reader went away: the camera's stream ends
+                return
             t_start = time.monotonic() if t_start is None else t_start
     finally:
         try:
