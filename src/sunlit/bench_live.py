@@ -122,6 +122,7 @@ def bench_live(*, size: tuple[int, int] | None = None, seconds: float = 30.0, fp
                 stats = run_live(scene, Path(tmp) / "live", url, opts, runner=runner, log=lambda line: None)
     result = {"benchmark": "live", "size": [width, height], "target_fps": fps, "seconds": seconds,
               "sunlit_fps": stats.fps, "transcode_fps": base_run["fps"], "dropped": stats.dropped,
+              "dropped_reader": stats.dropped_reader, "dropped_writer": stats.dropped_writer,
               "latency_ms": stats.latency_ms, "sun_moves": stats.sun_moves,
               "sun_late_frames": stats.sun_late_frames, "sun_build_ms_median": stats.sun_build_ms_median,
               "process_ms_median": stats.process_ms_median, "frames": stats.frames,

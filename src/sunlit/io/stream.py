@@ -116,13 +116,17 @@ class LiveSource:
     A stream that ends or fails is reopened after the :class:`Backoff`'s waits, each logged; a
     local file plays at its own frame rate and its end closes the queue. ``error`` holds why the
     source stopped when it never gave a frame within ``backoff.give_up`` seconds.
+
+    The queue holds what arrives in ``slack_s`` seconds at the stream's frame rate (at least
+    ``queue`` frames): a frame may wait that long for the loop, whatever the rate, and no longer.
     """
 
-    def __init__(self, url: str, *, backoff: Backoff | None = None, queue: int = 2,
+    def __init__(self, url: str, *, backoff: Backoff | None = None, queue: int = 2, slack_s: float = 0.07,
                  read_timeout: float = 5.0, log: Callable[[str], None] = print):
         self.url = url
         self.backoff = backoff or Backoff()
         self.frames = DropQueue(queue)
+        self.min_queue, self.slack_s = queue, slack_s
         self.read_timeout = read_timeout
         self.log = log
         self.stats = SourceStats()
@@ -182,6 +186,8 @@ class LiveSource:
                      options=LOW_DELAY_INPUT) as container:
             stream = container.streams.video[0]
             stream.thread_type = "SLICE"        # no frame delay (frame threading holds frames back)
+            rate = float(stream.average_rate or stream.guessed_rate or 0.0)
+            self.frames.size = max(self.min_queue, round(rate * self.slack_s))
             self.stats.connections += 1
             paced = is_file_input(self.url)
             t_start = time.monotonic()
