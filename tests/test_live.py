@@ -240,8 +240,36 @@ def test_a_bundle_whose_frames_are_another_size_is_an_input_error(courtyard, cac
 
 
 @pytest.mark.parametrize("flags, key", [(["--speed", "0"], "--speed"), (["--start", "noon"], "--start"),
-                                        (["--duration", "-1"], "--duration"), (["--save-frames"], "--save-frames")])
+                                        (["--duration", "-1"], "--duration"), (["--save-frames"], "--save-frames"),
+                                        (["--segment-seconds", "-1"], "--segment-seconds"),
+                                        (["--clock", "wall", "--start", "2005-05-27T13:00:00+02:00"], "--start")])
 def test_bad_live_flags_exit_2_naming_the_flag(courtyard, tmp_path, flags, key):
     p = subprocess.run([sys.executable, "-m", "sunlit", "run", str(courtyard), "--out", str(tmp_path),
                         "--live", "tcp://127.0.0.1:9", "--clock", "stream", *flags], capture_output=True, text=True)
     assert p.returncode == 2 and key in p.stderr and "Traceback" not in p.stderr
+    assert p.stderr.startswith("sunlit: error:")        # sunlit's own check, not argparse's
+
+
+def test_a_resumed_live_run_numbers_on_keeps_its_segments_and_its_clock(courtyard, cache, camera_file, runner,
+                                                                       tmp_path):
+    scene = runner.scene
+    counts = []
+    for k in range(2):
+        opts = _replay(scene)
+        opts.duration, opts.resume, opts.segment_seconds = 4.0, k > 0, 1.0
+        with camera_stream(camera_file, fps=FPS, seconds=3.0) as url:
+            run_live(scene, tmp_path, url, opts, runner=runner, log=lambda line: None)
+        counts.append((len(read_estimates(tmp_path)), len(list((tmp_path / "segments").glob("*.mp4")))))
+        if k == 0:                                       # killed mid-line: the damaged line is dropped on resume
+            with open(tmp_path / "estimates.jsonl", "a") as fh:
+                fh.write('{"frame": 99, "ti')
+    rows = read_estimates(tmp_path)
+    assert counts[1][0] > counts[0][0] and counts[1][1] > counts[0][1]
+    assert [r["frame"] for r in rows] == list(range(len(rows)))
+    times = [datetime.fromisoformat(r["time"]) for r in rows]
+    assert all(b > a for a, b in zip(times, times[1:]))          # the stream clock went on from the last row
+    listed = [line.split(",")[0] for line in (tmp_path / "segments.csv").read_text().splitlines()]
+    assert listed == sorted(p.name for p in (tmp_path / "segments").glob("*.mp4"))
+    csv_rows = (tmp_path / "estimates.csv").read_text().splitlines()
+    assert len(csv_rows) == len(rows) + 1
+    assert sum(bool(r["sun_update"]) for r in rows) >= len(rows) // 2     # a time-lapse: the moves are marked

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from .estimate.record import LiveRows, read_estimates
+from .estimate.record import LiveRows, read_estimates, write_estimates
 from .io.atomic import write_text
 from .io.stream import Backoff, LiveFrame, LiveSource, SegmentWriter
 from .pipeline import Runner, StagedSun, output_folder, sun_at
@@ -197,7 +197,8 @@ class LiveOptions:
     reconstruction: bool = True
     backoff: Backoff | None = None
     resume: bool = False
-    fps: float = 30.0
+    fps: float = 30.0             # the output's rate until the stream gives its own
+    start_given: bool = False     # --start was given (else a resumed stream clock goes on from DIR's rows)
 
 
 def live_options(scene: Scene, *, clock: str = "wall", start: str | None = None, speed: float = 1.0,
@@ -209,6 +210,12 @@ def live_options(scene: Scene, *, clock: str = "wall", start: str | None = None,
         raise InputError(scene.root, "--speed", f"is {speed}: give a positive number")
     if duration is not None and not duration > 0:
         raise InputError(scene.root, "--duration", f"is {duration}: give a positive number of seconds")
+    seg = kwargs.get("segment_seconds", 60.0)
+    if not (seg > 0 and math.isfinite(seg)):
+        raise InputError(scene.root, "--segment-seconds", f"is {seg}: give a positive number of seconds")
+    if clock == "wall" and (start is not None or speed != 1.0):
+        raise InputError(scene.root, "--start" if start is not None else "--speed",
+                         "is for --clock stream: with --clock wall a frame's time is when it arrived")
     t0 = None
     if start is not None:
         from .solar import parse_time
@@ -218,7 +225,7 @@ def live_options(scene: Scene, *, clock: str = "wall", start: str | None = None,
             raise InputError(scene.root, "--start", str(exc)) from None
     elif clock == "stream":
         t0 = scene.frames.frames[0].time       # the scene's first frame: a recorded day replayed
-    return LiveOptions(clock=clock, start=t0, speed=speed, duration=duration, **kwargs)
+    return LiveOptions(clock=clock, start=t0, speed=speed, duration=duration, start_given=start is not None, **kwargs)
 
 
 def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cache_dir: Path | None = None,
@@ -242,17 +249,14 @@ def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cac
         runner = Runner(scene, cache_dir=cache_dir, options=estimation, progress=progress)
     for w in runner.warnings:
         log(f"warning: {w}")
-    first_index = 0
-    if options.resume and (out_dir / "estimates.jsonl").is_file():
-        done = read_estimates(out_dir)
-        first_index = int(done[-1]["frame"]) + 1 if done else 0
-    clock = LiveClock(options.clock, options.start, options.speed)
+    first_index, start = _resumed(out_dir, options)
+    clock = LiveClock(options.clock, start, options.speed)
     path = SunPath(scene)
     ahead = SunAhead(runner, path, runner.options.sun_tolerance_deg)
     stats = LiveStats(url=url, clock=options.clock)
-    ahead.begin(options.start or datetime.now(timezone.utc))       # the first sun state, before any frame
-    source = LiveSource(url, backoff=options.backoff, log=log).start()
-    writer = SegmentWriter(out_dir, options.fps, segment_seconds=options.segment_seconds)
+    ahead.begin(start or datetime.now(timezone.utc))       # the first sun state, before any frame
+    source = LiveSource(url, backoff=options.backoff, log=log)
+    writer = SegmentWriter(out_dir, options.fps, segment_seconds=options.segment_seconds, append=first_index > 0)
     process_s: list[float] = []
     began = time.monotonic()
     last_stats = began
@@ -260,13 +264,18 @@ def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cac
     first = None                  # the first frame's arrival and the memory then
     with LiveRows(out_dir, append=first_index > 0) as rows:
         try:
-            writer.start()
+            source.start()
             while options.duration is None or time.monotonic() - began < options.duration:
+                if writer.error is not None:          # the encoder stopped (a full disk, say): stop with it
+                    raise RuntimeError(f"the live output's encoder stopped: {writer.error}") from writer.error
                 f = source.frames.get(timeout=0.25)
                 if f is None:
                     if source.frames.closed:
                         break
                     continue
+                if not writer.started:                # the stream's own rate: its key frames a second apart
+                    writer.fps = source.rate or writer.fps
+                    writer.start()
                 if f.codes.shape[:2] != (cam.height, cam.width):
                     raise InputError(url, "--live", f"frames are {f.codes.shape[1]}x{f.codes.shape[0]}, the "
                                      f"camera is {cam.width}x{cam.height}: give the camera's stream")
@@ -294,8 +303,26 @@ def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cac
     if source.error and stats.frames == 0:
         raise InputError(url, "--live", source.error)
     if writer.error is not None:
-        raise writer.error
+        raise RuntimeError(f"the live output's encoder stopped: {writer.error}") from writer.error
     return stats
+
+
+def _resumed(out_dir: Path, options: LiveOptions) -> tuple[int, datetime | None]:
+    """With ``--resume``: the next frame's number after DIR's rows (both files rewritten from the complete
+    ones first: a run killed mid-line leaves no damaged line for the appended rows to follow), and for a
+    stream clock without ``--start``, the time to go on from: the last row's, plus the wall time since it
+    was written times the speed. Otherwise 0 and ``options.start``."""
+    if not (options.resume and (out_dir / "estimates.jsonl").is_file()):
+        return 0, options.start
+    done = read_estimates(out_dir)
+    write_estimates(done, out_dir)
+    if not done:
+        return 0, options.start
+    start = options.start
+    if options.clock == "stream" and not options.start_given:     # as over a reconnect: the wall gap x speed
+        gap = max(time.time() - (out_dir / "estimates.jsonl").stat().st_mtime, 0.0)
+        start = datetime.fromisoformat(done[-1]["time"]) + timedelta(seconds=options.speed * gap)
+    return int(done[-1]["frame"]) + 1, start
 
 
 def _to_u8(codes: NDArray) -> NDArray[np.uint8]:

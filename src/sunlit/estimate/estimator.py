@@ -123,6 +123,7 @@ class Estimator:
         self.state = EstimatorState(ratio=np.asarray(initial_ratio, np.float64))
         self.filter = TemporalFilter(options.filter, options.filter_strength)
         self.sun: SunState | None = None
+        self._taken = False             # a state swapped in by take_sun, not yet reported
 
     def update_sun(self, sun: SunState) -> bool:
         """Take the camera's terms of a sun state; False when it is the one already held."""
@@ -133,8 +134,10 @@ class Estimator:
         return True
 
     def take_sun(self, sun: SunState, pool: SamplePool) -> None:
-        """A sun state whose sample pool was refreshed elsewhere (off the frame path)."""
+        """A sun state whose sample pool was refreshed elsewhere (off the frame path); the next frame's
+        ``sun_update`` says so."""
         self.samples, self.sun = pool, sun
+        self._taken = True
 
     # ---------------------------------------------------------- per frame
 
@@ -160,7 +163,8 @@ class Estimator:
             return self._finish(rec, scale, error)
         self.state.frames_seen += 1
         below = bool(sun.sun_dir[2] <= 0)
-        rec.sun_update = self.update_sun(sun)
+        rec.sun_update = self.update_sun(sun) or self._taken
+        self._taken = False
         drawn = self._draw(codes.reshape(-1, 3), scale, rec)
         if drawn.over_exposed:
             return self._finish(rec, scale, marks=drawn.marks)

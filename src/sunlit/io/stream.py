@@ -127,6 +127,8 @@ class LiveSource:
         self.backoff = backoff or Backoff()
         self.frames = DropQueue(queue)
         self.min_queue, self.slack_s = queue, slack_s
+        self.rate: float | None = None          # the stream's frame rate, once opened
+        self._got = 0                           # frames of the current connection (kept if it fails)
         self.read_timeout = read_timeout
         self.log = log
         self.stats = SourceStats()
@@ -157,12 +159,16 @@ class LiveSource:
         delays = self.backoff.delays()
         failing_since = time.monotonic()
         while not self._stop.is_set():
+            self._got = 0
             try:
-                got = self._read_connection()
-            except Exception as exc:           # any FFmpeg or socket failure: the stream's, not the run's
-                got, why = 0, f"{type(exc).__name__}: {exc}"
-            else:
+                self._read_connection()
                 why = "the stream ended"
+            except Exception as exc:           # any FFmpeg or socket failure: the stream's, not the run's
+                why = f"{type(exc).__name__}: {exc}"
+            got = self._got
+            if is_file_input(self.url) and not Path(self.url.removeprefix("file:")).exists():
+                self.error = "no such file"
+                return
             if is_file_input(self.url) and got:
                 return                         # a file played to its end
             if got:
@@ -177,16 +183,16 @@ class LiveSource:
             if self._stop.wait(wait):
                 return
 
-    def _read_connection(self) -> int:
-        """Decode one connection's frames into the queue; the count of frames it gave."""
+    def _read_connection(self) -> None:
+        """Decode one connection's frames into the queue, counting them in ``_got``."""
         import av
 
-        got = 0
         with av.open(self.url, timeout=(self.backoff.give_up, self.read_timeout),
                      options=LOW_DELAY_INPUT) as container:
             stream = container.streams.video[0]
             stream.thread_type = "SLICE"        # no frame delay (frame threading holds frames back)
             rate = float(stream.average_rate or stream.guessed_rate or 0.0)
+            self.rate = rate or None
             self.frames.size = max(self.min_queue, round(rate * self.slack_s))
             self.stats.connections += 1
             paced = is_file_input(self.url)
@@ -195,7 +201,7 @@ class LiveSource:
             for frame in container.decode(stream):
                 if self._stop.is_set():
                     break
-                t = float(frame.time) if frame.time is not None else got / float(stream.average_rate or 25)
+                t = float(frame.time) if frame.time is not None else self._got / float(stream.average_rate or 25)
                 first = t if first is None else first
                 if paced:                      # a file at its own pace
                     ahead = t - first - (time.monotonic() - t_start)
@@ -204,9 +210,8 @@ class LiveSource:
                 codes = rgb24(frame)
                 self.frames.put(LiveFrame(codes, t, self.stats.connections, first, time.monotonic(),
                                           datetime.now(timezone.utc)))
-                got += 1
+                self._got += 1
                 self.stats.frames += 1
-        return got
 
 
 class LatencyHistogram:
@@ -257,8 +262,10 @@ class SegmentWriter:
     LATEST_EVERY_S = 1.0
 
     def __init__(self, out_dir: Path, fps: float, *, segment_seconds: float = 60.0, queue: int = 4,
-                 latest: bool = True, encoder: dict | None = None):
+                 latest: bool = True, encoder: dict | None = None, append: bool = False):
         self.out_dir = Path(out_dir)
+        self.append = append              # go on after DIR's segments (a resumed run) instead of replacing them
+        self.started = False
         self.fps = fps
         self.segment_seconds = segment_seconds
         self.latest = latest
@@ -269,6 +276,7 @@ class SegmentWriter:
         self._thread = threading.Thread(target=self._run, name="sunlit-live-writer", daemon=True)
 
     def start(self) -> "SegmentWriter":
+        self.started = True
         self._thread.start()
         return self
 
@@ -277,7 +285,8 @@ class SegmentWriter:
 
     def close(self) -> None:
         self.queue.close()
-        self._thread.join()
+        if self.started:
+            self._thread.join()
 
     @property
     def dropped(self) -> int:
@@ -288,10 +297,16 @@ class SegmentWriter:
 
         seg = self.out_dir / "segments"
         seg.mkdir(parents=True, exist_ok=True)
+        listed = self.out_dir / "segments.csv"
+        first = 0
+        if self.append:               # a resumed run: number on, and list the earlier segments first
+            first = len(list(seg.glob("[0-9]*.mp4")))
+            self._earlier = listed.read_text() if listed.is_file() else ""
         container = av.open(str(seg / "%06d.mp4"), mode="w", format="segment",
                             options={"segment_time": f"{self.segment_seconds:g}", "segment_format": "mp4",
-                                     "reset_timestamps": "1", "segment_list": str(self.out_dir / "segments.csv"),
-                                     "segment_list_type": "csv", "segment_list_flags": "live"})
+                                     "reset_timestamps": "1", "segment_list": str(listed),
+                                     "segment_list_type": "csv", "segment_list_flags": "live",
+                                     "segment_start_number": str(first)})
         s = container.add_stream("libx264", rate=Fraction(self.fps).limit_denominator(1001))
         s.width, s.height = width - width % 2, height - height % 2
         s.pix_fmt = "yuv420p"
@@ -337,6 +352,12 @@ class SegmentWriter:
         finally:
             if container is not None:
                 container.close()
+            if getattr(self, "_earlier", ""):
+                listed = self.out_dir / "segments.csv"
+                now = listed.read_text() if listed.is_file() else ""
+                from .atomic import write_text
+
+                write_text(listed, self._earlier + now)
 
     def _done(self, pending: collections.deque) -> None:
         if pending:
