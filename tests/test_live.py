@@ -207,6 +207,32 @@ def test_a_stream_killed_and_restarted_is_reconnected_and_its_rows_go_on(courtya
     assert len(rows) >= 0.8 * (2.5 + 3.0) * FPS
 
 
+def test_sigterm_ends_a_live_run_with_its_outputs_closed(courtyard, cache, camera_file, tmp_path):
+    import signal
+
+    interval = (load_scene(courtyard).frames.frames[-1].time
+                - load_scene(courtyard).frames.frames[0].time).total_seconds() / 35
+    with camera_stream(camera_file, fps=FPS, seconds=30.0) as url:
+        p = subprocess.Popen([sys.executable, "-m", "sunlit", "run", str(courtyard), "--out", str(tmp_path),
+                              "--cache", str(cache), "--quiet", "--live", url, "--clock", "stream",
+                              "--speed", str(interval * FPS), "--segment-seconds", "1"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not ((tmp_path / "estimates.jsonl").is_file()
+                                                    and len(read_estimates(tmp_path)) >= 8):
+            time.sleep(0.5)
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    assert "Traceback" not in err and "stopped" in err
+    frames = 0
+    for seg in sorted((tmp_path / "segments").glob("*.mp4")):      # every segment plays, the last one too
+        with av.open(str(seg)) as c:
+            frames += sum(1 for _ in c.decode(video=0))
+    assert frames >= 8
+    assert json.loads((tmp_path / "live.json").read_text())["frames"] == len(read_estimates(tmp_path))
+
+
 def _silent_port() -> tuple[socket.socket, int]:
     """A port that takes the connection and never sends a byte."""
     s = socket.socket()

@@ -125,6 +125,11 @@ def _run_live(scene: Scene, args: argparse.Namespace) -> int:
                         segment_seconds=args.segment_seconds, resume=args.resume,
                         backoff=Backoff(give_up=args.give_up))
     out = output_folder(args.out)
+    import signal
+
+    def stop(signum, frame):                  # a service manager's stop: as Ctrl-C, the outputs closed
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, stop)
     try:
         stats = run_live(scene, out, args.live, opts, cache_dir=Path(args.cache) if args.cache else None,
                          estimation=_estimation_options(scene, args), progress=not args.quiet)

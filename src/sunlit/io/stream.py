@@ -253,7 +253,8 @@ class OutputStats:
 class SegmentWriter:
     """Composites encoded in a thread: rolling MP4 segments of ``segment_seconds`` (``DIR/segments/NNNNNN.mp4``,
     listed with their times in ``DIR/segments.csv``), and the latest frame as ``DIR/latest.jpg`` about once a
-    second. A segment is complete once the next begins; the last on close.
+    second. A segment is listed once the next begins (the last on close); segments are fragmented MP4, so
+    one cut short by a killed process plays up to its last fragment.
 
     ``put(codes, arrived)``: (H, W, 3) uint8 RGB and the frame's arrival (``time.monotonic()``); the
     latency is counted when its packet is written.
@@ -306,7 +307,9 @@ class SegmentWriter:
                             options={"segment_time": f"{self.segment_seconds:g}", "segment_format": "mp4",
                                      "reset_timestamps": "1", "segment_list": str(listed),
                                      "segment_list_type": "csv", "segment_list_flags": "live",
-                                     "segment_start_number": str(first)})
+                                     "segment_start_number": str(first),
+                                     # fragmented: a segment cut short (the process killed) still plays
+                                     "segment_format_options": "movflags=+frag_keyframe+empty_moov+default_base_moof"})
         s = container.add_stream("libx264", rate=Fraction(self.fps).limit_denominator(1001))
         s.width, s.height = width - width % 2, height - height % 2
         s.pix_fmt = "yuv420p"
