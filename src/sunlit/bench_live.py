@@ -56,8 +56,7 @@ def transcode(url: str, out_dir: Path, *, seconds: float, fps: float) -> dict:
     ``seconds`` of frames: the baseline's rate, drops and latency."""
     source = LiveSource(url, backoff=Backoff(give_up=30.0), log=lambda line: None).start()
     writer = SegmentWriter(out_dir, fps, latest=False).start()
-    first = last = None
-    n = 0
+    first = None
     try:
         while True:
             f = source.frames.get(timeout=0.25)
@@ -69,7 +68,6 @@ def transcode(url: str, out_dir: Path, *, seconds: float, fps: float) -> dict:
             if f.arrived - first > seconds:
                 break
             writer.put(f.codes, f.arrived)
-            n += 1
     finally:
         source.stop()
         writer.close()

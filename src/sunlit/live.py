@@ -24,8 +24,9 @@ from numpy.typing import NDArray
 
 from .estimate.record import LiveRows, read_estimates, write_estimates
 from .io.atomic import write_text
+from .io.images import to_levels
 from .io.stream import Backoff, LiveFrame, LiveSource, SegmentWriter
-from .pipeline import Runner, StagedSun, output_folder, sun_at
+from .pipeline import Runner, StagedSun, angle_deg, output_folder, sun_at
 from .scene import EstimationOptions, Frame, Scene
 from .validate import InputError
 
@@ -88,18 +89,14 @@ class SunPath:
         step, t = 30.0, after
         while (t - after).total_seconds() < horizon_s:
             nxt = t + timedelta(seconds=step)
-            if _angle_deg(self.at(nxt), sun_dir) > tolerance_deg:
+            if angle_deg(self.at(nxt), sun_dir) > tolerance_deg:
                 lo, hi = t, nxt
                 while (hi - lo).total_seconds() > 1.0:
                     mid = lo + (hi - lo) / 2
-                    lo, hi = (mid, hi) if _angle_deg(self.at(mid), sun_dir) <= tolerance_deg else (lo, mid)
+                    lo, hi = (mid, hi) if angle_deg(self.at(mid), sun_dir) <= tolerance_deg else (lo, mid)
                 return hi
             t = nxt
         return t
-
-
-def _angle_deg(a: NDArray, b: NDArray) -> float:
-    return math.degrees(math.acos(min(max(float(np.dot(a, b)), -1.0), 1.0)))
 
 
 class SunAhead:
@@ -288,7 +285,7 @@ def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cac
                 rec, out = runner.process(frame, codes, runner.sun.state.sun_dir,
                                           reconstruction=options.reconstruction)
                 rows.write(rec.row(frame, path.at(t)))
-                writer.put(_to_u8(out), f.arrived)
+                writer.put(to_levels(out), f.arrived)
                 process_s.append(time.perf_counter() - t0)
                 del process_s[:-1000]
                 n += 1
@@ -323,12 +320,6 @@ def _resumed(out_dir: Path, options: LiveOptions) -> tuple[int, datetime | None]
         gap = max(time.time() - (out_dir / "estimates.jsonl").stat().st_mtime, 0.0)
         start = datetime.fromisoformat(done[-1]["time"]) + timedelta(seconds=options.speed * gap)
     return int(done[-1]["frame"]) + 1, start
-
-
-def _to_u8(codes: NDArray) -> NDArray[np.uint8]:
-    if codes.dtype == np.uint8:
-        return codes
-    return (np.clip(codes, 0.0, 1.0) * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
 
 
 def _rss_mb() -> float:

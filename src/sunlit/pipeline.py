@@ -42,7 +42,7 @@ from .validate import InputError
 
 STILLS_FPS = 8.0   # composite.mp4 frame rate for a sequence of stills
 
-__all__ = ["Runner", "StagedSun", "SunTracker", "frame_source", "FrameReader", "make_light", "make_estimator",
+__all__ = ["Runner", "StagedSun", "SunTracker", "angle_deg", "frame_source", "FrameReader", "make_light", "make_estimator",
            "make_stabilizer", "iter_estimates", "read_estimates", "write_estimates", "run_sequence",
            "run_estimate", "run_run", "sun_at", "frame_suns", "sun_path", "composite_path",
            "replace_camera_flags", "load_albedo_override", "stabilized"]
@@ -57,6 +57,12 @@ def frame_source(scene: Scene) -> FrameSource:
 def frame_reader(scene: Scene, *, keep: int = 16) -> FrameReader:
     """Frames by index, for the viewer (the last ``keep`` kept)."""
     return FrameReader(frame_source(scene), keep=keep)
+
+
+def angle_deg(a: NDArray, b: NDArray) -> float:
+    """Degrees between two unit vectors (in plain floats: per frame, numpy's overhead on 3 numbers shows)."""
+    cos = sum(x * y for x, y in zip(np.asarray(a).tolist(), np.asarray(b).tolist()))
+    return math.degrees(math.acos(min(max(cos, -1.0), 1.0)))
 
 
 class SunTracker:
@@ -81,10 +87,8 @@ class SunTracker:
     def at(self, sun_dir: NDArray, *, force: bool = False) -> SunState:
         """The state for a frame whose sun is ``sun_dir`` (a fresh one with ``force``)."""
         sun_dir = np.asarray(sun_dir, np.float64)
-        if not force and self.state is not None:
-            cos = sum(a * b for a, b in zip(sun_dir.tolist(), self.state.sun_dir.tolist()))   # plain floats
-            if math.degrees(math.acos(min(max(cos, -1.0), 1.0))) <= self.tolerance_deg:
-                return self.state
+        if not force and self.state is not None and angle_deg(sun_dir, self.state.sun_dir) <= self.tolerance_deg:
+            return self.state
         self.state = self.light.sun_state(sun_dir, nodes=self.nodes)
         return self.state
 

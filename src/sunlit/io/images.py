@@ -258,6 +258,14 @@ def image_size(path: str | Path) -> tuple[int, int]:
         return im.size
 
 
+def to_levels(codes: NDArray) -> NDArray[np.uint8]:
+    """8-bit levels of code values in [0, 1] (rounded, clipped); uint8 as it is."""
+    img = np.asarray(codes)
+    if img.dtype == np.uint8:
+        return img
+    return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+
+
 def write_png(path: str | Path, image: NDArray) -> None:
     """Write an 8-bit RGB (or grey) PNG atomically.
 
@@ -267,9 +275,7 @@ def write_png(path: str | Path, image: NDArray) -> None:
     """
     import cv2
 
-    img = np.asarray(image)
-    if img.dtype != np.uint8:
-        img = np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+    img = to_levels(image)
     if img.ndim == 3:
         img = img[..., ::-1]
     with atomic_path(path) as tmp:

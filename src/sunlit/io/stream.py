@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from .atomic import atomic_path, write_text
 from .video import _exact_scaling as _exact, rgb24, yuv420p
 
 LOW_DELAY_INPUT = {"analyzeduration": "100000", "fpsprobesize": "0"}   # start at once (no GOP held back while probing)
@@ -266,6 +267,7 @@ class SegmentWriter:
                  latest: bool = True, encoder: dict | None = None, append: bool = False):
         self.out_dir = Path(out_dir)
         self.append = append              # go on after DIR's segments (a resumed run) instead of replacing them
+        self._earlier = ""                # with append: segments.csv's lines from before, listed first
         self.started = False
         self.fps = fps
         self.segment_seconds = segment_seconds
@@ -355,12 +357,9 @@ class SegmentWriter:
         finally:
             if container is not None:
                 container.close()
-            if getattr(self, "_earlier", ""):
+            if self._earlier:
                 listed = self.out_dir / "segments.csv"
-                now = listed.read_text() if listed.is_file() else ""
-                from .atomic import write_text
-
-                write_text(listed, self._earlier + now)
+                write_text(listed, self._earlier + (listed.read_text() if listed.is_file() else ""))
 
     def _done(self, pending: collections.deque) -> None:
         if pending:
@@ -369,8 +368,6 @@ class SegmentWriter:
 
     def _write_latest(self, codes: NDArray[np.uint8]) -> None:
         import cv2
-
-        from .atomic import atomic_path
 
         ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(codes[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 90])
         if ok:

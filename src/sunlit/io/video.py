@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .atomic import atomic_path
+from .images import to_levels
 
 
 @dataclass(frozen=True)
@@ -125,9 +126,7 @@ class VideoWriter:
         return self
 
     def write(self, codes: NDArray) -> None:
-        img = np.asarray(codes)
-        if img.dtype != np.uint8:
-            img = np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+        img = to_levels(codes)
         h, w = img.shape[:2]
         if self._stream is None:
             rate = Fraction(self.fps).limit_denominator(1001)
