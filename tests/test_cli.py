@@ -107,6 +107,8 @@ def test_bench_live_smoke(tmp_path):
         assert isinstance(record[key], (int, float)), key
     assert set(record["latency_ms"]) >= {"p50", "p99", "max"}
     assert record["transcode_fps"] > 0 and record["sunlit_fps"] > 0 and record["sun_moves"] >= 1
+    for bad in (["--seconds", "-1"], ["--fps", "0"], ["--size", "19x20"]):     # before any work
+        assert main(["bench", "live", "--small", *bad]) == 2
 
 
 def test_out_naming_a_file_is_exit_2_before_any_work(bundle_copy, tmp_path, capsys):

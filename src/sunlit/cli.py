@@ -189,6 +189,9 @@ def _size(text: str) -> tuple[int, int]:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.stage == "live":
+        for flag, value in (("--seconds", args.seconds), ("--fps", args.fps)):
+            if not (value > 0 and value < float("inf")):
+                raise InputError(None, flag, f"is {value}: give a positive number")
         return bench_live(size=_size(args.size) if args.size else None, seconds=args.seconds, fps=args.fps,
                           out=Path(args.out) if args.out else None, small=args.small,
                           keep=Path(args.keep) if args.keep else None)
