@@ -95,6 +95,44 @@ def test_open_ground_far_from_buildings_sees_the_whole_sky(prepared):
     assert np.median(c[far]) > 0.98
 
 
+def test_nodes_are_those_light_takes_to_the_views(prepared):
+    # issue #14: a 200 m ground plane and four blocks made 137k nodes and a 289 MB cache; nodes now
+    # follow what light can take to the views, and the cache stores ray counts, compressed
+    _, prep, cache = prepared
+    t = prep.transfer
+    reached = np.zeros(len(prep.nodes), bool)
+    for view in (prep.envmap, prep.camera):
+        reached[view.node[view.node >= 0]] = True
+    for name in ("envmap", "camera"):
+        reached[t[name].hits.indices] = True
+    second = np.zeros_like(reached)
+    second[t["nodes"].hits[np.flatnonzero(reached)].indices] = True
+    assert (reached | second).all()
+    assert second[~reached].sum() > 0.05 * len(reached)      # light two bounces from the views is kept
+    on_ground = np.abs(prep.nodes.position[:, 2]) < 0.05
+    assert (prep.nodes.normal[on_ground, 2] > 0.9).sum() > 10_000
+    assert not (prep.nodes.normal[on_ground, 2] < -0.9).any()    # nothing reaches the ground's underside
+    for name, tr in t.items():                                 # every ray ends in the sky, on a node or is lost
+        total = np.asarray(tr.sky.sum(axis=1)).ravel() + np.asarray(tr.hits.sum(axis=1)).ravel() + tr.lost
+        np.testing.assert_allclose(total, 1.0, atol=1e-5, err_msg=name)
+    assert (cache / "cache" / "prepared.npz").stat().st_size < 50e6
+
+
+def test_the_cache_gives_the_transfer_back_exactly(prepared):
+    from sunlit.prepare.cache import load_prepared
+
+    _, prep, cache = prepared
+    again = load_prepared(cache)
+    assert len(again.nodes) == len(prep.nodes) and np.array_equal(again.nodes.keys, prep.nodes.keys)
+    for name, tr in prep.transfer.items():
+        back = again.transfer[name]
+        for kind in ("sky", "hits"):
+            a, b = getattr(tr, kind), getattr(back, kind)
+            assert a.shape == b.shape and a.dtype == b.dtype == np.float32
+            assert (a != b).nnz == 0, (name, kind)
+        assert np.array_equal(tr.lost, back.lost)
+
+
 def test_camera_shadow_map_matches_the_rendered_frame(prepared):
     # the computed sun visibility at frame 0's time against the path-traced frame: shadowed
     # pixels of the same surface are darker than lit ones

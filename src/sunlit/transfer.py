@@ -254,11 +254,15 @@ class LightTransport:
         Fraction ending on each node.
     lost : (P,) float32
         Fraction ending on a surface with no node (snapped to nothing).
+    rays : int
+        Rays per point: every entry of ``sky`` and ``hits`` is a whole number of ``1/rays`` (how the
+        cache stores them); 0 where not known.
     """
 
     sky: sp.csr_matrix
     hits: sp.csr_matrix
     lost: NDArray[np.float32]
+    rays: int = 0
 
     def sky_visibility(self) -> NDArray[np.float32]:
         """Cosine-weighted fraction of the hemisphere that sees the sky (upper bins)."""
@@ -297,9 +301,11 @@ def gather(caster: RayCaster, points: NDArray, normals: NDArray, nodes: Nodes, n
                               n_rays, rng, consume, progress=progress)
     if not parts:
         return LightTransport(sp.csr_matrix((0, n_bins), dtype=np.float32),
-                        sp.csr_matrix((0, len(nodes)), dtype=np.float32), np.zeros(0, np.float32))
-    return LightTransport(sp.vstack([p[0] for p in parts], format="csr"), sp.vstack([p[1] for p in parts], format="csr"),
-                    np.concatenate([p[2] for p in parts]))
+                              sp.csr_matrix((0, len(nodes)), dtype=np.float32), np.zeros(0, np.float32), n_rays)
+    sky, hits = (sp.vstack([p[i] for p in parts], format="csr") for i in (0, 1))
+    for m in (sky, hits):   # k rays summed one by one -> k/n exactly as the cache will give it back
+        m.data = np.rint(m.data * np.float32(n_rays)).astype(np.float32) * weight
+    return LightTransport(sky, hits, np.concatenate([p[2] for p in parts]), n_rays)
 
 
 # ---------------------------------------------------------------- light transport

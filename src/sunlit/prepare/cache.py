@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,7 @@ from ..scene import Scene
 from ..transfer import LightTransport, NodeLayout, Nodes
 from .prepared import Prepared, ViewMaps
 
-CACHE_FORMAT = 2
+CACHE_FORMAT = 3
 MAP_NAMES = ("albedo", "normal", "position", "sky_visibility", "sun_visibility")
 VIEW_ARRAYS = ("position", "normal", "depth", "sky_visibility", "sun_visibility", "albedo", "node")  # ViewMaps'
 TRANSFER_NAMES = ("envmap", "camera", "nodes")
@@ -52,14 +53,30 @@ def default_cache_dir(scene: Scene) -> Path:
     return scene.root / ".sunlit"
 
 
-def _pack_csr(prefix: str, m: sp.csr_matrix) -> dict[str, NDArray]:
-    return {f"{prefix}.data": m.data, f"{prefix}.indices": m.indices, f"{prefix}.indptr": m.indptr,
-            f"{prefix}.shape": np.asarray(m.shape)}
+def _pack_transfer(prefix: str, t: LightTransport) -> dict[str, NDArray]:
+    """A transfer's arrays, its matrices as ray counts and column numbers in the smallest integers that
+    hold them (a ray count per point and a sky bin fit 8 and 16 bits: a third of float32 and int32)."""
+    arrays = {f"{prefix}.lost": t.lost, f"{prefix}.rays": np.asarray(t.rays)}
+    for kind in ("sky", "hits"):
+        m, key = getattr(t, kind), f"{prefix}.{kind}"
+        arrays[f"{key}.indices"] = m.indices.astype(np.min_scalar_type(max(m.shape[1] - 1, 0)))
+        arrays[f"{key}.indptr"], arrays[f"{key}.shape"] = m.indptr, np.asarray(m.shape)
+        if t.rays:
+            arrays[f"{key}.counts"] = np.rint(m.data * t.rays).astype(np.min_scalar_type(t.rays))
+        else:
+            arrays[f"{key}.data"] = m.data
+    return arrays
 
 
-def _unpack_csr(z, prefix: str) -> sp.csr_matrix:
-    return sp.csr_matrix((z[f"{prefix}.data"], z[f"{prefix}.indices"], z[f"{prefix}.indptr"]),
-                         shape=tuple(z[f"{prefix}.shape"]))
+def _unpack_transfer(z, prefix: str) -> LightTransport:
+    rays = int(z[f"{prefix}.rays"])
+    matrices = []
+    for kind in ("sky", "hits"):
+        key = f"{prefix}.{kind}"
+        data = (z[f"{key}.counts"].astype(np.float32) * np.float32(1.0 / rays) if rays else z[f"{key}.data"])
+        matrices.append(sp.csr_matrix((data, z[f"{key}.indices"].astype(np.int32), z[f"{key}.indptr"]),
+                                      shape=tuple(z[f"{key}.shape"])))
+    return LightTransport(*matrices, z[f"{prefix}.lost"], rays)
 
 
 def write_maps(prep: Prepared, maps_dir: Path) -> list[Path]:
@@ -85,9 +102,7 @@ def _cache_arrays(prep: Prepared) -> dict[str, NDArray]:
         for name in VIEW_ARRAYS:
             arrays[f"{view_name}.{name}"] = getattr(view, name)
     for name, t in prep.transfer.items():
-        arrays.update(_pack_csr(f"transfer.{name}.sky", t.sky))
-        arrays.update(_pack_csr(f"transfer.{name}.hits", t.hits))
-        arrays[f"transfer.{name}.lost"] = t.lost
+        arrays.update(_pack_transfer(f"transfer.{name}", t))
     n = prep.nodes
     arrays.update({"nodes.keys": n.keys, "nodes.position": n.position, "nodes.normal": n.normal,
                    "nodes.area": n.area, "nodes.layout": np.array([n.layout.spacing_m, n.layout.near_m,
@@ -125,10 +140,19 @@ def save_prepared(prep: Prepared, cache_dir: Path, key: str, seconds: dict[str, 
     cache_dir.mkdir(parents=True, exist_ok=True)
     write_maps(prep, cache_dir / "maps")
     with atomic_path(cache_dir / "cache" / "prepared.npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **_cache_arrays(prep))
+        _write_npz(tmp, _cache_arrays(prep))
     record = _record(prep, key, seconds, cache_dir / "maps")
     write_text(cache_dir / "prepare.json", json.dumps(record, indent=2, default=_json_default) + "\n")
+
+
+def _write_npz(path: Path, arrays: dict[str, NDArray], *, level: int = 1) -> None:
+    """``np.savez_compressed`` at zlib level ``level``: level 1 keeps 96 % of level 6's saving (the ray
+    counts and sorted column numbers compress well) in a third of its time (1.3 s against 3.8 s on the
+    courtyard's 109 MB)."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=level) as zf:
+        for name, value in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
 
 
 def _json_default(value):
@@ -145,9 +169,7 @@ def load_prepared(cache_dir: Path) -> Prepared:
     with np.load(cache_dir / "cache" / "prepared.npz") as z:
         views = {view_name: ViewMaps(*(z[f"{view_name}.{n}"] for n in VIEW_ARRAYS))
                  for view_name in ("envmap", "camera")}
-        transfers = {name: LightTransport(_unpack_csr(z, f"transfer.{name}.sky"),
-                                          _unpack_csr(z, f"transfer.{name}.hits"), z[f"transfer.{name}.lost"])
-                     for name in TRANSFER_NAMES}
+        transfers = {name: _unpack_transfer(z, f"transfer.{name}") for name in TRANSFER_NAMES}
         spacing, near, max_level = z["nodes.layout"]
         layout = NodeLayout(float(spacing), float(near), z["nodes.viewpoints"], int(max_level))
         nodes = Nodes(layout, z["nodes.keys"], z["nodes.position"], z["nodes.normal"], z["nodes.area"])

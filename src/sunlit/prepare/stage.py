@@ -63,7 +63,7 @@ def run_prepare(scene: Scene, *, caster: RayCaster | None = None, steps: Steps |
     with steps.step("surface nodes"):
         nodes = surface_nodes(scene.mesh, env, cam, np.stack([envmap.position, camera.position]),
                               spacing_m=opts.node_spacing_m, max_nodes=opts.max_nodes, rng=rng)
-    transfers = hemisphere_rays(caster, nodes, env, cam, n_rays=opts.sky_rays, rng=rng, steps=steps)
+    nodes, transfers = hemisphere_rays(caster, nodes, env, cam, n_rays=opts.sky_rays, rng=rng, steps=steps)
     env_node, cam_node = node_map(nodes, env), node_map(nodes, cam)
     with steps.step("sun visibility at capture"):
         sun = sun_at_capture(caster, envmap, scene.site, env, cam, nodes)
