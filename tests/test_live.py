@@ -299,3 +299,35 @@ def test_a_resumed_live_run_numbers_on_keeps_its_segments_and_its_clock(courtyar
     csv_rows = (tmp_path / "estimates.csv").read_text().splitlines()
     assert len(csv_rows) == len(rows) + 1
     assert sum(bool(r["sun_update"]) for r in rows) >= len(rows) // 2     # a time-lapse: the moves are marked
+
+
+def test_view_live_shows_each_frame_as_it_comes(courtyard, cache, camera_file, runner, tmp_path):
+    # `sunlit view SCENE --live URL`: the live loop hands each frame to the page, whose own thread sends
+    # the latest composite, the plot and the status to the browser
+    from sunlit.viewer.live import PICTURE_EVERY_S, PLOT_EVERY_S, LivePage
+
+    scene = runner.scene
+    n = 12
+    opts = _replay(scene)
+    opts.duration = n / FPS + 3.0
+    page = LivePage(scene, runner, "the test camera", host="127.0.0.1", port=free_port())
+    try:
+        with camera_stream(camera_file, fps=FPS, seconds=n / FPS) as url:
+            stats = run_live(scene, tmp_path, url, opts, runner=runner, log=page.log, on_frame=page.shown)
+        page.finish(stats)
+        time.sleep(PLOT_EVERY_S + 3 * PICTURE_EVERY_S)          # the page sends what came last
+    finally:
+        page.close()
+    rows = read_estimates(tmp_path)
+    assert page.frames == len(rows) == stats.frames >= n - 2
+    assert page.pictures >= page.frames // 2 and page.plots >= 2
+    assert list(page.rows)[-1]["frame"] == rows[-1]["frame"]
+    assert f"frame {rows[-1]['frame']} at {rows[-1]['time']}" in page.status.content
+    assert "ended:" in page.status.content and "0 dropped" in page.status.content
+    assert page.composite.image.shape == (scene.camera.camera.height, scene.camera.camera.width, 3)
+
+
+def test_view_live_needs_the_output_folder(courtyard):
+    p = subprocess.run([sys.executable, "-m", "sunlit", "view", str(courtyard), "--live", "tcp://127.0.0.1:9"],
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "--out" in p.stderr and "Traceback" not in p.stderr

@@ -23,7 +23,7 @@ from .hdr import make_hdr, parse_exposures
 from .evaluate import run_eval, summary_lines
 from .init import init_bundle
 from .io.stream import Backoff
-from .live import live_options, run_live
+from .live import LiveOptions, live_options, run_live
 from .linalg import single_threaded_blas
 from .options import CompositeOptions, EstimationOptions, add_cli_flags, apply_cli_flags
 from .pipeline import output_folder, run_estimate, run_run, scene_rows
@@ -116,14 +116,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _live_options(scene: Scene, args: argparse.Namespace) -> LiveOptions:
+    """The live flags of ``sunlit run`` and ``sunlit view`` (checked: exit 2 on a bad one)."""
+    return live_options(scene, clock=args.clock, start=args.start, speed=args.speed, duration=args.duration,
+                        segment_seconds=args.segment_seconds, resume=getattr(args, "resume", False),
+                        backoff=Backoff(give_up=args.give_up))
+
+
 def _run_live(scene: Scene, args: argparse.Namespace) -> int:
     """``sunlit run --live URL``: the stream's frames as they come (SPEC §15)."""
     if args.save_frames:
         raise InputError(None, "--save-frames", "is for a bundle's frames; a live run writes DIR/segments/ and "
                          "DIR/latest.jpg")
-    opts = live_options(scene, clock=args.clock, start=args.start, speed=args.speed, duration=args.duration,
-                        segment_seconds=args.segment_seconds, resume=args.resume,
-                        backoff=Backoff(give_up=args.give_up))
+    opts = _live_options(scene, args)
     out = output_folder(args.out)
     import signal
 
@@ -187,6 +192,19 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _triangles(text: str | None) -> int | None:
+    """``--triangles N``: a whole number of site triangles, 100 to 20 million (exit 2 otherwise)."""
+    if text is None:
+        return None
+    try:
+        n = int(float(text)) if float(text).is_integer() else -1
+    except ValueError:
+        n = -1
+    if not 100 <= n <= 20_000_000:
+        raise InputError(None, "--triangles", f"{text!r}: give a whole number of triangles, 100 to 20000000")
+    return n
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.stage == "live":
         for flag, value in (("--seconds", args.seconds), ("--fps", args.fps)):
@@ -197,7 +215,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
                           keep=Path(args.keep) if args.keep else None)
     if args.stage == "run":
         return bench_run(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small,
-                         path_tracer=not args.no_path_tracer, size=_size(args.size) if args.size else None)
+                         path_tracer=not args.no_path_tracer, size=_size(args.size) if args.size else None,
+                         triangles=_triangles(args.triangles))
     bench = {"prepare": bench_prepare, "estimate": bench_estimate, "export": bench_export}[args.stage]
     return bench(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small)
 
@@ -297,8 +316,22 @@ def cmd_view(args: argparse.Namespace) -> int:
     except ImportError as exc:      # viser is a dependency; a broken install says what is missing
         raise InputError(None, None, f"the viewer needs viser: {exc} (pip install viser)") from None
     scene = load_scene(args.scene)
+    if args.live:
+        return _view_live(scene, args)
     return serve(scene, host=args.host, port=args.port, cache_dir=Path(args.cache) if args.cache else None,
                  out_dir=Path(args.out) if args.out else None, progress=not args.quiet)
+
+
+def _view_live(scene: Scene, args: argparse.Namespace) -> int:
+    """``sunlit view SCENE --live URL``: ``sunlit run --live`` (its outputs in --out DIR) with a page showing it."""
+    from .viewer.live import serve_live
+
+    if not args.out:
+        raise InputError(None, "--out", "is needed with --live: the folder the live run writes (its rows, "
+                         "segments and latest.jpg, as sunlit run --live writes them)")
+    opts = _live_options(scene, args)
+    return serve_live(scene, output_folder(args.out), args.live, opts, host=args.host, port=args.port,
+                      cache_dir=Path(args.cache) if args.cache else None, progress=not args.quiet)
 
 
 def _add_calibrate(sub: argparse._SubParsersAction) -> None:
@@ -426,8 +459,10 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     sv.add_argument("--cache", metavar="DIR", help="prepare cache folder (default SCENE/.sunlit)")
     sv.add_argument("--out", metavar="DIR", help="a sunlit run/estimate output folder whose estimates are plotted "
-                    "(else the viewer estimates the sequence in the background)")
+                    "(else the viewer estimates the sequence in the background); with --live, the folder the live "
+                    "run writes, as sunlit run --live does")
     sv.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_live_flags(sv)
     sv.set_defaults(func=cmd_view)
 
     _add_calibrate(sub)
@@ -453,6 +488,8 @@ def build_parser() -> argparse.ArgumentParser:
     sb.add_argument("--no-path-tracer", action="store_true", help="bench run: skip the Mitsuba comparison")
     sb.add_argument("--size", metavar="WxH", help="bench run, live: the frame size (default 640x480, live 1920x1080; "
                     "another aspect is a centred crop of the courtyard's 4:3 frames at width W)")
+    sb.add_argument("--triangles", metavar="N", help="bench run: split the site's mesh into about N triangles (the "
+                    "same surfaces; 1e6 is a photogrammetry-sized site)")
     sb.add_argument("--seconds", type=float, default=30.0, help="bench live: seconds of stream (default 30)")
     sb.add_argument("--fps", type=float, default=30.0, help="bench live: the stream's frame rate (default 30)")
     sb.add_argument("--keep", metavar="DIR", help="bench live: keep the resampled courtyard and its prepared cache "

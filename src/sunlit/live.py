@@ -227,11 +227,13 @@ def live_options(scene: Scene, *, clock: str = "wall", start: str | None = None,
 
 def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cache_dir: Path | None = None,
              estimation: EstimationOptions | None = None, progress: bool = True, runner: Runner | None = None,
-             log=None) -> LiveStats:
+             log=None, on_frame=None) -> LiveStats:
     """Estimate and composite the frames of ``url`` as they come, until ``options.duration`` or Ctrl-C.
 
     Writes under ``out_dir``: ``estimates.csv`` and ``.jsonl`` appended per frame, ``segments/NNNNNN.mp4``
-    (listed in ``segments.csv``), ``latest.jpg``, and ``live.json`` (:class:`LiveStats`).
+    (listed in ``segments.csv``), ``latest.jpg``, and ``live.json`` (:class:`LiveStats`). ``on_frame(rec,
+    row, composite, sun_dir)``, when given, is called with each frame's estimate, row, 8-bit composite (a
+    new array per frame) and sun (``sunlit view --live``'s page); it must return at once.
 
     Raises
     ------
@@ -284,8 +286,11 @@ def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cac
                 codes = f.codes if runner.stabilizer is None else f.codes * np.float32(1.0 / 255.0)
                 rec, out = runner.process(frame, codes, runner.sun.state.sun_dir,
                                           reconstruction=options.reconstruction)
-                rows.write(rec.row(frame, path.at(t)))
-                writer.put(to_levels(out), f.arrived)
+                row, levels = rec.row(frame, path.at(t)), to_levels(out)
+                rows.write(row)
+                writer.put(levels, f.arrived)
+                if on_frame is not None:
+                    on_frame(rec, row, levels, runner.sun.state.sun_dir)
                 process_s.append(time.perf_counter() - t0)
                 del process_s[:-1000]
                 n += 1
