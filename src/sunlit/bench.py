@@ -26,7 +26,7 @@ from .estimate import solve_light
 from .geometry import RayCaster, cast_view, sun_visibility
 from .io.atomic import write_text
 from .io.images import ToneCurve, read_hdr, read_ldr_codes, read_mask, write_exr, write_png
-from .io.meshes import Mesh, save_mesh
+from .io.meshes import Mesh, load_mesh, save_mesh
 from .lighting import SKY_BASIS_WINDOW, LightModel, SunState
 from .pipeline import Runner, frame_source, make_estimator, make_light, make_stabilizer, replace_camera_flags
 from .prepare import prepare
@@ -387,6 +387,33 @@ def path_tracer_seconds(width: int, height: int, spp: int = 256) -> dict | None:
     return {"seconds": seconds, "spp": spp, "variant": mi.variant(), "size": [width, height]}
 
 
+def _subdivide_site(folder: Path, triangles: int) -> int:
+    """Split the bundle's long site edges until the mesh has about ``triangles`` (the nearest count of a
+    dozen tries: edges split in halves): the same surfaces in more triangles, as a photogrammetry mesh of
+    the site would give them. Returns the count."""
+    import trimesh   # heavy, and only benchmark sites are built with it
+
+    mesh = load_mesh(folder / "geometry.ply")
+    edge = float(np.sqrt(2.0 * mesh.face_areas().sum() / triangles))
+    best = None
+    for _ in range(12):
+        v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=edge, max_iter=40)
+        if best is None or abs(np.log(len(f) / triangles)) < abs(np.log(len(best[1]) / triangles)):
+            best = v, f
+        if abs(len(f) / triangles - 1.0) <= 0.05:
+            break
+        edge *= float(np.sqrt(len(f) / triangles)) ** (0.5 if len(f) < triangles else 1.0)
+    save_mesh(folder / "geometry.ply", Mesh(np.asarray(best[0]), np.asarray(best[1], dtype=np.int64)))
+    return len(best[1])
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak resident memory so far, MB."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def _steady_frames(runner, frame, codes: NDArray, sun: NDArray, n_frames: int) -> list[tuple[float, bool]]:
     """(seconds, re-derived) per frame at the sun of ``frame``; every fourth frame the exposure jumps: a
     re-derivation."""
@@ -458,7 +485,7 @@ def _print_run(med: dict[str, float], counts: dict[str, int], cam, pano_h: int, 
 
 
 def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
-              path_tracer: bool = True, size: tuple[int, int] | None = None) -> int:
+              path_tracer: bool = True, size: tuple[int, int] | None = None, triangles: int | None = None) -> int:
     """The per-frame loop of ``sunlit run``: estimate, probe update, shading, compositing.
 
     On the bundled courtyard resampled to 640x480 (panorama 1024x512) with its
@@ -469,7 +496,9 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
     sun-move update are reported apart; re-lighting the panorama for display;
     and, as the comparison, the path tracer's time for the same frame at the
     same resolution (the fixture renderer, Mitsuba 3, 256 samples per pixel). ``size``: another frame
-    size (``sunlit bench run --size 1920x1080``; not 4:3, a centred crop of the 4:3 frames).
+    size (``sunlit bench run --size 1920x1080``; not 4:3, a centred crop of the 4:3 frames). ``triangles``:
+    the site's mesh split into about that many (``--triangles 1000000``: the same surfaces), its prepare
+    timed apart.
     """
     width, pano_h = (160, 64) if small else (640, 512)
     height = None
@@ -478,11 +507,17 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
     n_frames = 8 if small else max(20, 10 * repeats)
     with tempfile.TemporaryDirectory(prefix="sunlit-bench-run-") as tmp:
         folder = _courtyard_at(Path(tmp) / "courtyard", width, pano_h, height)
+        if triangles:
+            _subdivide_site(folder, triangles)
         scene = load_scene(folder)
         cam = scene.camera.camera
         print(f"benchmark: courtyard at {cam.width}x{cam.height}, panorama {2 * pano_h}x{pano_h}, "
               f"{len(scene.mesh.faces)} scene + {sum(len(o.mesh.faces) for o in scene.objects)} object triangles; "
-              "preparing (not timed) ...", flush=True)
+              "preparing ...", flush=True)
+        t = time.perf_counter()
+        prepare(scene, cache_dir=Path(tmp) / "cache", progress=False, report=False)
+        prepared = {"prepare_s": time.perf_counter() - t,
+                    "cache_mb": (Path(tmp) / "cache" / "cache" / "prepared.npz").stat().st_size / 1e6}
         t = time.perf_counter()
         runner = Runner(scene, cache_dir=Path(tmp) / "cache", progress=False)
         setup_s = time.perf_counter() - t
@@ -507,7 +542,10 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
     counts = {"steady": len(test_only) + len(derive), "test_only": len(test_only), "derivation": len(derive),
               "stabilized": len(stabilized), "sun_move": len(moves), "sun_move_new_basis": len(rebases)}
     _print_run(med, counts, cam, pano_h, on_screen, per_move, setup_s, pt)
+    print(f"  prepare: {prepared['prepare_s']:.1f} s, cache {prepared['cache_mb']:.1f} MB; "
+          f"{len(scene.mesh.faces)} site triangles; peak memory {_peak_rss_mb():.0f} MB")
     result = {"benchmark": "run", "size": [cam.width, cam.height], "panorama": [2 * pano_h, pano_h],
+              "triangles": len(scene.mesh.faces), **prepared, "peak_rss_mb": _peak_rss_mb(),
               "object_pixels": on_screen, "medians": med, "frames": {"test_only": len(test_only),
               "derivation": len(derive), "sun_move": len(moves), "sun_move_new_basis": len(rebases)},
               "sun_move_mean_over_a_basis_ms": per_move, "setup_s": setup_s, "path_tracer": pt,
