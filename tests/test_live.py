@@ -118,8 +118,15 @@ def test_8_bit_frames_give_the_float_frames_estimate_and_composite(courtyard, ca
     np.testing.assert_array_equal(rec_u.ambient, rec_f.ambient)
     np.testing.assert_array_equal(rec_u.direct, rec_f.direct)
     assert rec_u.recon_mean_levels == pytest.approx(rec_f.recon_mean_levels, abs=1e-6)   # levels, float32 sums
-    assert np.abs(out_u.astype(float) - np.rint(out_f * 255)).max() <= 1.0
-    assert np.array_equal(out_u == levels, np.rint(out_f * 255) == levels)   # the same pixels touched
+    # levels straight from linear by a table (io.images.encode_levels): one level off only where the exact
+    # value is within 0.003 levels of a rounding boundary; the pixels not touched are the input's in both
+    float_levels = np.rint(out_f * 255)
+    assert np.abs(out_u.astype(float) - float_levels).max() <= 1.0
+    touched = np.zeros(levels.shape[:2], bool).ravel()
+    touched[runs[1].compositor.touched] = True
+    touched = touched.reshape(levels.shape[:2])
+    assert np.array_equal(out_u[~touched], levels[~touched]) and np.array_equal(float_levels[~touched], levels[~touched])
+    assert (out_u[touched] != float_levels[touched]).mean() < 0.005
 
 
 @pytest.fixture(scope="module")

@@ -69,8 +69,35 @@ class LinearLight:
     direct: NDArray
 
     def at(self, ambient: NDArray, direct: NDArray) -> NDArray:
-        """The value for ``Pa``, ``Pd`` (each (3,), broadcast over the last axis)."""
-        return self.ambient * np.asarray(ambient) + self.direct * np.asarray(direct)
+        """The value for ``Pa``, ``Pd`` (each (3,), broadcast over the last axis).
+
+        Large contiguous parts are multiplied flat by ``Pa``, ``Pd`` repeated (:func:`repeated`): numpy's
+        broadcast over a last axis of 3 runs its inner loop 3 values at a time, ~8x slower (1.25 against
+        0.15 ms for 187k x 3 float32). The same products in the same order: the same values."""
+        a, d = self.ambient, self.direct
+        pa, pd = np.asarray(ambient), np.asarray(direct)
+        if (a.size < FLAT_AT_MIN or a.shape != d.shape or a.shape[-1] != 3 or pa.shape != (3,) or pd.shape != (3,)
+                or not (a.flags.c_contiguous and d.flags.c_contiguous)):
+            return a * pa + d * pd
+        dtype = np.result_type(a, d, pa, pd)
+        out = a.reshape(-1) * repeated(pa, a.size, dtype)
+        out += d.reshape(-1) * repeated(pd, d.size, dtype)
+        return out.reshape(a.shape)
+
+
+FLAT_AT_MIN = 3 * 2048       # below this many values the broadcast is as fast
+
+
+def repeated(p: NDArray, size: int, dtype) -> NDArray:
+    """``p`` (3,) repeated to ``size`` values (a multiple of 3), by doubling copies (one pass)."""
+    out = np.empty(size, dtype)
+    out[:3] = p
+    k = 3
+    while k < size:
+        m = min(k, size - k)
+        out[k:k + m] = out[:m]
+        k += m
+    return out
 
 
 @dataclass

@@ -36,7 +36,7 @@ from scipy.spatial.transform import Rotation
 
 from .conventions import Camera, project
 from .geometry import RayCaster
-from .io.images import ToneCurve
+from .io.images import ToneCurve, encode_levels
 from .io.meshes import Mesh
 from .lighting import LinearLight, SunState
 from .linalg import matmul
@@ -68,6 +68,7 @@ from .transfer import Nodes
 
 CONTACT_REACH = 1.5         # contact occlusion is cast for points within this many object radii
 PRUNE_EFFECT = 1e-3         # background pixels the objects change by less than this keep their input values
+MIN_PA_FAST = 1e-6          # a frame whose Pa is above this in every channel divides by ~0 only on dark pixels
 
 
 def rotation_matrix(rotation_deg: NDArray) -> NDArray[np.float64]:
@@ -429,13 +430,12 @@ class Compositor:
             effect = np.abs((amb + ref * dirc) / (amb0 + ref * dir0) - 1.0).max(axis=1)
         keep = ~(effect <= PRUNE_EFFECT)
         self.affected = affected[keep]
-        f32 = np.float32         # per frame these are read once per touched pixel: half the bytes of float64
-        self.num = LinearLight(amb[keep].astype(f32), dirc[keep].astype(f32))
-        self.den = LinearLight(amb0[keep].astype(f32), dir0[keep].astype(f32))
-        self.object_light = LinearLight(self.object_light.ambient.astype(f32), self.object_light.direct.astype(f32))
+        self.object_light = LinearLight(self.object_light.ambient.astype(np.float32),
+                                        self.object_light.direct.astype(np.float32))
         self.touched = _union(self.affected, self.object_pixels, len(self.surface))
-        self._ia = np.searchsorted(self.touched, self.affected)
         self._io = np.searchsorted(self.touched, self.object_pixels)
+        self.num, self.den, self._dark = _ratio_terms(np.searchsorted(self.touched, self.affected), len(self.touched),
+                                                      (amb[keep], dirc[keep]), (amb0[keep], dir0[keep]))
         self.sun_dir = sun_dir
 
     def _object_sun(self, sun_dir: NDArray) -> NDArray[np.float64]:
@@ -489,11 +489,13 @@ class Compositor:
             linear = np.take(tone_curve.decode(np.arange(256, dtype=np.float32) / np.float32(255.0)), plate)
         else:
             linear = tone_curve.decode(plate).astype(np.float32, copy=False)
-        scale = np.ones((len(self.touched), 3), np.float32)
-        num = self.num.at(pa, pd)
-        den = self.den.at(pa, pd)
         with np.errstate(divide="ignore", invalid="ignore"):
-            scale[self._ia] = np.where(den > tol.tiny, num / den, 1.0)
+            scale = self.num.at(pa, pd)
+            scale /= self.den.at(pa, pd)
+            # the denominator can be ~0 only where it has no ambient part (or Pa is ~0): there the ratio is 1
+            d = self._dark if pa.min() > MIN_PA_FAST else slice(None)
+            num, den = (LinearLight(t.ambient[d], t.direct[d]).at(pa, pd) for t in (self.num, self.den))
+            scale[d] = np.where(den > tol.tiny, num / den, 1.0)
         return linear, scale, self.object_light.at(pa, pd)
 
     def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray, tone_curve: ToneCurve) -> NDArray:
@@ -502,10 +504,13 @@ class Compositor:
         levels gives uint8 levels (rounded)."""
         h, w = self.camera.height, self.camera.width
         out = codes.reshape(-1, 3).copy()
-        linear, scale, obj = self._frame_parts(codes, ambient, direct, tone_curve)
+        bg, scale, obj = self._frame_parts(codes, ambient, direct, tone_curve)
         io = self._io
-        bg = linear * scale
+        bg *= scale
         bg[io] = bg[io] * (1.0 - self.coverage[:, None]) + obj
+        if out.dtype == np.uint8 and not self.grain:      # levels straight from the linear values: a table
+            out[self.touched] = encode_levels(tone_curve, bg)
+            return out.reshape(h, w, 3)
         encoded = tone_curve.encode(np.maximum(bg, 0.0))
         if self.grain:          # the plate's noise on the objects' share of their pixels
             sigma = plate_noise(codes)
@@ -555,6 +560,21 @@ def _near_box(points: NDArray, box: NDArray, reach: float) -> NDArray[np.bool_]:
     p = np.nan_to_num(points, nan=1e30)
     d = np.maximum(np.maximum(box[0] - p, p - box[1]), 0.0)
     return np.linalg.norm(d, axis=1) <= reach
+
+
+def _ratio_terms(rows: NDArray, n: int, num: tuple[NDArray, NDArray], den: tuple[NDArray, NDArray]
+                 ) -> tuple[LinearLight, LinearLight, NDArray[np.int64]]:
+    """The shadow ratio's numerator and denominator over all ``n`` touched pixels, float32 (read once a
+    frame per touched pixel: half the bytes of float64): ``num``, ``den`` (ambient, direct parts) at
+    ``rows``, 1 and 0 elsewhere (a ratio of exactly 1). And the rows whose denominator has no ambient
+    part in some channel: there a frame without sun divides 0 by 0, and the ratio is taken as 1."""
+    parts = []
+    for (ambient, direct) in (num, den):
+        a, d = np.ones((n, 3), np.float32), np.zeros((n, 3), np.float32)
+        a[rows], d[rows] = ambient, direct
+        parts.append(LinearLight(a, d))
+    dark = np.flatnonzero((parts[1].ambient <= tol.tiny).any(axis=1))
+    return parts[0], parts[1], dark
 
 
 def _union(a: NDArray, b: NDArray, size: int) -> NDArray[np.int64]:

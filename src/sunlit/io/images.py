@@ -7,6 +7,7 @@ linear float32 by their transfer function and encoded back the same way.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import sys
 import tempfile
@@ -180,6 +181,29 @@ class ToneCurve:
             grid = np.linspace(0.0, 1.0, len(self.curve))
             out = np.interp(x, np.asarray(self.curve), grid)
         return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+LEVEL_TABLE_STEPS = 65536   # sqrt(linear) steps of ToneCurve.levels' table: within 0.003 levels of exact
+
+
+@functools.lru_cache(maxsize=8)
+def _level_table(curve: ToneCurve) -> NDArray[np.uint8]:
+    """The 8-bit level of ``(i / LEVEL_TABLE_STEPS)**2`` linear, for every ``i``: the square root spaces
+    the steps about evenly in code value for a gamma near 2 (at most 0.003 levels apart for sRGB)."""
+    u = np.arange(LEVEL_TABLE_STEPS + 1, dtype=np.float64) / LEVEL_TABLE_STEPS
+    return to_levels(curve.encode((u * u).astype(np.float32)))
+
+
+def encode_levels(curve: ToneCurve, linear: NDArray) -> NDArray[np.uint8]:
+    """8-bit levels of linear values through ``curve``: ``to_levels(curve.encode(linear))`` by a table, in
+    a few contiguous passes (no power per pixel). Differs from it by one level only where the exact value
+    lies within 0.003 levels of a rounding boundary; negative and NaN values give 0."""
+    with np.errstate(invalid="ignore"):
+        idx = np.sqrt(np.asarray(linear, np.float32))
+        idx *= np.float32(LEVEL_TABLE_STEPS)
+        idx += np.float32(0.5)
+        np.minimum(idx, np.float32(LEVEL_TABLE_STEPS), out=idx)      # NaN stays NaN: level 0
+        return np.take(_level_table(curve), idx.astype(np.int32), mode="clip")
 
 
 def parse_tone_curve(spec: str, base: Path | None = None) -> ToneCurve:
