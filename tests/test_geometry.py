@@ -103,3 +103,41 @@ def test_visible_from_and_cast_view():
     np.testing.assert_allclose(pos[0, 0], [0, 0, 1], atol=1e-5)
     np.testing.assert_allclose(nrm[0, 0], [-1, 0, 0], atol=1e-6)   # faces the viewer
     assert np.isinf(depth[0, 1]) and np.all(np.isnan(pos[0, 1]))
+
+
+def test_a_thread_that_runs_alone_casts_in_small_chunks_with_the_same_results(rng):
+    # the live loop's sun worker (sunlit.linalg.run_alone): one core, chunks that let the GIL go to the
+    # frames often; the answers are those of the usual call on every core
+    import threading
+
+    import scipy.sparse as sp
+
+    from sunlit.geometry import ALONE_CHUNK_RAYS, _threads
+    from sunlit.linalg import matmul, run_alone, runs_alone
+
+    caster = wall_scene()
+    n = 3 * ALONE_CHUNK_RAYS + 17                 # several chunks, the last one short
+    pts = np.column_stack([rng.uniform(-6, 6, n), rng.uniform(-6, 6, n), np.zeros(n)])
+    pts[::97] = np.nan                            # sky pixels among them
+    nrm = np.broadcast_to([0.0, 0.0, 1.0], pts.shape)
+    sun = np.array([-0.6, 0.0, 0.8])
+    m = sp.random(4000, 3000, density=0.2, format="csr", random_state=1, dtype=np.float32)
+    x = rng.random((3000, 3)).astype(np.float32)
+    got = {}
+
+    def alone():
+        run_alone()
+        got["threads"], got["alone"] = _threads(), runs_alone()
+        got["vis"] = sun_visibility(caster, pts, nrm, sun)
+        got["product"] = matmul(m, x)
+
+    t = threading.Thread(target=alone)
+    t.start()
+    t.join()
+    assert got["alone"] and got["threads"] == (1, ALONE_CHUNK_RAYS)
+    assert not runs_alone() and _threads()[0] == 0          # the caller's own threads are untouched
+    usual = sun_visibility(caster, pts, nrm, sun)
+    np.testing.assert_array_equal(got["vis"], usual)
+    shadow_m = 3.0 * 0.6 / 0.8                   # the 3 m wall's shadow on the ground behind it (x > 0)
+    assert np.isnan(usual[::97]).all() and abs((1 - np.nanmean(usual)) - shadow_m / 12.0) < 0.01
+    np.testing.assert_array_equal(got["product"], matmul(m, x))

@@ -13,6 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from .linalg import runs_alone
 from .tolerances import tol
 
 CHUNK_RAYS = 1 << 20
@@ -44,6 +45,16 @@ class Hits:
     @property
     def hit(self) -> NDArray[np.bool_]:
         return np.isfinite(self.distance)
+
+
+ALONE_CHUNK_RAYS = 1 << 16   # Open3D holds the GIL while it casts: ~11 ms of one core per chunk this size
+
+
+def _threads() -> tuple[int, int]:
+    """Embree's threads and the rays per call for this thread's ray queries: every core and
+    :data:`CHUNK_RAYS`, or on a thread that runs alone (:func:`sunlit.linalg.run_alone`) one core and
+    chunks small enough that the GIL, which Open3D holds while it casts, passes to the frames often."""
+    return (1, ALONE_CHUNK_RAYS) if runs_alone() else (0, CHUNK_RAYS)
 
 
 class RayCaster:
@@ -93,10 +104,11 @@ class RayCaster:
         normal = np.empty((n, 3), dtype=np.float32)
         triangle = np.empty(n, dtype=np.int64)
         bary = np.empty((n, 2), dtype=np.float32) if barycentric else None
-        for s in range(0, n, CHUNK_RAYS):
-            e = min(n, s + CHUNK_RAYS)
+        threads, chunk = _threads()
+        for s in range(0, n, chunk):
+            e = min(n, s + chunk)
             d = np.asarray(directions[s:e], dtype=np.float32)
-            ans = self.scene.cast_rays(self._rays(origins[s:e], d))
+            ans = self.scene.cast_rays(self._rays(origins[s:e], d), nthreads=threads)
             t = ans["t_hit"].numpy()
             nn = ans["primitive_normals"].numpy()
             flip = np.einsum("ij,ij->i", nn, d) > 0
@@ -125,14 +137,15 @@ class RayCaster:
         n = len(origins)
         out = np.empty(n, dtype=bool)
         far = np.broadcast_to(np.asarray(max_distance, dtype=np.float64), (n,))
-        for s in range(0, n, CHUNK_RAYS):
-            e = min(n, s + CHUNK_RAYS)
+        threads, chunk = _threads()
+        for s in range(0, n, chunk):
+            e = min(n, s + chunk)
             rays = self._rays(origins[s:e], directions[s:e])
             fars = far[s:e]
             if np.all(np.isinf(fars)):
-                out[s:e] = self.scene.test_occlusions(rays).numpy()
+                out[s:e] = self.scene.test_occlusions(rays, nthreads=threads).numpy()
             else:
-                t = self.scene.cast_rays(rays)["t_hit"].numpy()
+                t = self.scene.cast_rays(rays, nthreads=threads)["t_hit"].numpy()
                 out[s:e] = t < fars
         self.rays_cast += n
         return out
@@ -285,18 +298,22 @@ def sun_visibility(caster: RayCaster, points: NDArray, normals: NDArray,
     points, normals : (N, 3) float
     sun_dir : (3,) float, unit, towards the sun
     """
-    p = np.asarray(points, dtype=np.float64)
-    n = np.asarray(normals, dtype=np.float64)
-    out = np.full(len(p), np.nan, dtype=np.float32)
-    valid = np.isfinite(p @ np.ones(3))            # all three coordinates finite (a product: 10x faster)
+    out = np.full(len(points), np.nan, dtype=np.float32)
     l = np.asarray(sun_dir, dtype=np.float64)
-    facing = valid & (n @ l > 0)
-    out[valid] = 0.0
-    if facing.any() and l[2] > -1.0:
-        idx = np.nonzero(facing)[0]
-        origins = caster.offset(p[idx], n[idx])
-        dirs = np.broadcast_to(l.astype(np.float32), (len(idx), 3))
-        out[idx] = (~caster.occluded(origins, dirs)).astype(np.float32)
+    _, chunk = _threads()
+    # a chunk at a time, end to end: on a thread that runs alone no step holds the GIL for long
+    for s in range(0, len(points), chunk):
+        p = np.asarray(points[s:s + chunk], dtype=np.float64)
+        n = np.asarray(normals[s:s + chunk], dtype=np.float64)
+        valid = np.isfinite(p @ np.ones(3))        # all three coordinates finite (a product: 10x faster)
+        facing = valid & (n @ l > 0)
+        part = out[s:s + chunk]
+        part[valid] = 0.0
+        if facing.any() and l[2] > -1.0:
+            idx = np.nonzero(facing)[0]
+            origins = caster.offset(p[idx], n[idx])
+            dirs = np.broadcast_to(l.astype(np.float32), (len(idx), 3))
+            part[idx] = (~caster.occluded(origins, dirs)).astype(np.float32)
     return out
 
 

@@ -11,6 +11,7 @@ memory bandwidth is the limit). Results are the same numbers as
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -20,6 +21,17 @@ from numpy.typing import NDArray
 PARALLEL_MIN_WORK = 2_000_000   # non-zeros x columns below which one thread is faster than handing out
 
 _pool: ThreadPoolExecutor | None = None
+_ALONE = threading.local()
+
+
+def run_alone() -> None:
+    """From now on this thread's parallel work (:func:`matmul`, the ray caster's queries) runs on this
+    thread alone, not on every core: for a background worker that must leave the cores to the frames."""
+    _ALONE.yes = True
+
+
+def runs_alone() -> bool:
+    return getattr(_ALONE, "yes", False)
 
 
 def single_threaded_blas() -> None:
@@ -71,7 +83,7 @@ def matmul(matrix: sp.spmatrix | NDArray, x: NDArray) -> NDArray:
     global _pool
     n = _workers()
     cols = 1 if x.ndim == 1 else x.shape[1]
-    if n == 1 or not (sp.issparse(matrix) and matrix.format == "csr") or matrix.nnz * cols < PARALLEL_MIN_WORK:
+    if n == 1 or runs_alone() or not (sp.issparse(matrix) and matrix.format == "csr") or matrix.nnz * cols < PARALLEL_MIN_WORK:
         return matrix @ x
     blocks = _blocks(matrix, n)
     if _pool is None:

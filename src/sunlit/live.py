@@ -13,6 +13,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass
@@ -26,6 +27,7 @@ from .estimate.record import LiveRows, read_estimates, write_estimates
 from .io.atomic import write_text
 from .io.images import to_levels
 from .io.stream import Backoff, LiveFrame, LiveSource, SegmentWriter
+from .linalg import run_alone
 from .pipeline import Runner, StagedSun, angle_deg, output_folder, sun_at
 from .scene import EstimationOptions, Frame, Scene
 from .validate import InputError
@@ -107,7 +109,7 @@ class SunAhead:
 
     def __init__(self, runner: Runner, path: SunPath, tolerance_deg: float):
         self.runner, self.path, self.tolerance_deg = runner, path, tolerance_deg
-        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sunlit-sun-ahead")
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sunlit-sun-ahead", initializer=_in_background)
         self.job: Future | None = None
         self.due: datetime | None = None
         self.moves = 0
@@ -152,6 +154,19 @@ class SunAhead:
 
     def close(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+SUN_AHEAD_NICE = 10    # the sun worker's niceness: the frames' threads first (Linux: per thread)
+
+
+def _in_background() -> None:
+    """The sun worker's thread: lower priority than the frames' threads, and its sparse products and rays
+    on itself alone (not on every core, which would take the cores from the frames while a move is built)."""
+    run_alone()
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), SUN_AHEAD_NICE)
+    except (AttributeError, OSError):          # not Linux, or not allowed: the build only takes longer to yield
+        pass
 
 
 @dataclass
