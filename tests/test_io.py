@@ -166,3 +166,20 @@ def test_a_video_whose_closing_fails_leaves_no_broken_file(tmp_path, monkeypatch
 
             writer._container = Full()
     assert probe_video(path).frame_count == 1 and len(list(tmp_path.iterdir())) == 1
+
+
+def test_levels_from_linear_by_a_table_match_the_exact_encode():
+    # io.images.encode_levels: the compositor's 8-bit output straight from linear light
+    from sunlit.io.images import ToneCurve, _level_table, encode_levels, to_levels
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.random(200_000) ** 3 * 1.3, 10 ** rng.uniform(-12, -3, 200_000)]).astype(np.float32)
+    for curve in (ToneCurve("srgb"), ToneCurve("gamma", 2.2), ToneCurve("linear")):
+        assert _level_table(curve) is not None
+        got, exact = encode_levels(curve, x).astype(int), to_levels(curve.encode(x)).astype(int)
+        assert np.abs(got - exact).max() <= 1 and (got != exact).mean() < 0.002, curve
+    steep = ToneCurve("gamma", 4.0)                  # too steep in the darks for the table: exact instead
+    assert _level_table(steep) is None
+    np.testing.assert_array_equal(encode_levels(steep, x), to_levels(steep.encode(x)))
+    edge = np.array([-1.0, np.nan, 0.0, 1.0, 7.0, np.inf, 1e30], np.float32)
+    assert encode_levels(ToneCurve("srgb"), edge).tolist() == [0, 0, 0, 255, 255, 255, 255]

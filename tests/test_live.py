@@ -330,7 +330,7 @@ def test_view_live_shows_each_frame_as_it_comes(courtyard, cache, camera_file, r
     assert page.pictures >= page.frames // 2 and page.plots >= 2
     assert list(page.rows)[-1]["frame"] == rows[-1]["frame"]
     assert f"frame {rows[-1]['frame']} at {rows[-1]['time']}" in page.status.content
-    assert "ended:" in page.status.content and "0 dropped" in page.status.content
+    assert stats.dropped == 0 and "ended:" in page.status.content and page.errors == 0
     assert page.composite.image.shape == (scene.camera.camera.height, scene.camera.camera.width, 3)
 
 

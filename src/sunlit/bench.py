@@ -476,7 +476,7 @@ def _print_run(med: dict[str, float], counts: dict[str, int], cam, pano_h: int, 
           f"{med['sun_move_new_basis_ms']:.1f} ms ({counts['sun_move_new_basis']} frames); spread over a sequence "
           f"{per_move:.1f} ms per sun move")
     print(f"  re-lighting the {2 * pano_h}x{pano_h} panorama: {med['relight_ms']:7.2f} ms (target <= 8 ms)")
-    print(f"  set-up (prepare cache, probes, object pixels, occlusion; once): {setup_s:.1f} s")
+    print(f"  set-up (the prepared cache read, probes, object pixels, occlusion; once): {setup_s:.1f} s")
     if pt and "seconds" in pt:
         print(f"  baseline: path tracer (Mitsuba {pt['variant']}, {pt['spp']} spp) on the same frame and size: "
               f"{pt['seconds']:.1f} s = {pt['seconds'] * 1e3 / med['steady_ms']:.0f}x sunlit's steady frame")

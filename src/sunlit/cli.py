@@ -460,7 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--cache", metavar="DIR", help="prepare cache folder (default SCENE/.sunlit)")
     sv.add_argument("--out", metavar="DIR", help="a sunlit run/estimate output folder whose estimates are plotted "
                     "(else the viewer estimates the sequence in the background); with --live, the folder the live "
-                    "run writes, as sunlit run --live does")
+                    "run writes, as sunlit run --live does (the scene's [estimation] and [composite] as they are)")
     sv.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_live_flags(sv)
     sv.set_defaults(func=cmd_view)

@@ -164,7 +164,8 @@ def _in_background() -> None:
     on itself alone (not on every core, which would take the cores from the frames while a move is built)."""
     run_alone()
     try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), SUN_AHEAD_NICE)
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + SUN_AHEAD_NICE))
     except (AttributeError, OSError):          # not Linux, or not allowed: the build only takes longer to yield
         pass
 

@@ -492,8 +492,10 @@ class Compositor:
         with np.errstate(divide="ignore", invalid="ignore"):
             scale = self.num.at(pa, pd)
             scale /= self.den.at(pa, pd)
-            # the denominator can be ~0 only where it has no ambient part (or Pa is ~0): there the ratio is 1
-            d = self._dark if pa.min() > MIN_PA_FAST else slice(None)
+            # with Pa > MIN_PA_FAST and finite light, den > tiny off the dark rows (their ambient part is
+            # > tiny / MIN_PA_FAST): the old rule, den <= tiny -> a ratio of 1, is needed only on those
+            fast = pa.min() > MIN_PA_FAST and np.isfinite(pa).all() and np.isfinite(pd).all() and pd.min() >= 0
+            d = self._dark if fast else slice(None)
             num, den = (LinearLight(t.ambient[d], t.direct[d]).at(pa, pd) for t in (self.num, self.den))
             scale[d] = np.where(den > tol.tiny, num / den, 1.0)
         return linear, scale, self.object_light.at(pa, pd)
@@ -566,14 +568,16 @@ def _ratio_terms(rows: NDArray, n: int, num: tuple[NDArray, NDArray], den: tuple
                  ) -> tuple[LinearLight, LinearLight, NDArray[np.int64]]:
     """The shadow ratio's numerator and denominator over all ``n`` touched pixels, float32 (read once a
     frame per touched pixel: half the bytes of float64): ``num``, ``den`` (ambient, direct parts) at
-    ``rows``, 1 and 0 elsewhere (a ratio of exactly 1). And the rows whose denominator has no ambient
-    part in some channel: there a frame without sun divides 0 by 0, and the ratio is taken as 1."""
+    ``rows``, 1 and 0 elsewhere (a ratio of exactly 1). And the rows whose denominator has (almost) no
+    ambient part in some channel, or a term that is not finite: there a frame can divide ~0 by ~0, and
+    :meth:`Compositor._frame_parts` keeps the rule that a ratio over a denominator <= tiny (or NaN) is 1."""
     parts = []
     for (ambient, direct) in (num, den):
         a, d = np.ones((n, 3), np.float32), np.zeros((n, 3), np.float32)
         a[rows], d[rows] = ambient, direct
         parts.append(LinearLight(a, d))
-    dark = np.flatnonzero((parts[1].ambient <= tol.tiny).any(axis=1))
+    finite = np.isfinite(np.hstack([p.ambient for p in parts] + [p.direct for p in parts])).all(axis=1)
+    dark = np.flatnonzero(~(parts[1].ambient > tol.tiny / MIN_PA_FAST).all(axis=1) | ~finite)
     return parts[0], parts[1], dark
 
 

@@ -183,27 +183,43 @@ class ToneCurve:
         return np.clip(out, 0.0, 1.0).astype(np.float32)
 
 
-LEVEL_TABLE_STEPS = 65536   # sqrt(linear) steps of ToneCurve.levels' table: within 0.003 levels of exact
+LEVEL_TABLE_STEPS = 65536   # sqrt(linear) steps of encode_levels' table
+LEVEL_TABLE_MISS = 0.002    # a curve whose table misses the exact level more often than this is not tabled
 
 
 @functools.lru_cache(maxsize=8)
-def _level_table(curve: ToneCurve) -> NDArray[np.uint8]:
+def _level_table(curve: ToneCurve) -> NDArray[np.uint8] | None:
     """The 8-bit level of ``(i / LEVEL_TABLE_STEPS)**2`` linear, for every ``i``: the square root spaces
-    the steps about evenly in code value for a gamma near 2 (at most 0.003 levels apart for sRGB)."""
+    the steps about evenly in code value for a gamma near 2. Checked once against the exact levels at
+    points between the steps, spread evenly and spread over nine decades of darks: None (no table) for
+    a curve too steep in the darks for it (a gamma of 4 misses 8 % of dark values), whose levels are
+    then computed exactly."""
     u = np.arange(LEVEL_TABLE_STEPS + 1, dtype=np.float64) / LEVEL_TABLE_STEPS
-    return to_levels(curve.encode((u * u).astype(np.float32)))
+    table = to_levels(curve.encode((u * u).astype(np.float32)))
+    probe = (np.arange(4 * LEVEL_TABLE_STEPS) + 0.37) / (4 * LEVEL_TABLE_STEPS)
+    for x in ((probe * probe).astype(np.float32), np.power(10.0, -9.0 * probe).astype(np.float32)):  # even, dark
+        exact = to_levels(curve.encode(x)).astype(np.int16)
+        tabled = table[np.minimum((np.sqrt(x) * LEVEL_TABLE_STEPS + 0.5).astype(np.int64), LEVEL_TABLE_STEPS)]
+        diff = np.abs(tabled.astype(np.int16) - exact)
+        if diff.max() > 1 or (diff > 0).mean() > LEVEL_TABLE_MISS:
+            return None
+    return table
 
 
 def encode_levels(curve: ToneCurve, linear: NDArray) -> NDArray[np.uint8]:
-    """8-bit levels of linear values through ``curve``: ``to_levels(curve.encode(linear))`` by a table, in
-    a few contiguous passes (no power per pixel). Differs from it by one level only where the exact value
-    lies within 0.003 levels of a rounding boundary; negative and NaN values give 0."""
+    """8-bit levels of linear values through ``curve``: ``to_levels(curve.encode(linear))``, by a table
+    where the curve allows (:func:`_level_table`: sRGB, gammas up to about 2.4), in a few contiguous
+    passes with no power per value. Off by one level only where the exact value lies very near a
+    rounding boundary (0.08 % of values for sRGB); negative and NaN values give 0."""
+    table = _level_table(curve)
+    if table is None:
+        return to_levels(curve.encode(np.nan_to_num(np.asarray(linear, np.float32), nan=0.0)))
     with np.errstate(invalid="ignore"):
         idx = np.sqrt(np.asarray(linear, np.float32))
         idx *= np.float32(LEVEL_TABLE_STEPS)
         idx += np.float32(0.5)
         np.minimum(idx, np.float32(LEVEL_TABLE_STEPS), out=idx)      # NaN stays NaN: level 0
-        return np.take(_level_table(curve), idx.astype(np.int32), mode="clip")
+        return np.take(table, idx.astype(np.int32), mode="clip")
 
 
 def parse_tone_curve(spec: str, base: Path | None = None) -> ToneCurve:

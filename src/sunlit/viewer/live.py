@@ -69,6 +69,7 @@ class LivePage:
         self.plots = 0
         self.lines: deque[str] = deque(maxlen=6)   # the stream's last events
         self.ended: str | None = None
+        self.errors = 0                            # passes of the page's thread that failed
         self._began = time.monotonic()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="sunlit-live-page", daemon=True)
@@ -88,9 +89,11 @@ class LivePage:
             self.rows.append(row)
 
     def log(self, line: str) -> None:
-        """A stream event: to stderr as ``sunlit run --live`` logs it, and the page's status."""
+        """A stream event (from the reader's thread): to stderr as ``sunlit run --live`` logs it, and the
+        page's status."""
         print(line, file=sys.stderr, flush=True)
-        self.lines.append(f"{time.strftime('%H:%M:%S')} {line}")
+        with self._lock:
+            self.lines.append(f"{time.strftime('%H:%M:%S')} {line}")
 
     def finish(self, stats: LiveStats) -> None:
         """The run ended (``--duration``, a file's end): the page stays up with the last frame."""
@@ -106,34 +109,42 @@ class LivePage:
     # ------------------------------------------------------------------ to the browser
 
     def _loop(self) -> None:
-        sent = plotted = 0
-        plotted_at = 0.0
+        state = {"sent": 0, "plotted": 0, "plotted_at": 0.0}
         while not self._stop.wait(PICTURE_EVERY_S):
-            with self._lock:
-                latest, frames = self._latest, self.frames
-                replot = frames != plotted and time.monotonic() - plotted_at > PLOT_EVERY_S
-                rows = list(self.rows) if replot else None
-            if latest is not None and latest[0] != sent:
-                sent, row, composite, sun = latest
-                picture = _shown(composite)
-                self.composite.image = picture
-                self.view3d.show_frame(picture)
-                self.view3d.show_sun(sun, datetime.fromisoformat(row["time"]), True)
-                self.pictures += 1
-            if rows:
-                self.plot.image = EstimatesPlot(rows, title=f"live: the last {len(rows)} frames").image(None)
-                plotted, plotted_at = frames, time.monotonic()
-                self.plots += 1
-            self.status.content = self._status(latest[1] if latest is not None else None)
+            try:
+                self._update(state)
+            except Exception as exc:         # the page must not die silently while the run goes on
+                self.errors += 1
+                if self.errors == 1:
+                    print(f"sunlit view: the page could not be updated: {exc!r}", file=sys.stderr, flush=True)
 
-    def _status(self, row: dict | None) -> str:
+    def _update(self, state: dict) -> None:
+        """One pass of the page's thread: the latest composite and sun, the plot when due, the status."""
+        with self._lock:
+            latest, frames, lines = self._latest, self.frames, list(self.lines)
+            replot = frames != state["plotted"] and time.monotonic() - state["plotted_at"] > PLOT_EVERY_S
+            rows = list(self.rows) if replot else None
+        if latest is not None and latest[0] != state["sent"]:
+            state["sent"], row, composite, sun = latest
+            picture = _shown(composite)
+            self.composite.image = picture
+            self.view3d.show_frame(picture)
+            self.view3d.show_sun(sun, datetime.fromisoformat(row["time"]), True)
+            self.pictures += 1
+        if rows:
+            self.plot.image = EstimatesPlot(rows, title=f"live: the last {len(rows)} frames").image(None)
+            state["plotted"], state["plotted_at"] = frames, time.monotonic()
+            self.plots += 1
+        self.status.content = self._status(latest[1] if latest is not None else None, lines)
+
+    def _status(self, row: dict | None, lines: list[str]) -> str:
         head = [f"**live** from `{self.url_in}`: {self.frames} frames in {time.monotonic() - self._began:.0f} s"]
         if row is not None:
             head.append(f"frame {row['frame']} at {row['time']}: Pa ({_rgb(row, 'ambient')}), "
                         f"Pd ({_rgb(row, 'direct')}), {row['status']}")
         if self.ended:
             head.append(self.ended)
-        events = "\n".join(f"- {line}" for line in self.lines)
+        events = "\n".join(f"- {line}" for line in lines)
         return "\n\n".join(head) + (f"\n\n{events}" if events else "")
 
 
@@ -157,12 +168,11 @@ def serve_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, h
     def stop(signum, frame):
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
     check_port(host, port)                          # before minutes of set-up, not after
     runner = Runner(scene, cache_dir=cache_dir, options=estimation, progress=progress)
     page = LivePage(scene, runner, url, host=host, port=port)
     print(f"sunlit view: serving {page.url}, live from {url}; outputs in {out_dir} (Ctrl-C to stop)", flush=True)
+    before = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         stats = run_live(scene, out_dir, url, options, runner=runner, log=page.log, on_frame=page.shown)
         page.finish(stats)
@@ -173,6 +183,8 @@ def serve_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, h
         pass
     finally:
         page.close()
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
     print(f"sunlit view: stopped; the frames done are in {out_dir / 'estimates.csv'}", flush=True)
     return 0
 
