@@ -377,6 +377,28 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     se.set_defaults(func=cmd_export)
 
 
+def cmd_batch(args: argparse.Namespace) -> int:
+    from .batch import load_jobs, plan, plan_lines
+
+    jobs = load_jobs(args.jobs)                     # every problem of the file before anything runs
+    chunks = plan(jobs)
+    if args.dry_run:
+        print("\n".join(plan_lines(jobs, chunks)))
+        return 0
+    raise InputError(None, "--dry-run", "running the chunks is not built yet (issue #16): only --dry-run plans")
+
+
+def _add_batch(sub: argparse._SubParsersAction) -> None:
+    sb = sub.add_parser("batch", help="many scenes and long sequences: each job prepared once, its frames cut into "
+                        "chunks run in parallel on Ray, the outputs merged in order (SPEC §16)")
+    sb.add_argument("jobs", metavar="JOBS.toml", help="[[job]] tables: scene, name, frames = \"A:B\", chunk_frames")
+    sb.add_argument("--out", required=True, metavar="DIR", help="output folder: DIR/NAME/ per job, DIR/batch.json")
+    sb.add_argument("--workers", type=int, help="CPUs of the local Ray (default: all)")
+    sb.add_argument("--ray", metavar="ADDRESS", help="join a running Ray cluster at ADDRESS instead")
+    sb.add_argument("--dry-run", action="store_true", help="print the plan (jobs, chunks, frames) and stop")
+    sb.set_defaults(func=cmd_batch)
+
+
 def _add_init(sub: argparse._SubParsersAction) -> None:
     si = sub.add_parser("init", help="write a commented scene.toml from the files in DIR (mesh, HDR panorama, "
                         "frames or a video, masks) and say what is still missing")
@@ -468,6 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_calibrate(sub)
     _add_hdr(sub)
     _add_export(sub)
+    _add_batch(sub)
     _add_init(sub)
 
     sd = sub.add_parser("demo", help="prepare and run the bundled sample scene end to end (statue composited into "
