@@ -385,7 +385,17 @@ def cmd_batch(args: argparse.Namespace) -> int:
     if args.dry_run:
         print("\n".join(plan_lines(jobs, chunks)))
         return 0
-    raise InputError(None, "--dry-run", "running the chunks is not built yet (issue #16): only --dry-run plans")
+    if args.workers is not None and args.workers < 1:
+        raise InputError(None, "--workers", f"is {args.workers}: give 1 or more CPUs")
+    from .batch_run import run_batch
+
+    out = output_folder(args.out)
+    summary = run_batch(jobs, chunks, out, workers=args.workers, address=args.ray, progress=not args.quiet)
+    for job in summary["jobs"]:
+        print(f"{job['name']}: {job['status']}, {job['frames']} frames in {job['chunks']} chunks "
+              f"({job['seconds']:.1f} s of work)")
+    print(f"  {out / 'batch.json'}")
+    return 0 if all(j["status"] == "done" for j in summary["jobs"]) else 1
 
 
 def _add_batch(sub: argparse._SubParsersAction) -> None:
@@ -396,6 +406,7 @@ def _add_batch(sub: argparse._SubParsersAction) -> None:
     sb.add_argument("--workers", type=int, help="CPUs of the local Ray (default: all)")
     sb.add_argument("--ray", metavar="ADDRESS", help="join a running Ray cluster at ADDRESS instead")
     sb.add_argument("--dry-run", action="store_true", help="print the plan (jobs, chunks, frames) and stop")
+    sb.add_argument("--quiet", action="store_true", help="no progress")
     sb.set_defaults(func=cmd_batch)
 
 

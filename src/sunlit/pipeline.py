@@ -29,7 +29,7 @@ from .io.frames import FrameReader, FrameSource
 from .io.images import read_hdr, write_png
 from .io.video import VideoWriter
 from .lighting import LightModel, SunState
-from .prepare import Prepared, prepare, replace_sun
+from .prepare import Prepared, adopt, prepare, replace_sun
 from .probes import Probes, build_grid, default_bounds, default_spacing, gather_probes
 from .progress import Steps
 from .relight import Relighter
@@ -153,11 +153,15 @@ class Runner:
 
     def __init__(self, scene: Scene, *, cache_dir: Path | None = None, model: str | None = None,
                  albedo: NDArray | None = None, options: EstimationOptions | None = None, progress: bool = True,
-                 composite: bool = True, overrides: dict | None = None):
+                 composite: bool = True, overrides: dict | None = None, prepared: Prepared | None = None):
         self.scene = scene
         self.steps = Steps(enabled=progress)
         self.caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
-        self.prep, _ = prepare(scene, cache_dir=cache_dir, progress=progress, caster=self.caster)
+        if prepared is not None:                  # made elsewhere (a batch's object store): this scene's
+            adopt(scene, prepared)
+            self.prep = prepared
+        else:
+            self.prep, _ = prepare(scene, cache_dir=cache_dir, progress=progress, caster=self.caster)
         self._albedo = albedo
         self.options = options or scene.estimation
         if model is not None:

@@ -35,9 +35,9 @@ from .checks import MIN_CAMERA_SEEN, scale_warnings
 from .maps import resample_to_camera
 from .panorama import replace_sun, sky_bin_radiance
 from .prepared import Prepared, ViewMaps
-from .stage import prepare, run_prepare
+from .stage import adopt, prepare, run_prepare
 
-__all__ = [
+__all__ = ["adopt", 
     "CACHE_FORMAT", "MAP_NAMES", "MAX_POSE_CORRECTION_DEG", "MIN_CAMERA_SEEN", "MIN_SUN_COS",
     "Prepared", "ViewMaps",
     "cache_is_current", "cache_key", "camera_of", "default_cache_dir", "load_prepared", "prepare",

@@ -106,6 +106,14 @@ def _info(nodes: Nodes, capture: CaptureSky, sun: SunMeasurement, warnings: list
     return info
 
 
+def adopt(scene: Scene, prep: Prepared) -> None:
+    """What a prepared cache fixes of its scene, set on ``scene``: the camera the maps were made with
+    (``refine_pose``'s), and the panorama's heading when it was found (``heading_deg = "auto"``)."""
+    scene.camera.camera = camera_of(scene, prep)
+    if scene.envmap.heading_auto:
+        scene.envmap.heading_deg = float(prep.info["heading"]["heading_deg"])
+
+
 def prepare(scene: Scene, *, cache_dir: Path | None = None, force: bool = False,
             progress: bool = True, report: bool = True, caster: RayCaster | None = None) -> tuple[Prepared, bool]:
     """The offline stage with its cache: reuse ``cache_dir`` when current, else compute and write it.
@@ -126,9 +134,7 @@ def prepare(scene: Scene, *, cache_dir: Path | None = None, force: bool = False,
     key = cache_key(scene)
     if not force and cache_is_current(cache_dir, key):
         prep = load_prepared(cache_dir)
-        scene.camera.camera = camera_of(scene, prep)
-        if scene.envmap.heading_auto:
-            scene.envmap.heading_deg = float(prep.info["heading"]["heading_deg"])
+        adopt(scene, prep)
         return prep, True
     steps = Steps(enabled=progress)
     if caster is None:
