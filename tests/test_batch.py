@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -60,3 +61,73 @@ def test_dry_run_prints_the_plan(courtyard, tmp_path):
     assert p.returncode == 0, p.stderr
     assert f"{courtyard.name}/0003: frames 30:36 after 26:30" in p.stdout
     assert p.stdout.strip().endswith("1 job(s), 4 chunk(s), 36 frames")
+
+
+# ---------------------------------------------------------------- on Ray
+
+def _ratio(rows):
+    import numpy as np
+
+    return np.array([np.mean([r[f"direct_{c}"] for c in "rgb"]) / np.mean([r[f"ambient_{c}"] for c in "rgb"])
+                     for r in rows])
+
+
+@pytest.fixture(scope="module")
+def sequential(courtyard, cache, tmp_path_factory):
+    from sunlit.pipeline import run_estimate
+    from sunlit.scene import load_scene
+
+    return run_estimate(load_scene(courtyard), tmp_path_factory.mktemp("seq"), cache_dir=cache, progress=False)
+
+
+def test_two_jobs_on_a_local_ray_merge_like_sequential_runs_and_resume(courtyard, cache, sequential, tmp_path):
+    import av
+    import numpy as np
+
+    from sunlit.batch_run import chunk_dir, run_batch
+    from sunlit.estimate.record import read_estimates
+
+    f = _jobs(tmp_path, f'[defaults]\nchunk_frames = 12\ncache = "{cache}"\n\n[[job]]\nscene = "{courtyard}"\n'
+                        f'name = "a"\n\n[[job]]\nscene = "{courtyard}"\nname = "b"\nframes = "6:30"\n')
+    jobs = load_jobs(f)
+    chunks = plan(jobs)
+    out = tmp_path / "out"
+    summary = run_batch(jobs, chunks, out, workers=2, progress=False)
+    assert summary["engine"] == "ray" and [j["status"] for j in summary["jobs"]] == ["done", "done"]
+    for job in jobs:
+        rows = read_estimates(out / job.name)
+        assert [r["frame"] for r in rows] == list(job.frames)            # every frame once, in order
+        seq = [sequential[i] for i in job.frames]
+        merged, alone = np.median(_ratio(rows)), np.median(_ratio(seq))
+        print(f"{job.name}: median Pd/Pa batch {merged:.4f}, sequential {alone:.4f}")
+        assert abs(merged / alone - 1) < 0.01
+        with av.open(str(out / job.name / "composite.mp4")) as c:
+            assert sum(1 for _ in c.decode(video=0)) == len(job.frames)
+    # resumed: only the chunk whose record is gone runs again
+    redo = chunks[1]
+    (chunk_dir(out, redo) / "chunk.json").unlink()
+    stamps = {c.key: (chunk_dir(out, c) / "chunk.json").stat().st_mtime_ns for c in chunks if c is not redo}
+    run_batch(jobs, chunks, out, workers=2, progress=False)
+    assert (chunk_dir(out, redo) / "chunk.json").is_file()
+    assert stamps == {c.key: (chunk_dir(out, c) / "chunk.json").stat().st_mtime_ns for c in chunks if c is not redo}
+
+
+def test_a_batch_joins_a_ray_head_by_address(courtyard, cache, tmp_path):
+    import shutil
+    import socket
+
+    from sunlit.batch_run import run_batch
+
+    ray_cli = shutil.which("ray") or str(Path(sys.executable).parent / "ray")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    subprocess.run([ray_cli, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}", "--num-cpus=2",
+                    "--include-dashboard=false"], check=True, capture_output=True, timeout=120)
+    try:
+        f = _jobs(tmp_path, f'[[job]]\nscene = "{courtyard}"\nframes = "0:8"\nchunk_frames = 4\ncache = "{cache}"\n')
+        jobs = load_jobs(f)
+        summary = run_batch(jobs, plan(jobs), tmp_path / "out", address=f"127.0.0.1:{port}", progress=False)
+        assert summary["jobs"][0]["status"] == "done" and summary["jobs"][0]["frames"] == 8
+    finally:
+        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120)

@@ -17,6 +17,8 @@ JOBS.toml::
     name = "courtyard"         # the output folder DIR/NAME (default: the scene folder's name)
     frames = "0:360"           # optional: frames A to B - 1 (default: all)
     chunk_frames = 12          # optional
+    warm_frames = 4            # optional: frames re-run before each chunk's range
+    cache = "prepared"         # optional: the prepare cache folder (default SCENE/.sunlit), shared by the chunks
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from .validate import InputError, expect_number, expect_string
 
 DEFAULT_CHUNK_FRAMES = 120
 DEFAULT_WARM_FRAMES = 4        # frames a chunk re-runs before its range (the estimator's filters settle)
-JOB_KEYS = {"scene", "name", "frames", "chunk_frames", "warm_frames"}
+JOB_KEYS = {"scene", "name", "frames", "chunk_frames", "warm_frames", "cache"}
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 RANGE = re.compile(r"^\s*(\d*)\s*:\s*(\d*)\s*$")
 
@@ -47,6 +49,7 @@ class Job:
     frames: range
     chunk_frames: int
     warm_frames: int
+    cache_dir: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -116,7 +119,10 @@ def _job(path: Path, i: int, table: dict[str, Any]) -> Job:
                               integer=True, lo=1))
     warm = int(expect_number(table.get("warm_frames", DEFAULT_WARM_FRAMES), path, f"{key}.warm_frames",
                              integer=True, lo=0))
-    return Job(name, scene_path, scene, frames, chunk, warm)
+    cache = (path.parent / expect_string(table["cache"], path, f"{key}.cache")).resolve() if "cache" in table else None
+    if cache is not None and cache.exists() and not cache.is_dir():
+        raise InputError(path, f"{key}.cache", f"{cache} is a file: give a folder for the prepare cache")
+    return Job(name, scene_path, scene, frames, chunk, warm, cache)
 
 
 def _frame_range(value: Any, n: int, path: Path, key: str) -> range:

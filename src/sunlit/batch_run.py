@@ -131,7 +131,7 @@ def run_batch(jobs: list[Job], chunks: list[Chunk], out_dir: Path, *, workers: i
             todo = [c for c in chunks if c.job == job.name and not chunk_done(out_dir, c)]
             if not todo:
                 continue
-            prep, _ = prepare(job.scene, progress=progress)
+            prep, _ = prepare(job.scene, cache_dir=job.cache_dir, progress=progress)
             ref = ray.put(prep)
             for c in todo:
                 pending[remote.remote(str(job.scene_path), ref, c, str(out_dir))] = c
