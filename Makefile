@@ -23,7 +23,7 @@ $(STAMP): pyproject.toml | system-deps
 	$(MAKE) system-deps
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e ".[dev,fixtures]"
+	$(PY) -m pip install -q -e ".[dev,fixtures,batch]"
 	touch $(STAMP)
 
 test: install

@@ -387,6 +387,10 @@ def cmd_batch(args: argparse.Namespace) -> int:
         return 0
     if args.workers is not None and args.workers < 1:
         raise InputError(None, "--workers", f"is {args.workers}: give 1 or more CPUs")
+    try:
+        import ray  # noqa: F401  (the engine: an optional extra)
+    except ImportError:
+        raise InputError(None, None, "sunlit batch runs on Ray: pip install 'sunlit[batch]' (or ray)") from None
     from .batch_run import run_batch
 
     out = output_folder(args.out)
