@@ -402,6 +402,21 @@ def cmd_batch(args: argparse.Namespace) -> int:
     return 0 if all(j["status"] == "done" for j in summary["jobs"]) else 1
 
 
+def _add_view(sub: argparse._SubParsersAction) -> None:
+    sv = sub.add_parser("view", help="web viewer on localhost: playback, live [estimation] knobs, composite with "
+                        "the sample points, re-lit environment map, Pa/Pd plots, 3D scene with a movable object")
+    sv.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
+    sv.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
+    sv.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    sv.add_argument("--cache", metavar="DIR", help="prepare cache folder (default SCENE/.sunlit)")
+    sv.add_argument("--out", metavar="DIR", help="a sunlit run/estimate output folder whose estimates are plotted "
+                    "(else the viewer estimates the sequence in the background); with --live, the folder the live "
+                    "run writes, as sunlit run --live does (the scene's [estimation] and [composite] as they are)")
+    sv.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_live_flags(sv)
+    sv.set_defaults(func=cmd_view)
+
+
 def _add_batch(sub: argparse._SubParsersAction) -> None:
     sb = sub.add_parser("batch", help="many scenes and long sequences: each job prepared once, its frames cut into "
                         "chunks run in parallel on Ray, the outputs merged in order (SPEC §16)")
@@ -489,18 +504,7 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("--save-frames", action="store_true", help="also write DIR/composite/NNNN.png")
             _add_live_flags(s)
         s.set_defaults(func=func)
-    sv = sub.add_parser("view", help="web viewer on localhost: playback, live [estimation] knobs, composite with "
-                        "the sample points, re-lit environment map, Pa/Pd plots, 3D scene with a movable object")
-    sv.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
-    sv.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
-    sv.add_argument("--port", type=int, default=8080, help="port (default 8080)")
-    sv.add_argument("--cache", metavar="DIR", help="prepare cache folder (default SCENE/.sunlit)")
-    sv.add_argument("--out", metavar="DIR", help="a sunlit run/estimate output folder whose estimates are plotted "
-                    "(else the viewer estimates the sequence in the background); with --live, the folder the live "
-                    "run writes, as sunlit run --live does (the scene's [estimation] and [composite] as they are)")
-    sv.add_argument("--quiet", action="store_true", help="no progress bars")
-    _add_live_flags(sv)
-    sv.set_defaults(func=cmd_view)
+    _add_view(sub)
 
     _add_calibrate(sub)
     _add_hdr(sub)

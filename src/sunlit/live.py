@@ -246,16 +246,12 @@ def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cac
              log=None, on_frame=None) -> LiveStats:
     """Estimate and composite the frames of ``url`` as they come, until ``options.duration`` or Ctrl-C.
 
-    Writes under ``out_dir``: ``estimates.csv`` and ``.jsonl`` appended per frame, ``segments/NNNNNN.mp4``
-    (listed in ``segments.csv``), ``latest.jpg``, and ``live.json`` (:class:`LiveStats`). ``on_frame(rec,
-    row, composite, sun_dir)``, when given, is called with each frame's estimate, row, 8-bit composite (a
-    new array per frame) and sun (``sunlit view --live``'s page); it must return at once.
+    Writes under ``out_dir``: ``estimates.csv``/``.jsonl`` appended per frame, ``segments/NNNNNN.mp4`` (in
+    ``segments.csv``), ``latest.jpg``, ``live.json`` (:class:`LiveStats`). ``on_frame(rec, row, composite,
+    sun_dir)`` gets each frame's estimate, row, 8-bit composite (new per frame) and sun; it must not wait.
 
-    Raises
-    ------
-    InputError
-        When the URL never gives a frame within the backoff's ``give_up`` seconds, or its frames are not
-        the camera's size.
+    Raises :class:`InputError` when the URL gives no frame within the backoff's ``give_up`` seconds, or
+    frames of another size than the camera's.
     """
     log = log or (lambda line: print(line, file=sys.stderr, flush=True))
     out_dir = output_folder(out_dir)
