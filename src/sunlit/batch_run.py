@@ -38,8 +38,7 @@ def chunk_done(out_dir: Path, chunk: Chunk) -> bool:
 def run_chunk(scene_path: str, prep, chunk: Chunk, out_dir: str) -> dict:
     """One chunk, in a Ray worker (or here): warm-up frames run unwritten, then its frames written."""
     from .estimate.record import write_estimates
-    from .io.video import VideoWriter
-    from .pipeline import STILLS_FPS, Runner, frame_reader
+    from .pipeline import RunOutput, Runner, frame_reader
     from .scene import load_scene
 
     t0 = time.perf_counter()
@@ -49,28 +48,21 @@ def run_chunk(scene_path: str, prep, chunk: Chunk, out_dir: str) -> dict:
     folder = chunk_dir(Path(out_dir), chunk)
     folder.mkdir(parents=True, exist_ok=True)
     rows = []
-    cam = scene.camera.camera
-    with VideoWriter(folder / "composite.mp4", scene.frames.fps or STILLS_FPS) as video:
-        last = None
+    out = RunOutput(scene, folder, composite=True, save_frames=False, append=False)   # as sunlit run writes
+    with out.stack:
         for i in [*chunk.warm, *chunk.frames]:
             frame = scene.frames.frames[i]
             codes, error = reader.read(i)
-            rec, out = runner.process(frame, codes, runner.suns[i], error=error)
+            rec, composite = runner.process(frame, codes, runner.suns[i], error=error)
             if i in chunk.frames:
                 rows.append(rec.row(frame, runner.suns[i]))
-                last = out if out is not None else last
-                video.write(last if last is not None else _black(cam))
+                out.row(rows[-1])
+                out.frame(i, composite)
     write_estimates(rows, folder)
     record = {"job": chunk.job, "chunk": chunk.index, "frames": [chunk.frames.start, chunk.frames.stop],
               "warm": [chunk.warm.start, chunk.warm.stop], "seconds": time.perf_counter() - t0}
     write_text(folder / "chunk.json", json.dumps(record) + "\n")
     return record
-
-
-def _black(cam):
-    import numpy as np
-
-    return np.zeros((cam.height, cam.width, 3), np.uint8)
 
 
 def merge_job(out_dir: Path, job: Job, chunks: list[Chunk]) -> int:

@@ -83,7 +83,8 @@ def matmul(matrix: sp.spmatrix | NDArray, x: NDArray) -> NDArray:
     global _pool
     n = _workers()
     cols = 1 if x.ndim == 1 else x.shape[1]
-    if n == 1 or runs_alone() or not (sp.issparse(matrix) and matrix.format == "csr") or matrix.nnz * cols < PARALLEL_MIN_WORK:
+    if (n == 1 or runs_alone() or not (sp.issparse(matrix) and matrix.format == "csr")
+            or matrix.nnz * cols < PARALLEL_MIN_WORK):
         return matrix @ x
     blocks = _blocks(matrix, n)
     if _pool is None:

@@ -454,7 +454,7 @@ def composite_path(out_dir: Path, index: int) -> Path:
     return Path(out_dir) / "composite" / f"{index:04d}.png"
 
 
-class _Output:
+class RunOutput:
     """What a run writes as it goes: ``estimates.jsonl`` appended per frame (an interrupted run
     keeps its frames), ``composite.mp4`` and the ``composite/NNNN.png`` frames."""
 
@@ -534,7 +534,7 @@ def _run_frames(runner: Runner, out_dir: Path, rows: list[dict], *, composite: b
     scene = runner.scene
     done = {r["frame"]: r for r in rows}
     label = "estimate, shade, composite" if composite else "estimate frames"
-    out = _Output(scene, out_dir, composite=composite, save_frames=save_frames, append=bool(rows))
+    out = RunOutput(scene, out_dir, composite=composite, save_frames=save_frames, append=bool(rows))
     with out.stack, Steps(enabled=progress).step(label, total=len(scene.frames.frames)) as advance:
         for frame, codes, error in frame_source(scene):
             sun = runner.suns[frame.index]

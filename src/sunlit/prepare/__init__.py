@@ -37,10 +37,10 @@ from .panorama import replace_sun, sky_bin_radiance
 from .prepared import Prepared, ViewMaps
 from .stage import adopt, prepare, run_prepare
 
-__all__ = ["adopt", 
+__all__ = [
     "CACHE_FORMAT", "MAP_NAMES", "MAX_POSE_CORRECTION_DEG", "MIN_CAMERA_SEEN", "MIN_SUN_COS",
     "Prepared", "ViewMaps",
-    "cache_is_current", "cache_key", "camera_of", "default_cache_dir", "load_prepared", "prepare",
+    "adopt", "cache_is_current", "cache_key", "camera_of", "default_cache_dir", "load_prepared", "prepare",
     "replace_sun", "resample_to_camera", "run_prepare", "save_prepared", "scale_warnings", "sky_bin_radiance",
     "write_maps",
 ]
