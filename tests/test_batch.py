@@ -99,8 +99,10 @@ def test_two_jobs_on_a_local_ray_merge_like_sequential_runs_and_resume(courtyard
         assert [r["frame"] for r in rows] == list(job.frames)            # every frame once, in order
         seq = [sequential[i] for i in job.frames]
         merged, alone = np.median(_ratio(rows)), np.median(_ratio(seq))
-        print(f"{job.name}: median Pd/Pa batch {merged:.4f}, sequential {alone:.4f}")
+        worst = np.max(np.abs(_ratio(rows) / _ratio(seq) - 1))
+        print(f"{job.name}: median Pd/Pa batch {merged:.4f}, sequential {alone:.4f}; per frame at most {worst:.2%}")
         assert abs(merged / alone - 1) < 0.01
+        assert worst < 0.01      # each frame draws its own samples: a chunk's frames are the run's, once warm
         with av.open(str(out / job.name / "composite.mp4")) as c:
             assert sum(1 for _ in c.decode(video=0)) == len(job.frames)
     # resumed: only the chunk whose record is gone runs again

@@ -362,4 +362,7 @@ def test_a_wrong_date_or_swapped_coordinates_is_flagged(bundle_copy, tmp_path, c
     rows = run_estimate(scene, tmp_path / "out", cache_dir=tmp_path / "cache", progress=False)
     statuses = [r["status"] for r in rows]
     print(f"{change}: " + ", ".join(f"{statuses.count(s)} {s}" for s in sorted(set(statuses))))
-    assert statuses.count("ok") == 0
+    # A wrong date's fits leave residuals of 0.07-0.2 (the right date's: 0.03-0.054) against poor_fit = 0.08,
+    # so a frame may fall under it by the luck of its samples: over seven estimator seeds, 0 to 2 of the
+    # 36 December frames were plain ok. What holds whatever the draw: nearly all are flagged.
+    assert statuses.count("ok") <= 0.1 * len(statuses)

@@ -284,7 +284,7 @@ class Runner:
         est = self.estimator
         aligned, reg = stabilized(self.stabilizer, codes)
         state = self.sun.at(sun) if codes is not None else self.sun.state    # no sun work for an unreadable frame
-        rec = est.process(aligned, state, exposure_stops=frame.exposure_stops, error=error)
+        rec = est.process(aligned, state, exposure_stops=frame.exposure_stops, error=error, frame_index=frame.index)
         rec.exposure_stops = frame.exposure_stops if frame.exposure_stops is not None else np.nan
         _record_shift(rec, reg)
         good = codes is not None and rec.status != "unreadable" and bool(np.all(np.isfinite(rec.ambient)))
@@ -295,11 +295,14 @@ class Runner:
             rec.recon_mean_levels = rec.recon_std_levels = np.nan
         if not good or not composite:    # unreadable: nothing; no estimate yet: the frame as it is
             return rec, codes
-        return rec, self.composite(codes, sun, rec.ambient, rec.direct, aligned=aligned, registration=reg)
+        return rec, self.composite(codes, sun, rec.ambient, rec.direct, aligned=aligned, registration=reg,
+                                   frame_index=frame.index)
 
     def composite(self, codes: NDArray, sun: NDArray, ambient: NDArray, direct: NDArray, *,
-                  aligned: NDArray | None = None, registration: Registration | None = None) -> NDArray:
-        """The frame with the objects in for a given sun and light (the frame itself when there are none).
+                  aligned: NDArray | None = None, registration: Registration | None = None,
+                  frame_index: int | None = None) -> NDArray:
+        """The frame with the objects in for a given sun and light (the frame itself when there are none);
+        ``frame_index`` seeds its grain, when on (:meth:`Compositor.composite`).
 
         With ``[camera] stabilize``, the objects are composited in the reference view, with the
         compositor's pixels moved there exactly, and what changed is moved back onto ``codes``;
@@ -312,11 +315,11 @@ class Runner:
         self.sun_state(sun)
         tone = self.scene.camera.tone_curve
         if registration is None:
-            return comp.composite(codes, ambient, direct, tone)
+            return comp.composite(codes, ambient, direct, tone, frame_index=frame_index)
         stab = self.stabilizer
         box = stab.box(comp.touched, registration)
         stab.refine(aligned, codes, registration, box)
-        out = comp.composite(aligned, ambient, direct, tone)
+        out = comp.composite(aligned, ambient, direct, tone, frame_index=frame_index)
         return stab.to_frame(codes, out, aligned, registration, box, comp.touched)
 
 
@@ -347,7 +350,8 @@ def iter_estimates(scene: Scene, estimator: Estimator, sun: SunTracker, suns: ND
     for frame, codes, error in frame_source(scene):
         aligned, reg = stabilized(stabilizer, codes)
         state = sun.at(suns[frame.index]) if codes is not None else sun.state
-        rec = estimator.process(aligned, state, exposure_stops=frame.exposure_stops, error=error)
+        rec = estimator.process(aligned, state, exposure_stops=frame.exposure_stops, error=error,
+                                frame_index=frame.index)
         _record_shift(rec, reg)
         yield rec.row(frame, suns[frame.index])
 
@@ -543,7 +547,7 @@ def _run_frames(runner: Runner, out_dir: Path, rows: list[dict], *, composite: b
                 row = done[frame.index]
                 pa, pd = _light_of(row)
                 if composite and codes is not None and np.all(np.isfinite(pa)):
-                    out_codes = runner.composite(codes, sun, pa, pd)
+                    out_codes = runner.composite(codes, sun, pa, pd, frame_index=frame.index)
             else:
                 rec, out_codes = runner.process(frame, codes, sun, error=error, reconstruction=reconstruction,
                                                 composite=composite)

@@ -325,7 +325,8 @@ class Compositor:
                  probes: Probes, *, capture_ratio: NDArray, node_albedo: NDArray, seed: int = 0, grain: bool = False):
         self.camera = camera
         self.grain = grain
-        self._grain_rng = np.random.default_rng(seed + 7)
+        self._grain_seed = seed + 7
+        self._grain_rng = np.random.default_rng(self._grain_seed)     # the grain of frames given no index
         self.placed = placed
         self.probes = probes
         self.scene_caster = scene_caster
@@ -500,10 +501,12 @@ class Compositor:
             scale[d] = np.where(den > tol.tiny, num / den, 1.0)
         return linear, scale, self.object_light.at(pa, pd)
 
-    def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray, tone_curve: ToneCurve) -> NDArray:
+    def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray, tone_curve: ToneCurve, *,
+                  frame_index: int | None = None) -> NDArray:
         """The frame's code values (H, W, 3) in [0, 1] with the objects in; untouched pixels unchanged:
         ``plate * shadow * (1 - a) + object`` in linear light (:meth:`layers`), encoded. A frame of uint8
-        levels gives uint8 levels (rounded)."""
+        levels gives uint8 levels (rounded). ``frame_index``: the frame's number, whose own stream then
+        draws its grain (the same frame, the same grain, whatever ran before it)."""
         h, w = self.camera.height, self.camera.width
         out = codes.reshape(-1, 3).copy()
         bg, scale, obj = self._frame_parts(codes, ambient, direct, tone_curve)
@@ -516,7 +519,8 @@ class Compositor:
         encoded = tone_curve.encode(np.maximum(bg, 0.0))
         if self.grain:          # the plate's noise on the objects' share of their pixels
             sigma = plate_noise(codes)
-            encoded[io] += self._grain_rng.standard_normal((len(io), 3)) * sigma * self.coverage[:, None]
+            rng = self._grain_rng if frame_index is None else np.random.default_rng((self._grain_seed, frame_index))
+            encoded[io] += rng.standard_normal((len(io), 3)) * sigma * self.coverage[:, None]
         encoded = np.clip(encoded, 0.0, 1.0)
         if out.dtype == np.uint8:
             encoded = encoded * np.float32(255.0) + np.float32(0.5)

@@ -106,6 +106,8 @@ class Estimator:
         ``Pd/Pa`` before any estimate (the capture's), used when the first
         frame lacks a class.
     seed : int
+        With ``frame_index`` given to :meth:`process`, a frame's samples are drawn from a stream
+        of (``seed``, its index) alone: a run cut into chunks draws what the whole run draws.
 
     Each frame is handed the :class:`~sunlit.lighting.SunState` of its sun;
     a new state (the pipeline makes one per sun move) refreshes the samples'
@@ -119,7 +121,8 @@ class Estimator:
         self.samples = SamplePool(view, albedo, diffuse_mask, tone_curve, saturation=options.saturation,
                                   difference_deviation=options.difference_deviation)
         self.regions = RegionHistory(self.samples.pixel_index, self.samples.shape)
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)      # the stream of frames given no index
         self.state = EstimatorState(ratio=np.asarray(initial_ratio, np.float64))
         self.filter = TemporalFilter(options.filter, options.filter_strength)
         self.sun: SunState | None = None
@@ -142,7 +145,7 @@ class Estimator:
     # ---------------------------------------------------------- per frame
 
     def process(self, codes: NDArray | None, sun: SunState | None, *, exposure_stops: float | None = None,
-                error: str | None = None) -> FrameEstimate:
+                error: str | None = None, frame_index: int | None = None) -> FrameEstimate:
         """Estimate one frame. ``codes``: (H, W, 3) code values in [0, 1], or None if unreadable;
         ``sun``: the state of the frame's sun (may be None for an unreadable frame).
 
@@ -153,6 +156,9 @@ class Estimator:
         class, unless it rejects most of the class: then the light has changed
         colour); then ``Delta`` against that fit of this very frame and a refit
         without the image regions that disagree with it.
+
+        ``frame_index``: the frame's number in its sequence; its samples are then drawn from
+        ``(seed, frame_index)``, so that they do not depend on the frames run before it.
 
         Returns the frame's estimate (light in the frame's camera units, status, counts).
         """
@@ -165,7 +171,8 @@ class Estimator:
         below = bool(sun.sun_dir[2] <= 0)
         rec.sun_update = self.update_sun(sun) or self._taken
         self._taken = False
-        drawn = self._draw(codes.reshape(-1, 3), scale, rec)
+        rng = self.rng if frame_index is None else np.random.default_rng((self.seed, frame_index))
+        drawn = self._draw(codes.reshape(-1, 3), scale, rec, rng)
         if drawn.over_exposed:
             return self._finish(rec, scale, marks=drawn.marks)
         test, derive = self._split(np.nonzero(drawn.ok)[0], drawn)
@@ -185,12 +192,12 @@ class Estimator:
         self._derive(drawn, derive, mode, below, rec)
         return self._finish(rec, scale, marks=drawn.marks)
 
-    def _draw(self, codes_flat: NDArray, scale: float, rec: FrameEstimate) -> _Drawn:
+    def _draw(self, codes_flat: NDArray, scale: float, rec: FrameEstimate, rng: np.random.Generator) -> _Drawn:
         """Draw candidates and accept them as far as needed (an over-exposed frame: all rejected)."""
         opts = self.opts
         want = opts.test_samples + opts.derivation_samples
         pool = self.samples
-        idx = pool.draw(self.rng, int(CANDIDATE_FACTOR * want))
+        idx = pool.draw(rng, int(CANDIDATE_FACTOR * want))
         got = pool.accept_drawn(codes_flat, idx, scale, want)
         idx = idx[:len(got.ok)]
         rec.rejected_saturation = got.counts["rejected_saturation"]
