@@ -1,4 +1,4 @@
-"""sunlit batch (SPEC §16): the jobs file and the plan of chunks (issue #16; the Ray run builds on it)."""
+"""sunlit batch (SPEC §16): the jobs file and the plan of chunks; the chunks on Ray, merged, resumed, retried."""
 
 import subprocess
 import sys
@@ -52,6 +52,31 @@ def test_a_bad_jobs_file_is_exit_2_naming_the_key_before_anything_runs(courtyard
     p = subprocess.run([sys.executable, "-m", "sunlit", "batch", str(f), "--out", str(tmp_path / "out")],
                        capture_output=True, text=True)
     assert p.returncode == 2 and "Traceback" not in p.stderr and not (tmp_path / "out").exists()
+
+
+def test_a_job_without_chunk_frames_is_shared_out_over_the_workers(courtyard, tmp_path):
+    from sunlit.batch import MAX_DEFAULT_CHUNK, Job, chunk_frames
+
+    jobs = load_jobs(_jobs(tmp_path, f'[[job]]\nscene = "{courtyard}"\n'))
+    assert [len(c.frames) for c in plan(jobs, workers=2)] == [18, 18]
+    assert [len(c.frames) for c in plan(jobs, workers=5)] == [8, 8, 8, 8, 4]
+    long = Job("year", jobs[0].scene_path, jobs[0].scene, range(500_000), None, 4)
+    size = chunk_frames(long, 2)
+    assert size <= MAX_DEFAULT_CHUNK and -(-500_000 // size) % 2 == 0     # whole rounds over the two workers
+    assert chunk_frames(long, 3) <= MAX_DEFAULT_CHUNK
+
+
+def test_a_ray_address_that_nothing_answers_is_exit_2(courtyard, tmp_path):
+    import socket
+
+    with socket.socket() as s:          # a port just freed: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    f = _jobs(tmp_path, f'[[job]]\nscene = "{courtyard}"\n')
+    for address, said in ((f"127.0.0.1:{port}", "no Ray head answers"), ("nowhere", "HOST:PORT")):
+        p = subprocess.run([sys.executable, "-m", "sunlit", "batch", str(f), "--out", str(tmp_path / "out"),
+                            "--ray", address], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2 and said in p.stderr and "--ray" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_dry_run_prints_the_plan(courtyard, tmp_path):
@@ -133,3 +158,59 @@ def test_a_batch_joins_a_ray_head_by_address(courtyard, cache, tmp_path):
         assert summary["jobs"][0]["status"] == "done" and summary["jobs"][0]["frames"] == 8
     finally:
         subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120)
+
+
+def _pids_titled(title):
+    """The processes whose command line starts with ``title`` (Ray names a task's worker ``ray::NAME``)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and (d / "cmdline").read_bytes().startswith(title.encode()):
+                pids.append(int(d.name))
+        except OSError:
+            continue
+    return pids
+
+
+def test_a_killed_worker_s_chunk_is_retried_and_nothing_is_lost_or_doubled(courtyard, cache, tmp_path):
+    import json
+    import os
+    import signal
+    import time
+
+    from sunlit.batch_run import chunk_dir
+    from sunlit.estimate.record import read_estimates
+
+    f = _jobs(tmp_path, f'[[job]]\nscene = "{courtyard}"\nname = "k"\nframes = "0:24"\nchunk_frames = 12\n'
+                        f'cache = "{cache}"\n')
+    jobs = load_jobs(f)
+    chunks = plan(jobs)
+    out = tmp_path / "out"
+    batch = subprocess.Popen([sys.executable, "-m", "sunlit", "batch", str(f), "--out", str(out), "--workers", "2",
+                              "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    victim = None
+    try:
+        deadline = time.monotonic() + 240
+        while victim is None and time.monotonic() < deadline and batch.poll() is None:
+            for c in chunks:          # a chunk 2 frames in: its worker is killed mid-chunk
+                rows = chunk_dir(out, c) / "estimates.jsonl"
+                if rows.is_file() and len(rows.read_text().splitlines()) >= 2:
+                    pid = json.loads((chunk_dir(out, c) / "start.json").read_text())["pid"]
+                    if pid in _pids_titled("ray::run_chunk"):
+                        os.kill(pid, signal.SIGKILL)
+                        victim = (c, pid)
+                        break
+            time.sleep(0.02)
+        stdout, stderr = batch.communicate(timeout=300)
+    finally:
+        batch.kill()
+    assert victim is not None, "no chunk was seen running"
+    assert batch.returncode == 0, stderr
+    killed, pid = victim
+    record = json.loads((chunk_dir(out, killed) / "chunk.json").read_text())
+    assert record["tries"] == 2 and record["pid"] != pid          # run again, on another worker process
+    assert [r["frame"] for r in read_estimates(out / "k")] == list(range(24))      # every frame once, in order
+    for c in chunks:
+        assert [r["frame"] for r in read_estimates(chunk_dir(out, c))] == list(c.frames)
+    summary = json.loads((out / "batch.json").read_text())
+    assert summary["jobs"][0]["status"] == "done" and summary["jobs"][0]["frames"] == 24

@@ -16,7 +16,7 @@ JOBS.toml::
     scene = "courtyard"        # a bundle folder (or its scene.toml), relative to this file
     name = "courtyard"         # the output folder DIR/NAME (default: the scene folder's name)
     frames = "0:360"           # optional: frames A to B - 1 (default: all)
-    chunk_frames = 12          # optional
+    chunk_frames = 12          # optional (default: the frames shared out evenly over the workers, at most 1000)
     warm_frames = 4            # optional: frames re-run before each chunk's range
     cache = "prepared"         # optional: the prepare cache folder (default SCENE/.sunlit), shared by the chunks
 """
@@ -32,7 +32,8 @@ from typing import Any
 from .scene import Scene, load_scene
 from .validate import InputError, expect_number, expect_string
 
-DEFAULT_CHUNK_FRAMES = 120
+MAX_DEFAULT_CHUNK = 1000       # frames: a chunk's Runner set-up (seconds) is then a few % of its work, and an
+                               # interrupt loses at most this many frames' work per worker
 DEFAULT_WARM_FRAMES = 4        # frames a chunk re-runs before its range (the estimator's filters settle)
 JOB_KEYS = {"scene", "name", "frames", "chunk_frames", "warm_frames", "cache"}
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -47,7 +48,7 @@ class Job:
     scene_path: Path
     scene: Scene
     frames: range
-    chunk_frames: int
+    chunk_frames: int | None       # None: cut for the workers (:func:`plan`)
     warm_frames: int
     cache_dir: Path | None = None
 
@@ -115,8 +116,9 @@ def _job(path: Path, i: int, table: dict[str, Any]) -> Job:
         raise InputError(path, f"{key}.name", f"{name!r}: letters, digits, '.', '_' and '-' (a folder name)")
     n = len(scene.frames.frames)
     frames = _frame_range(table.get("frames"), n, path, f"{key}.frames")
-    chunk = int(expect_number(table.get("chunk_frames", DEFAULT_CHUNK_FRAMES), path, f"{key}.chunk_frames",
-                              integer=True, lo=1))
+    chunk = table.get("chunk_frames")
+    if chunk is not None:
+        chunk = int(expect_number(chunk, path, f"{key}.chunk_frames", integer=True, lo=1))
     warm = int(expect_number(table.get("warm_frames", DEFAULT_WARM_FRAMES), path, f"{key}.warm_frames",
                              integer=True, lo=0))
     cache = (path.parent / expect_string(table["cache"], path, f"{key}.cache")).resolve() if "cache" in table else None
@@ -139,14 +141,26 @@ def _frame_range(value: Any, n: int, path: Path, key: str) -> range:
     return range(a, b)
 
 
-def plan(jobs: list[Job]) -> list[Chunk]:
-    """Every job's chunks, in order: ``chunk_frames`` frames each (the last may be shorter), each after
+def chunk_frames(job: Job, workers: int) -> int:
+    """The job's ``chunk_frames``, or by default its frames shared out evenly over ``workers`` (each
+    chunk pays a set-up of a few seconds, so fewer chunks is faster) in chunks of at most
+    :data:`MAX_DEFAULT_CHUNK` frames."""
+    if job.chunk_frames is not None:
+        return job.chunk_frames
+    n = len(job.frames)
+    rounds = -(-n // (max(1, workers) * MAX_DEFAULT_CHUNK))       # the chunks per worker
+    return -(-n // (max(1, workers) * rounds))
+
+
+def plan(jobs: list[Job], workers: int = 1) -> list[Chunk]:
+    """Every job's chunks, in order: :func:`chunk_frames` frames each (the last may be shorter), each after
     up to ``warm_frames`` frames of its job's range re-run unwritten (none for a job's first chunk)."""
     chunks = []
     for job in jobs:
-        starts = range(job.frames.start, job.frames.stop, job.chunk_frames)
+        size = chunk_frames(job, workers)
+        starts = range(job.frames.start, job.frames.stop, size)
         for k, a in enumerate(starts):
-            b = min(a + job.chunk_frames, job.frames.stop)
+            b = min(a + size, job.frames.stop)
             w = max(job.frames.start, a - job.warm_frames)
             chunks.append(Chunk(job.name, k, range(a, b), range(w, a)))
     return chunks
@@ -158,8 +172,9 @@ def plan_lines(jobs: list[Job], chunks: list[Chunk]) -> list[str]:
     for job in jobs:
         mine = [c for c in chunks if c.job == job.name]
         warm = sum(len(c.warm) for c in mine)
+        size = max(len(c.frames) for c in mine)
         lines.append(f"{job.name}: {job.scene_path} frames {job.frames.start}:{job.frames.stop} "
-                     f"({len(job.frames)}), {len(mine)} chunk(s) of {job.chunk_frames}, "
+                     f"({len(job.frames)}), {len(mine)} chunk(s) of {size}, "
                      f"{warm} warm-up frame(s) re-run")
         for c in mine:
             lines.append(f"  {c.key}: frames {c.frames.start}:{c.frames.stop}"
@@ -169,4 +184,4 @@ def plan_lines(jobs: list[Job], chunks: list[Chunk]) -> list[str]:
     return lines
 
 
-__all__ = ["Job", "Chunk", "load_jobs", "plan", "plan_lines"]
+__all__ = ["Job", "Chunk", "load_jobs", "chunk_frames", "plan", "plan_lines"]

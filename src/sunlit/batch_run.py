@@ -18,13 +18,18 @@
 from __future__ import annotations
 
 import json
+import os
+import socket
+import sys
 import time
 from pathlib import Path
 
 from .batch import Chunk, Job
 from .io.atomic import atomic_path, write_text
+from .linalg import run_alone
 
 CHUNK_RETRIES = 2
+PROGRESS_EVERY_S = 0.5       # how often the bar counts the rows the running chunks have written
 
 
 def chunk_dir(out_dir: Path, chunk: Chunk) -> Path:
@@ -32,7 +37,23 @@ def chunk_dir(out_dir: Path, chunk: Chunk) -> Path:
 
 
 def chunk_done(out_dir: Path, chunk: Chunk) -> bool:
-    return (chunk_dir(out_dir, chunk) / "chunk.json").is_file()
+    """Whether the chunk's ``chunk.json`` is there and records its frames (a plan cut otherwise, by
+    another ``chunk_frames``, runs again)."""
+    try:
+        record = json.loads((chunk_dir(out_dir, chunk) / "chunk.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return record.get("frames") == [chunk.frames.start, chunk.frames.stop] and \
+        record.get("warm") == [chunk.warm.start, chunk.warm.stop]
+
+
+def _rows_written(out_dir: Path, chunk: Chunk) -> int:
+    """The frames a running chunk has written so far (its ``estimates.jsonl`` lines, warm-up not among them)."""
+    try:
+        with open(chunk_dir(out_dir, chunk) / "estimates.jsonl", "rb") as f:
+            return min(sum(1 for _ in f), len(chunk.frames))
+    except OSError:
+        return 0
 
 
 def run_chunk(scene_path: str, prep, chunk: Chunk, out_dir: str) -> dict:
@@ -42,11 +63,13 @@ def run_chunk(scene_path: str, prep, chunk: Chunk, out_dir: str) -> dict:
     from .scene import load_scene
 
     t0 = time.perf_counter()
+    folder = chunk_dir(Path(out_dir), chunk)
+    folder.mkdir(parents=True, exist_ok=True)
+    worker = _started(folder)
+    run_alone()              # the worker's own core: matmul's and Embree's threads would contend with the others
     scene = load_scene(scene_path)
     runner = Runner(scene, prepared=prep, progress=False)
     reader = frame_reader(scene, keep=1)
-    folder = chunk_dir(Path(out_dir), chunk)
-    folder.mkdir(parents=True, exist_ok=True)
     rows = []
     out = RunOutput(scene, folder, composite=True, save_frames=False, append=False)   # as sunlit run writes
     with out.stack:
@@ -60,9 +83,21 @@ def run_chunk(scene_path: str, prep, chunk: Chunk, out_dir: str) -> dict:
                 out.frame(i, composite)
     write_estimates(rows, folder)
     record = {"job": chunk.job, "chunk": chunk.index, "frames": [chunk.frames.start, chunk.frames.stop],
-              "warm": [chunk.warm.start, chunk.warm.stop], "seconds": time.perf_counter() - t0}
+              "warm": [chunk.warm.start, chunk.warm.stop], "seconds": time.perf_counter() - t0, **worker}
     write_text(folder / "chunk.json", json.dumps(record) + "\n")
     return record
+
+
+def _started(folder: Path) -> dict:
+    """Note a chunk's start in ``start.json``: where it runs and its try, counting the tries before it that
+    did not end (a killed worker, an interrupted batch)."""
+    try:
+        tries = int(json.loads((folder / "start.json").read_text())["tries"]) + 1
+    except (OSError, ValueError, KeyError, TypeError):
+        tries = 1
+    worker = {"host": socket.gethostname(), "pid": os.getpid(), "tries": tries}
+    write_text(folder / "start.json", json.dumps(worker) + "\n")
+    return worker
 
 
 def merge_job(out_dir: Path, job: Job, chunks: list[Chunk]) -> int:
@@ -105,43 +140,73 @@ def concat_videos(parts: list[Path], path: Path) -> None:
 def run_batch(jobs: list[Job], chunks: list[Chunk], out_dir: Path, *, workers: int | None = None,
               address: str | None = None, progress: bool = True) -> dict:
     """Run every chunk not yet done on Ray (local with ``workers`` CPUs, or the cluster at ``address``),
-    merge each job whose chunks are all done, and write ``DIR/batch.json``."""
+    merge each job whose chunks are all done, and write ``DIR/batch.json``. ``progress``: one bar over
+    the frames of every chunk to run, and a line for each chunk that fails."""
+    out_dir = Path(out_dir)
+    todo = {job.name: [c for c in chunks if c.job == job.name and not chunk_done(out_dir, c)] for job in jobs}
+    t0 = time.perf_counter()
+    records: dict[str, dict] = {}
+    errors: dict[str, str] = {}
+    if any(todo.values()):
+        _run_chunks(jobs, todo, out_dir, workers, address, progress, records, errors)
+    summary = _summary(jobs, chunks, out_dir, errors, time.perf_counter() - t0)
+    write_text(out_dir / "batch.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, workers: int | None,
+                address: str | None, progress: bool, records: dict, errors: dict) -> None:
+    """Start Ray, put each job's prepared data in its object store once and its chunks to run as tasks;
+    collect their records (or, retries spent, their errors) as they end."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import ray
 
     from .prepare import prepare
+    from .progress import Steps
 
-    out_dir = Path(out_dir)
-    if address:
-        ray.init(address=address, log_to_driver=False)
-    else:
-        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    jobs = [job for job in jobs if todo[job.name]]
+    with ThreadPoolExecutor(1) as pool:       # the first job's cache loads while Ray starts
+        first = pool.submit(prepare, jobs[0].scene, cache_dir=jobs[0].cache_dir, progress=False)
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        try:
+            prepared = first.result()[0]
+        except BaseException:
+            ray.shutdown()
+            raise
     try:
         remote = ray.remote(max_retries=CHUNK_RETRIES, retry_exceptions=True)(run_chunk)
-        t0 = time.perf_counter()
-        pending, records, errors = {}, {}, {}
-        for job in jobs:
-            todo = [c for c in chunks if c.job == job.name and not chunk_done(out_dir, c)]
-            if not todo:
-                continue
-            prep, _ = prepare(job.scene, cache_dir=job.cache_dir, progress=progress)
-            ref = ray.put(prep)
-            for c in todo:
-                pending[remote.remote(str(job.scene_path), ref, c, str(out_dir))] = c
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            c = pending.pop(done[0])
-            try:
-                records[c.key] = ray.get(done[0])
-            except Exception as exc:           # retried CHUNK_RETRIES times already: reported, the rest go on
-                errors[c.key] = f"{type(exc).__name__}: {exc}"
-            if progress:
-                print(f"  {c.key} {'failed' if c.key in errors else 'done'} "
-                      f"({len(records) + len(errors)} of {len(records) + len(errors) + len(pending)})", flush=True)
-        summary = _summary(jobs, chunks, out_dir, errors, time.perf_counter() - t0)
+        pending: dict = {}
+        ended: list[Chunk] = []
+        total = sum(len(c.frames) for mine in todo.values() for c in mine)
+        with Steps(enabled=progress).step(f"{sum(map(len, todo.values()))} chunks", total=total) as advance:
+            shown = 0
+            for k, job in enumerate(jobs):
+                prep = prepared if k == 0 else prepare(job.scene, cache_dir=job.cache_dir, progress=False)[0]
+                ref = ray.put(prep)
+                for c in todo[job.name]:
+                    (chunk_dir(out_dir, c) / "estimates.jsonl").unlink(missing_ok=True)   # an earlier try's
+                    pending[remote.remote(str(job.scene_path), ref, c, str(out_dir))] = c
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_EVERY_S)
+                for ref in done:
+                    c = pending.pop(ref)
+                    ended.append(c)
+                    try:
+                        records[c.key] = ray.get(ref)
+                    except Exception as exc:      # retried CHUNK_RETRIES times already: reported, the rest go on
+                        errors[c.key] = f"{type(exc).__name__}: {exc}"
+                        if progress:
+                            print(f"  {c.key} failed: {errors[c.key]}", file=sys.stderr, flush=True)
+                now = sum(len(c.frames) for c in ended if c.key in records)
+                now += sum(_rows_written(out_dir, c) for c in pending.values())
+                advance(now - shown)
+                shown = now
     finally:
         ray.shutdown()
-    write_text(out_dir / "batch.json", json.dumps(summary, indent=2) + "\n")
-    return summary
 
 
 def _summary(jobs: list[Job], chunks: list[Chunk], out_dir: Path, errors: dict[str, str], seconds: float) -> dict:

@@ -24,12 +24,14 @@ from .evaluate import run_eval, summary_lines
 from .init import init_bundle
 from .io.stream import Backoff
 from .live import LiveOptions, live_options, run_live
-from .linalg import single_threaded_blas
+from .linalg import cores, single_threaded_blas
 from .options import CompositeOptions, EstimationOptions, add_cli_flags, apply_cli_flags
 from .pipeline import output_folder, run_estimate, run_run, scene_rows
 from .prepare import Prepared, default_cache_dir, prepare
 from .scene import Scene, bundled_scene, load_scene
 from .validate import InputError
+
+RAY_CONNECT_S = 5.0       # seconds sunlit batch --ray waits for the head's port to answer
 
 
 def _sun_method_line(prep: Prepared) -> str:
@@ -381,12 +383,14 @@ def cmd_batch(args: argparse.Namespace) -> int:
     from .batch import load_jobs, plan, plan_lines
 
     jobs = load_jobs(args.jobs)                     # every problem of the file before anything runs
-    chunks = plan(jobs)
+    if args.workers is not None and args.workers < 1:
+        raise InputError(None, "--workers", f"is {args.workers}: give 1 or more CPUs")
+    chunks = plan(jobs, args.workers or cores())
     if args.dry_run:
         print("\n".join(plan_lines(jobs, chunks)))
         return 0
-    if args.workers is not None and args.workers < 1:
-        raise InputError(None, "--workers", f"is {args.workers}: give 1 or more CPUs")
+    if args.ray:
+        _check_ray_head(args.ray)
     try:
         import ray  # noqa: F401  (the engine: an optional extra)
     except ImportError:
@@ -417,12 +421,29 @@ def _add_view(sub: argparse._SubParsersAction) -> None:
     sv.set_defaults(func=cmd_view)
 
 
+def _check_ray_head(address: str) -> None:
+    """A ``HOST:PORT`` that nothing answers on is bad input, said at once (``ray.init`` waits minutes)."""
+    import socket
+
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        if address != "auto":
+            raise InputError(None, "--ray", f"{address!r}: give the head's HOST:PORT (or auto)")
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=RAY_CONNECT_S).close()
+    except OSError as exc:
+        raise InputError(None, "--ray", f"no Ray head answers at {address} ({exc}): start one with "
+                         "ray start --head, or leave --ray out for a local Ray") from None
+
+
 def _add_batch(sub: argparse._SubParsersAction) -> None:
     sb = sub.add_parser("batch", help="many scenes and long sequences: each job prepared once, its frames cut into "
                         "chunks run in parallel on Ray, the outputs merged in order (SPEC §16)")
     sb.add_argument("jobs", metavar="JOBS.toml", help="[[job]] tables: scene, name, frames = \"A:B\", chunk_frames")
     sb.add_argument("--out", required=True, metavar="DIR", help="output folder: DIR/NAME/ per job, DIR/batch.json")
-    sb.add_argument("--workers", type=int, help="CPUs of the local Ray (default: all)")
+    sb.add_argument("--workers", type=int, help="CPUs of the local Ray (default: all of this machine's), and the "
+                    "workers a job without chunk_frames is cut for: with --ray, give the cluster's CPUs")
     sb.add_argument("--ray", metavar="ADDRESS", help="join a running Ray cluster at ADDRESS instead")
     sb.add_argument("--dry-run", action="store_true", help="print the plan (jobs, chunks, frames) and stop")
     sb.add_argument("--quiet", action="store_true", help="no progress")

@@ -52,7 +52,8 @@ def single_threaded_blas() -> None:
     threadpool_limits(limits=1, user_api="blas")  # the ones already loaded (numpy's)
 
 
-def _workers() -> int:
+def cores() -> int:
+    """The cores this process may run on."""
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 
@@ -81,7 +82,7 @@ def _blocks(matrix: sp.csr_matrix, n: int) -> list[tuple[int, int, sp.csr_matrix
 def matmul(matrix: sp.spmatrix | NDArray, x: NDArray) -> NDArray:
     """``matrix @ x`` for a CSR ``matrix`` (M, N) and dense ``x`` (N,) or (N, C), on all cores."""
     global _pool
-    n = _workers()
+    n = cores()
     cols = 1 if x.ndim == 1 else x.shape[1]
     if (n == 1 or runs_alone() or not (sp.issparse(matrix) and matrix.format == "csr")
             or matrix.nnz * cols < PARALLEL_MIN_WORK):
