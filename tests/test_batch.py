@@ -214,3 +214,22 @@ def test_a_killed_worker_s_chunk_is_retried_and_nothing_is_lost_or_doubled(court
         assert [r["frame"] for r in read_estimates(chunk_dir(out, c))] == list(c.frames)
     summary = json.loads((out / "batch.json").read_text())
     assert summary["jobs"][0]["status"] == "done" and summary["jobs"][0]["frames"] == 24
+
+
+def test_a_chunk_that_fails_every_try_is_reported_and_the_other_jobs_finish(courtyard, cache, tmp_path):
+    from sunlit.batch_run import chunk_dir, run_batch
+
+    f = _jobs(tmp_path, f'[defaults]\ncache = "{cache}"\nchunk_frames = 4\n\n[[job]]\nscene = "{courtyard}"\n'
+                        f'name = "bad"\nframes = "0:8"\n\n[[job]]\nscene = "{courtyard}"\nname = "good"\nframes = "0:4"\n')
+    jobs = load_jobs(f)
+    chunks = plan(jobs)
+    out = tmp_path / "out"
+    broken = chunk_dir(out, chunks[1])                 # bad/0001's folder is a file: its every try fails
+    broken.parent.mkdir(parents=True)
+    broken.write_text("not a folder")
+    summary = run_batch(jobs, chunks, out, workers=2, progress=False)
+    bad, good = summary["jobs"]
+    assert bad["status"] == "failed" and list(bad["errors"]) == ["bad/0001"] and "Error" in bad["errors"]["bad/0001"]
+    assert bad["frames"] == 0 and not (out / "bad" / "estimates.csv").exists()      # a job half done is not merged
+    assert good["status"] == "done" and good["frames"] == 4 and (out / "good" / "composite.mp4").is_file()
+    assert (chunk_dir(out, chunks[0]) / "chunk.json").is_file()                      # bad/0000 is kept for a rerun

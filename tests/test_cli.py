@@ -111,6 +111,21 @@ def test_bench_live_smoke(tmp_path):
         assert main(["bench", "live", "--small", *bad]) == 2
 
 
+def test_bench_batch_smoke(tmp_path):
+    # bench batch on a tiny courtyard: both commands run, in the same run, and the ceiling is said
+    import json
+
+    out = tmp_path / "batch.json"
+    assert main(["bench", "batch", "--small", "--frames", "40", "--repeats", "1", "--out", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["frames"] == 40 and record["workers"] == 2 and record["chunks"] == 2
+    assert record["sequential_s"] > 0 and record["batch_s"] > 0
+    assert record["speedup"] == record["sequential_s"] / record["batch_s"]
+    assert 0 < record["ceiling"] <= 2 and record["sequential_cores_busy"] > 0.5
+    for bad in (["--frames", "1"], ["--workers", "0"], ["--size", "19x20"]):     # before any work
+        assert main(["bench", "batch", "--small", *bad]) == 2
+
+
 def test_out_naming_a_file_is_exit_2_before_any_work(bundle_copy, tmp_path, capsys):
     target = tmp_path / "results.txt"
     target.write_text("mine")

@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -188,7 +189,8 @@ def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, wo
                 prep = prepared if k == 0 else prepare(job.scene, cache_dir=job.cache_dir, progress=False)[0]
                 ref = ray.put(prep)
                 for c in todo[job.name]:
-                    (chunk_dir(out_dir, c) / "estimates.jsonl").unlink(missing_ok=True)   # an earlier try's
+                    with contextlib.suppress(OSError):        # an earlier try's rows (the bar counts them)
+                        (chunk_dir(out_dir, c) / "estimates.jsonl").unlink(missing_ok=True)
                     pending[remote.remote(str(job.scene_path), ref, c, str(out_dir))] = c
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_EVERY_S)

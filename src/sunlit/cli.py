@@ -16,6 +16,7 @@ from pathlib import Path
 
 from . import __version__
 from .bench import bench_estimate, bench_export, bench_prepare, bench_run
+from .bench_batch import bench_batch
 from .bench_live import bench_live
 from .calibrate import calibrate, read_pairs, scene_camera, write_pose
 from .export import check_formats, export_sequence
@@ -215,6 +216,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return bench_live(size=_size(args.size) if args.size else None, seconds=args.seconds, fps=args.fps,
                           out=Path(args.out) if args.out else None, small=args.small,
                           keep=Path(args.keep) if args.keep else None)
+    if args.stage == "batch":
+        for flag, value in (("--frames", args.frames), ("--workers", args.workers)):
+            if value < (2 if flag == "--frames" else 1):
+                raise InputError(None, flag, f"is {value}: give {'2' if flag == '--frames' else '1'} or more")
+        return bench_batch(frames=args.frames, workers=args.workers, size=_size(args.size) if args.size else None,
+                           repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small,
+                           keep=Path(args.keep) if args.keep else None)
     if args.stage == "run":
         return bench_run(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small,
                          path_tracer=not args.no_path_tracer, size=_size(args.size) if args.size else None,
@@ -541,22 +549,26 @@ def build_parser() -> argparse.ArgumentParser:
     sd.set_defaults(func=cmd_demo)
 
     sb = sub.add_parser("bench", help="speed benchmarks (median of repeats)")
-    sb.add_argument("stage", choices=("prepare", "estimate", "run", "export", "live"), help="prepare: the offline "
-                    "stage on a synthetic site; estimate: per-frame estimation at 640x480; run: the whole per-frame "
-                    "loop on the courtyard; export: sunlit export (all formats) against sunlit run, 640x480; live: "
-                    "sunlit run --live on a loopback stream against a plain transcode of it (default 1920x1080)")
+    sb.add_argument("stage", choices=("prepare", "estimate", "run", "export", "live", "batch"), help="prepare: the "
+                    "offline stage on a synthetic site; estimate: per-frame estimation at 640x480; run: the whole "
+                    "per-frame loop on the courtyard; export: sunlit export (all formats) against sunlit run, 640x480; "
+                    "live: sunlit run --live on a loopback stream against a plain transcode of it (default "
+                    "1920x1080); batch: a long sequence by sunlit run against sunlit batch (default 360 frames, "
+                    "640x480, 2 workers)")
     sb.add_argument("--repeats", type=int, default=3, help="repeats of the timed runs (median reported)")
     sb.add_argument("--out", metavar="FILE", help="write the results as JSON")
     sb.add_argument("--small", action="store_true", help="a quick, small configuration (for smoke tests)")
     sb.add_argument("--no-path-tracer", action="store_true", help="bench run: skip the Mitsuba comparison")
-    sb.add_argument("--size", metavar="WxH", help="bench run, live: the frame size (default 640x480, live 1920x1080; "
+    sb.add_argument("--size", metavar="WxH", help="bench run, live, batch: the frame size (default 640x480, live 1920x1080; "
                     "another aspect is a centred crop of the courtyard's 4:3 frames at width W)")
     sb.add_argument("--triangles", metavar="N", help="bench run: split the site's mesh into about N triangles (the "
                     "same surfaces; 1e6 is a photogrammetry-sized site)")
     sb.add_argument("--seconds", type=float, default=30.0, help="bench live: seconds of stream (default 30)")
     sb.add_argument("--fps", type=float, default=30.0, help="bench live: the stream's frame rate (default 30)")
-    sb.add_argument("--keep", metavar="DIR", help="bench live: keep the resampled courtyard and its prepared cache "
-                    "here and reuse them (set-up at 1080p takes minutes)")
+    sb.add_argument("--keep", metavar="DIR", help="bench live, batch: keep the resampled courtyard and its prepared "
+                    "cache here and reuse them (set-up at 1080p takes minutes)")
+    sb.add_argument("--frames", type=int, default=360, help="bench batch: the sequence's frames (default 360)")
+    sb.add_argument("--workers", type=int, default=2, help="bench batch: sunlit batch --workers (default 2)")
     sb.set_defaults(func=cmd_bench)
     return p
 
