@@ -57,8 +57,9 @@ def _rows_written(out_dir: Path, chunk: Chunk) -> int:
         return 0
 
 
-def run_chunk(scene_path: str, prep, chunk: Chunk, out_dir: str) -> dict:
-    """One chunk, in a Ray worker (or here): warm-up frames run unwritten, then its frames written."""
+def run_chunk(scene_path: str, prep, chunk: Chunk, out_dir: str, alone: bool = False) -> dict:
+    """One chunk, in a Ray worker (or here): warm-up frames run unwritten, then its frames written.
+    ``alone``: on one core (the chunks fill the cores: matmul's and Embree's threads would only contend)."""
     from .estimate.record import write_estimates
     from .pipeline import RunOutput, Runner, frame_reader
     from .scene import load_scene
@@ -67,7 +68,8 @@ def run_chunk(scene_path: str, prep, chunk: Chunk, out_dir: str) -> dict:
     folder = chunk_dir(Path(out_dir), chunk)
     folder.mkdir(parents=True, exist_ok=True)
     worker = _started(folder)
-    run_alone()              # the worker's own core: matmul's and Embree's threads would contend with the others
+    if alone:
+        run_alone()
     scene = load_scene(scene_path)
     runner = Runner(scene, prepared=prep, progress=False)
     reader = frame_reader(scene, keep=1)
@@ -183,6 +185,7 @@ def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, wo
         pending: dict = {}
         ended: list[Chunk] = []
         total = sum(len(c.frames) for mine in todo.values() for c in mine)
+        alone = sum(map(len, todo.values())) >= ray.cluster_resources().get("CPU", 1)
         with Steps(enabled=progress).step(f"{sum(map(len, todo.values()))} chunks", total=total) as advance:
             shown = 0
             for k, job in enumerate(jobs):
@@ -191,7 +194,7 @@ def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, wo
                 for c in todo[job.name]:
                     with contextlib.suppress(OSError):        # an earlier try's rows (the bar counts them)
                         (chunk_dir(out_dir, c) / "estimates.jsonl").unlink(missing_ok=True)
-                    pending[remote.remote(str(job.scene_path), ref, c, str(out_dir))] = c
+                    pending[remote.remote(str(job.scene_path), ref, c, str(out_dir), alone)] = c
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_EVERY_S)
                 for ref in done:
