@@ -105,28 +105,49 @@ def sequential(courtyard, cache, tmp_path_factory):
     return run_estimate(load_scene(courtyard), tmp_path_factory.mktemp("seq"), cache_dir=cache, progress=False)
 
 
-def test_two_jobs_on_a_local_ray_merge_like_sequential_runs_and_resume(courtyard, cache, sequential, tmp_path):
+@pytest.fixture(scope="module")
+def second_scene(courtyard, tmp_path_factory):
+    """Another scene: the courtyard as a real camera gives it (JPEG, noise, white balance and exposure per
+    frame, shake, a survey's pose error; tools/degrade_fixture.py), prepared, and its sequential estimates."""
+    from sunlit.pipeline import run_estimate
+    from sunlit.prepare import prepare
+    from sunlit.scene import load_scene
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import degrade_fixture
+
+    bundle = tmp_path_factory.mktemp("mild") / "mild"
+    degrade_fixture.degrade(courtyard, bundle, degrade_fixture.PRESETS["mild"], seed=0)
+    scene = load_scene(bundle)
+    prepare(scene, progress=False, report=False)
+    return bundle, run_estimate(scene, tmp_path_factory.mktemp("seq_mild"), progress=False)
+
+
+def test_two_scenes_on_a_local_ray_merge_like_their_sequential_runs_and_resume(courtyard, cache, sequential,
+                                                                                second_scene, tmp_path):
     import av
     import numpy as np
 
     from sunlit.batch_run import chunk_dir, run_batch
     from sunlit.estimate.record import read_estimates
 
-    f = _jobs(tmp_path, f'[defaults]\nchunk_frames = 12\ncache = "{cache}"\n\n[[job]]\nscene = "{courtyard}"\n'
-                        f'name = "a"\n\n[[job]]\nscene = "{courtyard}"\nname = "b"\nframes = "6:30"\n')
+    mild, mild_rows = second_scene
+    f = _jobs(tmp_path, f'[defaults]\nchunk_frames = 12\n\n[[job]]\nscene = "{courtyard}"\nname = "a"\n'
+                        f'cache = "{cache}"\n\n[[job]]\nscene = "{mild}"\nname = "b"\nframes = "6:30"\n')
     jobs = load_jobs(f)
     chunks = plan(jobs)
     out = tmp_path / "out"
     summary = run_batch(jobs, chunks, out, workers=2, progress=False)
     assert summary["engine"] == "ray" and [j["status"] for j in summary["jobs"]] == ["done", "done"]
-    for job in jobs:
+    for job, alone in zip(jobs, (sequential, mild_rows)):
         rows = read_estimates(out / job.name)
         assert [r["frame"] for r in rows] == list(job.frames)            # every frame once, in order
-        seq = [sequential[i] for i in job.frames]
-        merged, alone = np.median(_ratio(rows)), np.median(_ratio(seq))
+        seq = [alone[i] for i in job.frames]
+        merged, alone_median = np.median(_ratio(rows)), np.median(_ratio(seq))
         worst = np.max(np.abs(_ratio(rows) / _ratio(seq) - 1))
-        print(f"{job.name}: median Pd/Pa batch {merged:.4f}, sequential {alone:.4f}; per frame at most {worst:.2%}")
-        assert abs(merged / alone - 1) < 0.01
+        print(f"{job.name}: median Pd/Pa batch {merged:.4f}, sequential {alone_median:.4f}; "
+              f"per frame at most {worst:.2%}")
+        assert abs(merged / alone_median - 1) < 0.01
         assert worst < 0.01      # each frame draws its own samples: a chunk's frames are the run's, once warm
         with av.open(str(out / job.name / "composite.mp4")) as c:
             assert sum(1 for _ in c.decode(video=0)) == len(job.frames)
