@@ -358,6 +358,20 @@ def _courtyard_at(folder: Path, width: int, pano_height: int, height: int | None
     return folder
 
 
+def kept_courtyard(base: Path, width: int, height: int, pano_height: int, *, frames: int | None = None) -> Path:
+    """The courtyard at ``width`` x ``height`` under ``base`` (a ``--keep`` folder, or a scratch one), made
+    unless it is there already; ``frames``: its sequence cut into that many
+    (:func:`sunlit.bench_batch.long_sequence`)."""
+    folder = Path(base) / (f"courtyard_{width}x{height}" + (f"_{frames}" if frames else ""))
+    if not (folder / "scene.toml").is_file():
+        _courtyard_at(folder, width, pano_height, height)
+        if frames:
+            from .bench_batch import long_sequence
+
+            long_sequence(folder, frames)
+    return folder
+
+
 def path_tracer_seconds(width: int, height: int, spp: int = 256) -> dict | None:
     """Time the fixture renderer (Mitsuba 3) on the courtyard frame 0 with the statue, at this size."""
     tools = bundled_scene().parent.parent / "tools"

@@ -66,7 +66,7 @@ def bench_batch(*, frames: int = 360, workers: int = 2, size: tuple[int, int] | 
     """``sunlit bench batch``: the sequence of ``frames`` at ``size`` (default 640x480) by ``sunlit run``
     and by ``sunlit batch --workers N`` (its default chunks: the frames shared out over the workers),
     medians of ``repeats``. ``keep``: a folder where the sequence and its prepared cache are kept."""
-    from .bench import _courtyard_at, _write_result
+    from .bench import _write_result, kept_courtyard
     from .linalg import cores
     from .prepare import prepare
     from .scene import load_scene
@@ -74,11 +74,7 @@ def bench_batch(*, frames: int = 360, workers: int = 2, size: tuple[int, int] | 
     width, height = size or ((160, 120) if small else (640, 480))
     pano_h = 64 if small else 512
     with tempfile.TemporaryDirectory(prefix="sunlit-bench-batch-") as tmp:
-        base = Path(keep) if keep is not None else Path(tmp)
-        folder = base / f"courtyard_{width}x{height}_{frames}"
-        if not (folder / "scene.toml").is_file():
-            _courtyard_at(folder, width, pano_h, height)
-            long_sequence(folder, frames)
+        folder = kept_courtyard(keep if keep is not None else tmp, width, height, pano_h, frames=frames)
         print(f"benchmark: the courtyard at {width}x{height}, {frames} frames, sunlit run against sunlit batch "
               f"--workers {workers}, {repeats} repeat(s); preparing (not timed) ...", flush=True)
         prepare(load_scene(folder), progress=False, report=False)

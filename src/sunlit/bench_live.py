@@ -87,17 +87,14 @@ def bench_live(*, size: tuple[int, int] | None = None, seconds: float = 30.0, fp
     """``sunlit bench live``: sunlit's live rate, drops, latency and sun moves against the transcode's,
     in the same run (SPEC §15's keys). ``keep``: a folder where the resampled courtyard and its prepared
     cache are kept between runs (set-up at 1080p is minutes)."""
-    from .bench import _courtyard_at, _write_result
+    from .bench import _write_result, kept_courtyard
     from .pipeline import Runner
     from .scene import load_scene
 
     width, height = size or ((160, 120) if small else (1920, 1080))
     pano_h = 64 if small else 512
     with tempfile.TemporaryDirectory(prefix="sunlit-bench-live-") as tmp:
-        base = Path(keep) if keep is not None else Path(tmp)
-        folder = base / f"courtyard_{width}x{height}"
-        if not (folder / "scene.toml").is_file():
-            _courtyard_at(folder, width, pano_h, height)
+        folder = kept_courtyard(keep if keep is not None else tmp, width, height, pano_h)
         scene = load_scene(folder)
         print(f"benchmark: live loop on a loopback stream of the courtyard at {width}x{height}, {fps:g} frames/s, "
               f"{seconds:g} s; preparing (not timed) ...", flush=True)
