@@ -14,7 +14,7 @@ from sunlit.linalg import matmul, single_threaded_blas
 def parallel(monkeypatch):
     """Take the threaded path for any size, with more workers than the machine's cores."""
     monkeypatch.setattr(linalg, "PARALLEL_MIN_WORK", 0)
-    monkeypatch.setattr(linalg, "_workers", lambda: 4)
+    monkeypatch.setattr(linalg, "cores", lambda: 4)
 
 
 def _random_csr(rng, rows, cols, density, dtype=np.float32):
@@ -112,10 +112,10 @@ def test_other_operands_fall_back_to_the_plain_product(parallel, rng):
 def test_one_worker_or_small_work_is_the_plain_product(monkeypatch, rng):
     m = _random_csr(rng, 50, 20, 0.2)
     x = rng.random(20).astype(np.float32)
-    monkeypatch.setattr(linalg, "_workers", lambda: 1)
+    monkeypatch.setattr(linalg, "cores", lambda: 1)
     monkeypatch.setattr(linalg, "_blocks", lambda *a: pytest.fail("one worker must not split"))
     np.testing.assert_array_equal(matmul(m, x), m @ x)
-    monkeypatch.setattr(linalg, "_workers", lambda: 4)               # 4 workers, but far below PARALLEL_MIN_WORK
+    monkeypatch.setattr(linalg, "cores", lambda: 4)               # 4 workers, but far below PARALLEL_MIN_WORK
     np.testing.assert_array_equal(matmul(m, x), m @ x)
 
 
