@@ -170,7 +170,7 @@ def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, wo
 
     jobs = [job for job in jobs if todo[job.name]]
     with ThreadPoolExecutor(1) as pool:       # the first job's cache loads while Ray starts
-        first = pool.submit(prepare, jobs[0].scene, cache_dir=jobs[0].cache_dir, progress=False)
+        first = pool.submit(prepare, jobs[0].scene, cache_dir=jobs[0].cache_dir, progress=progress)
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
@@ -189,6 +189,8 @@ def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, wo
         with Steps(enabled=progress).step(f"{sum(map(len, todo.values()))} chunks", total=total) as advance:
             shown = 0
             for k, job in enumerate(jobs):
+                if k and progress:           # (its own bars would fight this one: a cache built here is silent)
+                    print(f"  {job.name}: preparing", file=sys.stderr, flush=True)
                 prep = prepared if k == 0 else prepare(job.scene, cache_dir=job.cache_dir, progress=False)[0]
                 ref = ray.put(prep)
                 for c in todo[job.name]:
@@ -197,11 +199,11 @@ def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, wo
                     pending[remote.remote(str(job.scene_path), ref, c, str(out_dir), alone)] = c
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_EVERY_S)
-                for ref in done:
-                    c = pending.pop(ref)
+                for result in done:
+                    c = pending.pop(result)
                     ended.append(c)
                     try:
-                        records[c.key] = ray.get(ref)
+                        records[c.key] = ray.get(result)
                     except Exception as exc:      # retried CHUNK_RETRIES times already: reported, the rest go on
                         errors[c.key] = f"{type(exc).__name__}: {exc}"
                         if progress:
