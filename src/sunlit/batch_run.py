@@ -148,19 +148,18 @@ def run_batch(jobs: list[Job], chunks: list[Chunk], out_dir: Path, *, workers: i
     out_dir = Path(out_dir)
     todo = {job.name: [c for c in chunks if c.job == job.name and not chunk_done(out_dir, c)] for job in jobs}
     t0 = time.perf_counter()
-    records: dict[str, dict] = {}
     errors: dict[str, str] = {}
     if any(todo.values()):
-        _run_chunks(jobs, todo, out_dir, workers, address, progress, records, errors)
+        _run_chunks(jobs, todo, out_dir, workers, address, progress, errors)
     summary = _summary(jobs, chunks, out_dir, errors, time.perf_counter() - t0)
     write_text(out_dir / "batch.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
 def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, workers: int | None,
-                address: str | None, progress: bool, records: dict, errors: dict) -> None:
+                address: str | None, progress: bool, errors: dict[str, str]) -> None:
     """Start Ray, put each job's prepared data in its object store once and its chunks to run as tasks;
-    collect their records (or, retries spent, their errors) as they end."""
+    wait for them to end, noting in ``errors`` those that failed every try."""
     from concurrent.futures import ThreadPoolExecutor
 
     import ray
@@ -183,11 +182,11 @@ def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, wo
     try:
         remote = ray.remote(max_retries=CHUNK_RETRIES, retry_exceptions=True)(run_chunk)
         pending: dict = {}
-        ended: list[Chunk] = []
+        n_chunks = sum(map(len, todo.values()))
         total = sum(len(c.frames) for mine in todo.values() for c in mine)
-        alone = sum(map(len, todo.values())) >= ray.cluster_resources().get("CPU", 1)
-        with Steps(enabled=progress).step(f"{sum(map(len, todo.values()))} chunks", total=total) as advance:
-            shown = 0
+        alone = n_chunks >= ray.cluster_resources().get("CPU", 1)
+        with Steps(enabled=progress).step(f"{n_chunks} chunks", total=total) as advance:
+            shown = finished = 0          # frames on the bar; frames of the chunks done
             for k, job in enumerate(jobs):
                 if k and progress:           # (its own bars would fight this one: a cache built here is silent)
                     print(f"  {job.name}: preparing", file=sys.stderr, flush=True)
@@ -201,15 +200,14 @@ def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, wo
                 done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_EVERY_S)
                 for result in done:
                     c = pending.pop(result)
-                    ended.append(c)
                     try:
-                        records[c.key] = ray.get(result)
+                        ray.get(result)
+                        finished += len(c.frames)
                     except Exception as exc:      # retried CHUNK_RETRIES times already: reported, the rest go on
                         errors[c.key] = f"{type(exc).__name__}: {exc}"
                         if progress:
                             print(f"  {c.key} failed: {errors[c.key]}", file=sys.stderr, flush=True)
-                now = sum(len(c.frames) for c in ended if c.key in records)
-                now += sum(_rows_written(out_dir, c) for c in pending.values())
+                now = finished + sum(_rows_written(out_dir, c) for c in pending.values())
                 advance(now - shown)
                 shown = now
     finally:

@@ -217,9 +217,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
                           out=Path(args.out) if args.out else None, small=args.small,
                           keep=Path(args.keep) if args.keep else None)
     if args.stage == "batch":
-        for flag, value in (("--frames", args.frames), ("--workers", args.workers)):
-            if value < (2 if flag == "--frames" else 1):
-                raise InputError(None, flag, f"is {value}: give {'2' if flag == '--frames' else '1'} or more")
+        for flag, value, least in (("--frames", args.frames, 2), ("--workers", args.workers, 1)):
+            if value < least:
+                raise InputError(None, flag, f"is {value}: give {least} or more")
         return bench_batch(frames=args.frames, workers=args.workers, size=_size(args.size) if args.size else None,
                            repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small,
                            keep=Path(args.keep) if args.keep else None)
