@@ -7,7 +7,7 @@ import pytest
 import scipy.sparse as sp
 
 from sunlit import linalg
-from sunlit.linalg import matmul, single_threaded_blas
+from sunlit.linalg import matmul, single_threaded_blas, unique_rows
 
 
 @pytest.fixture
@@ -131,3 +131,19 @@ def test_single_threaded_blas_leaves_a_users_setting(monkeypatch):
     single_threaded_blas()
     assert linalg.os.environ["OPENBLAS_NUM_THREADS"] == "1"
     assert calls == [{"limits": 1, "user_api": "blas"}]
+
+
+@pytest.mark.parametrize("rows", [
+    np.random.default_rng(0).integers(-5, 5, (2000, 3)),                                  # many repeats
+    np.random.default_rng(1).random((5000, 3)).astype(np.float32).round(1),
+    np.array([[0.0, -0.0], [-0.0, 0.0], [1.0, 2.0], [1.0, -2.0]]),                         # -0 is 0, as numpy
+    np.random.default_rng(2).integers(0, 2 ** 62, (1000, 8)),           # 1000^7 codes overflow: re-ranked
+    np.random.default_rng(3).integers(0, 3, (50, 1)),
+    np.zeros((0, 3)),
+])
+def test_unique_rows_is_numpys_unique_by_rows(rows):
+    unique, inverse = np.unique(rows, axis=0, return_inverse=True)
+    got, got_inverse = unique_rows(rows)
+    assert np.array_equal(got, unique)
+    assert np.array_equal(got_inverse, inverse.ravel())
+    assert np.array_equal(got[got_inverse], rows)

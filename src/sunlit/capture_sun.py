@@ -46,6 +46,7 @@ from scipy.ndimage import distance_transform_edt
 
 from .conventions import dilate_panorama, equirect_directions, equirect_solid_angle, vector_to_azimuth_elevation
 from .geometry import RayCaster, tangent_frames
+from .linalg import unique_rows
 from .tolerances import tol
 
 SUN_RADIUS_DEG = 0.2666          # the sun's apparent angular radius
@@ -261,8 +262,7 @@ def region_measurement(radiance: NDArray, lit: NDArray[np.bool_], shadow: NDArra
     nrm = normal[rows, cols].astype(np.float64)
     plane = np.rint(np.einsum("ij,ij->i", p, nrm) / REGION_PLANE_M).astype(np.int64)
     key = np.column_stack([_tile(rows, cols, lit.shape[0]), np.rint(nrm * 8).astype(np.int64), plane])
-    _, region = np.unique(key, axis=0, return_inverse=True)
-    region = region.ravel()
+    _, region = unique_rows(key)
     is_lit = lit[rows, cols]
     L = radiance[rows, cols].astype(np.float64)
     e_sky = sky_irr[rows, cols].astype(np.float64)

@@ -41,7 +41,7 @@ from scipy.spatial import cKDTree
 
 from .geometry import RayCaster, stratified_cosine_directions, tangent_frames
 from .lighting import LinearLight, SunState
-from .linalg import matmul
+from .linalg import matmul, unique_rows
 from .probes import Probes
 from .tolerances import tol
 from .transfer import Nodes, sky_bin_index, upper_bins
@@ -177,7 +177,6 @@ def gather_rays(combined: RayCaster, n_scene_faces: int, nodes: Nodes, objects: 
     inside an object: where a smooth normal tilts away from its face, part of its hemisphere is dark,
     as in a path tracer) and the rays leave from off the face."""
     dirs = stratified_cosine_directions(normals, n_rays, np.random.default_rng(seed)).reshape(-1, 3)
-    dirs = dirs.astype(np.float64)
     owner = np.arange(len(dirs)) // n_rays
     weight = np.full(len(dirs), 1.0 / n_rays)
     off = normals
@@ -195,10 +194,9 @@ def contact_rays(combined: RayCaster, scene: RayCaster, n_scene_faces: int, node
     n = len(points)
     dirs = stratified_cosine_directions(normals, n_rays, np.random.default_rng(seed)).reshape(-1, 3)
     owner = np.arange(len(dirs)) // n_rays
-    first = trace(combined, n_scene_faces, nodes, objects, points, normals, dirs.astype(np.float64), owner)
+    first = trace(combined, n_scene_faces, nodes, objects, points, normals, dirs, owner)
     blocked = first.hit
-    plain = trace(scene, scene.n_faces, nodes, None, points, normals, dirs[blocked].astype(np.float64),
-                  owner[blocked])
+    plain = trace(scene, scene.n_faces, nodes, None, points, normals, dirs[blocked], owner[blocked])
     w = 1.0 / n_rays
     rays = weighted(plain, np.full(len(blocked), w))
     hit_m = sp.csr_matrix((np.full(len(blocked), w), (owner[blocked], np.arange(len(blocked)))),
@@ -243,8 +241,7 @@ def fold_back(c: HemisphereRays, probes: Probes) -> list[tuple[NDArray, NDArray,
     per channel (its Pa and Pd columns) with the albedo inside. float32: a third less to read.
     """
     irr = probes.irradiance_operator(c.hit_position, c.hit_normal)
-    albedos, group = np.unique(c.hit_albedo, axis=0, return_inverse=True)
-    group = group.ravel()
+    albedos, group = unique_rows(c.hit_albedo)
     if len(albedos) <= CONTACT_ALBEDO_GROUPS:
         return [(np.arange(6), np.tile(a.astype(np.float64), 2),
                  (c.hit_matrix[:, group == g] @ irr[group == g]).tocsr().astype(np.float32))
@@ -341,8 +338,7 @@ def _cells(points: NDArray, normals: NDArray, size: float) -> tuple[NDArray, NDA
     if not len(points):
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
     key = np.floor(points / size).astype(np.int64)
-    _, cell_of = np.unique(key, axis=0, return_inverse=True)
-    cell_of = cell_of.ravel()
+    _, cell_of = unique_rows(key)
     n = int(cell_of.max()) + 1
     count = np.bincount(cell_of, minlength=n)[:, None]
     pos = np.stack([np.bincount(cell_of, points[:, k], minlength=n) for k in range(3)], axis=1) / count

@@ -318,12 +318,12 @@ class Probes:
         """(N, P * 9) sparse: the trilinear probe weights of each point times the SH basis at its
         normal, ``weights[n, p] * Y_k(normal_n)`` at column ``9 p + k``, so that
         ``operator @ coefficients.reshape(P * 9, C)`` is the interpolated irradiance (N, C)."""
-        w = self.grid.weights(points).tocoo()
+        w = self.grid.weights(points)               # canonical CSR: each of its entries becomes 9 in a row
         y = sh_basis(normals)
-        rows = np.repeat(w.row, 9)
-        cols = (w.col[:, None] * 9 + np.arange(9)[None, :]).ravel()
-        vals = (w.data[:, None] * y[w.row]).ravel()
-        return sp.csr_matrix((vals, (rows, cols)), shape=(len(points), len(self.grid) * 9))
+        row = np.repeat(np.arange(len(points)), np.diff(w.indptr))
+        cols = (w.indices[:, None].astype(np.int64) * 9 + np.arange(9)[None, :]).ravel()
+        vals = (w.data[:, None] * y[row]).ravel()
+        return sp.csr_matrix((vals, cols, w.indptr.astype(np.int64) * 9), shape=(len(points), len(self.grid) * 9))
 
     def irradiance(self, coefficients: NDArray, points: NDArray, normals: NDArray) -> NDArray[np.float64]:
         """Trilinearly interpolated SH irradiance at points for normals, (N, 3)."""
