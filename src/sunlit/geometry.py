@@ -407,29 +407,33 @@ def denoise_operator(position: NDArray, normal: NDArray, footprint_m: NDArray | 
     nrm = np.where(valid[..., None], normal, 0.0).astype(np.float32)
     fp = np.broadcast_to(np.asarray(footprint_m, dtype=np.float32), (h, w))
     inv2s2 = 1.0 / (2.0 * (2.0 * np.maximum(fp, tol.min_footprint_m)) ** 2)
-    rows_i, cols_i, vals = [], [], []
-    rr, cc = np.nonzero(valid)
+    rr, cc = np.nonzero(valid)                      # the surface pixels: row i of the matrix is pixel i
+    n, window = len(rr), (2 * radius_px + 1) ** 2
+    # each pixel's window neighbours side by side (n, window): the rows of the matrix, built as CSR directly
+    # (a COO of (row, column, weight) triples took 2.5x the memory: 8 GB at a peak of 1080p's)
+    other = np.empty((n, window), np.int64 if n >= 2 ** 31 else np.int32)
+    ok = np.empty((n, window), bool)
+    wgt = np.empty((n, window), np.float32)
+    k = 0
     for dy in range(-radius_px, radius_px + 1):
         for dx in range(-radius_px, radius_px + 1):
             r2 = rr + dy
             c2 = (cc + dx) % w if wrap_columns else cc + dx
             inside = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
             r2c, c2c = np.clip(r2, 0, h - 1), np.clip(c2, 0, w - 1)
-            other = order[r2c, c2c]
-            ok = inside & (other >= 0)
-            d2 = np.sum((pos[r2c, c2c] - pos[rr, cc]) ** 2, axis=-1)
-            ok &= np.sum(nrm[r2c, c2c] * nrm[rr, cc], axis=-1) > normal_cos
-            wgt = np.exp(-d2 * inv2s2[rr, cc])
-            rows_i.append(order[rr, cc][ok])
-            cols_i.append(other[ok])
-            vals.append(wgt[ok].astype(np.float32))
-    n = int(valid.sum())
-    m = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows_i), np.concatenate(cols_i))), shape=(n, n))
+            other[:, k] = order[r2c, c2c]
+            ok[:, k] = inside & (other[:, k] >= 0) & (np.sum(nrm[r2c, c2c] * nrm[rr, cc], axis=-1) > normal_cos)
+            wgt[:, k] = np.exp(-np.sum((pos[r2c, c2c] - pos[rr, cc]) ** 2, axis=-1) * inv2s2[rr, cc])
+            k += 1
+    indptr = np.concatenate([[0], np.cumsum(ok.sum(axis=1))])
+    m = sp.csr_matrix((wgt[ok], other[ok], indptr), shape=(n, n))
+    del other, ok, wgt
+    m.sum_duplicates()          # neighbours in column order: its product reads x in order (20 % faster)
     norm = np.asarray(m.sum(axis=1)).ravel()
     inv = np.where(norm > 0, 1.0 / np.maximum(norm, tol.min_weight_sum), 0.0).astype(np.float32)
-    out = (sp.diags(inv) @ m).tocsr().astype(np.float32)
-    out.sort_indices()          # neighbours in column order: its product reads x in order (20 % faster)
-    return out
+    m.data *= np.repeat(inv, np.diff(m.indptr))
+    m.eliminate_zeros()         # weights that underflow (a product of matrices keeps none)
+    return m
 
 
 def denoise_map(values: NDArray, position: NDArray, normal: NDArray, footprint_m: NDArray | float, *,

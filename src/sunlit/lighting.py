@@ -203,7 +203,7 @@ class LightModel:
         self._points: dict = {}                    # view -> its surface pixels' (position, normal), float64
         self._pixel_angle = pixel_angle or {}
         self._denoise: dict = {}
-        self._sky_split: dict = {}
+        self._sky_below: dict = {}                  # id(transfer) -> its below-horizon row sums
         self._node_light: tuple | None = None      # (sun_dir, node_light(sun_dir)) of the last sun
         self._anticipated: NDArray | None = None   # suns to come, see anticipate()
         self._sky_basis: NDArray | None = None     # (upper bins, r)
@@ -271,25 +271,32 @@ class LightModel:
             return uniform_distribution()
         return self.sky.distribution(sun_dir)
 
-    def _split(self, t: LightTransport) -> tuple:
-        """The transfer's sky matrix over the upper bins and its below-horizon row sums (made once)."""
+    def _below(self, t: LightTransport) -> NDArray[np.float32]:
+        """The transfer's below-horizon row sums (made once)."""
         key = id(t)
-        if key not in self._sky_split:
-            self._sky_split[key] = (t.sky[:, self._up].tocsr(),
-                                    np.asarray(t.sky[:, ~self._up].sum(axis=1), dtype=np.float32))
-        return self._sky_split[key]
+        if key not in self._sky_below:
+            self._sky_below[key] = np.asarray(matmul(t.sky, (~self._up).astype(np.float32)[:, None]),
+                                              dtype=np.float32)
+        return self._sky_below[key]
+
+    def _over_upper(self, values: NDArray) -> NDArray[np.float32]:
+        """Per upper bin values (U, C) as per bin (B, C), 0 below the horizon: the whole sky matrix times them
+        is its upper columns' product (1 % more non-zeros read than a copy of those columns, 1.2 GB at 1080p)."""
+        out = np.zeros((len(self._up), values.shape[1]), np.float32)
+        out[self._up] = values
+        return out
 
     def _sky_weight(self, t: LightTransport, dist: NDArray, sun_dir: NDArray) -> tuple[NDArray, NDArray]:
         """(w per unit Pa, distant-ground term per unit Pd) of a point set, each (P, 3)."""
-        sky_up, down = self._split(t)
+        down = self._below(t)
         coef = self._basis_coefficients(dist, sun_dir) if self.model == "gi" else None
         if coef is not None:
             key = id(t)
             if key not in self._sky_basis_products:
-                self._sky_basis_products[key] = np.asarray(matmul(sky_up, self._sky_basis.astype(np.float32)))
+                self._sky_basis_products[key] = np.asarray(matmul(t.sky, self._over_upper(self._sky_basis)))
             w = np.pi * (self._sky_basis_products[key] @ coef.astype(np.float32))
         else:
-            w = np.pi * np.asarray(matmul(sky_up, dist.astype(np.float32)), dtype=np.float32)
+            w = np.pi * np.asarray(matmul(t.sky, self._over_upper(dist)), dtype=np.float32)
         if self.model == "thesis":
             return w, np.zeros_like(w)
         # rays that escape below the horizon see distant open ground: rho_g/pi * (Pa + Pd * max(0, l_z))
