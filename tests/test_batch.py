@@ -38,6 +38,8 @@ def test_two_scenes_in_chunks_of_12_cover_every_frame_once_in_order(courtyard, t
     ('[[job]]\nscene = "{c}"\nframes = "20:10"\n', "job[0].frames"),
     ('[[job]]\nscene = "{c}"\nframes = "all"\n', "job[0].frames"),
     ('[[job]]\nscene = "{c}"\nchunk_frames = 0\n', "job[0].chunk_frames"),
+    ('[[job]]\nscene = "{c}"\nmemory_gb = 0\n', "job[0].memory_gb"),
+    ('[[job]]\nscene = "{c}"\nmemory_gb = "4G"\n', "job[0].memory_gb"),
     ('[[job]]\nscene = "{c}"\nname = "../up"\n', "job[0].name"),
     ('[[job]]\nscene = "{c}"\nchunk = 3\n', "job[0].chunk"),
     ('[defaults]\nscene = "x"\n[[job]]\nscene = "{c}"\n', "defaults"),
@@ -66,6 +68,19 @@ def test_a_job_without_chunk_frames_is_shared_out_over_the_workers(courtyard, tm
     assert chunk_frames(long, 3) <= MAX_DEFAULT_CHUNK
 
 
+def test_a_chunk_asks_for_the_memory_its_camera_s_size_needs_or_the_job_s_memory_gb(courtyard, tmp_path):
+    from dataclasses import replace
+
+    from sunlit.batch import chunk_memory
+
+    job = load_jobs(_jobs(tmp_path, f'[[job]]\nscene = "{courtyard}"\n'))[0]
+    cam = job.scene.camera.camera
+    big = replace(job.scene, camera=replace(job.scene.camera, camera=replace(cam, width=cam.width * 3,
+                                                                             height=cam.height * 3)))
+    assert chunk_memory(replace(job, scene=big)) > 2 * chunk_memory(job) > 0
+    assert chunk_memory(replace(job, memory_gb=2.5)) == 2_500_000_000
+
+
 def test_a_ray_address_that_nothing_answers_is_exit_2(courtyard, tmp_path):
     import socket
 
@@ -86,6 +101,7 @@ def test_dry_run_prints_the_plan(courtyard, tmp_path):
     assert p.returncode == 0, p.stderr
     assert f"{courtyard.name}/0003: frames 30:36 after 26:30" in p.stdout
     assert p.stdout.strip().endswith("1 job(s), 4 chunk(s), 36 frames")
+    assert "GB per chunk (estimated: memory_gb sets it)" in p.stdout
 
 
 # ---------------------------------------------------------------- on Ray
@@ -173,10 +189,13 @@ def test_a_batch_joins_a_ray_head_by_address(courtyard, cache, tmp_path):
     subprocess.run([ray_cli, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}", "--num-cpus=2",
                     "--include-dashboard=false"], check=True, capture_output=True, timeout=120)
     try:
-        f = _jobs(tmp_path, f'[[job]]\nscene = "{courtyard}"\nframes = "0:8"\nchunk_frames = 4\ncache = "{cache}"\n')
+        # a chunk asking more memory than the node has would wait for ever: it asks the node's all
+        f = _jobs(tmp_path, f'[[job]]\nscene = "{courtyard}"\nframes = "0:8"\nchunk_frames = 4\ncache = "{cache}"\n'
+                            'memory_gb = 100000\n')
         jobs = load_jobs(f)
         summary = run_batch(jobs, plan(jobs), tmp_path / "out", address=f"127.0.0.1:{port}", progress=False)
         assert summary["jobs"][0]["status"] == "done" and summary["jobs"][0]["frames"] == 8
+        assert summary["jobs"][0]["peak_rss_gb"] > 0.1
     finally:
         subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120)
 

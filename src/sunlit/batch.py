@@ -19,6 +19,11 @@ JOBS.toml::
     chunk_frames = 12          # optional (default: the frames shared out evenly over the workers, at most 1000)
     warm_frames = 4            # optional: frames re-run before each chunk's range
     cache = "prepared"         # optional: the prepare cache folder (default SCENE/.sunlit), shared by the chunks
+    memory_gb = 4              # optional: the memory one chunk needs (default: estimated from the camera's size)
+
+Ray runs as many chunks at once on a node as its CPUs and its memory allow:
+each chunk asks for :func:`chunk_memory` (the prepared data is not in it: it
+sits once in the object store).
 """
 
 from __future__ import annotations
@@ -35,7 +40,11 @@ from .validate import InputError, expect_number, expect_string
 MAX_DEFAULT_CHUNK = 1000       # frames: a chunk's Runner set-up (seconds) is then a few % of its work, and an
                                # interrupt loses at most this many frames' work per worker
 DEFAULT_WARM_FRAMES = 4        # frames a chunk re-runs before its range (the estimator's filters settle)
-JOB_KEYS = {"scene", "name", "frames", "chunk_frames", "warm_frames", "cache"}
+CHUNK_MEMORY_BASE = 0.3e9     # bytes a chunk's worker needs besides the prepared data, measured on the
+CHUNK_MEMORY_PER_PIXEL = 1.6e3  # courtyard (peak less the prepared data: 0.31, 0.74, 3.43 GB at 320x240,
+                               # 640x480, 1920x1080), rounded up: the light model's per-pixel operators and
+                               # the objects' contact rays grow with the camera's pixels
+JOB_KEYS = {"scene", "name", "frames", "chunk_frames", "warm_frames", "cache", "memory_gb"}
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 RANGE = re.compile(r"^\s*(\d*)\s*:\s*(\d*)\s*$")
 
@@ -51,6 +60,7 @@ class Job:
     chunk_frames: int | None       # None: cut for the workers (:func:`plan`)
     warm_frames: int
     cache_dir: Path | None = None
+    memory_gb: float | None = None   # None: :func:`chunk_memory` estimates it
 
 
 @dataclass(frozen=True)
@@ -124,7 +134,10 @@ def _job(path: Path, i: int, table: dict[str, Any]) -> Job:
     cache = (path.parent / expect_string(table["cache"], path, f"{key}.cache")).resolve() if "cache" in table else None
     if cache is not None and cache.exists() and not cache.is_dir():
         raise InputError(path, f"{key}.cache", f"{cache} is a file: give a folder for the prepare cache")
-    return Job(name, scene_path, scene, frames, chunk, warm, cache)
+    memory = table.get("memory_gb")
+    if memory is not None:
+        memory = float(expect_number(memory, path, f"{key}.memory_gb", positive=True))
+    return Job(name, scene_path, scene, frames, chunk, warm, cache, memory)
 
 
 def _frame_range(value: Any, n: int, path: Path, key: str) -> range:
@@ -152,6 +165,15 @@ def chunk_frames(job: Job, workers: int) -> int:
     return -(-n // (max(1, workers) * rounds))
 
 
+def chunk_memory(job: Job) -> int:
+    """The bytes one of the job's chunks asks Ray for: its ``memory_gb``, else :data:`CHUNK_MEMORY_BASE` and
+    :data:`CHUNK_MEMORY_PER_PIXEL` per camera pixel (``chunk.json`` records each chunk's measured peak)."""
+    if job.memory_gb is not None:
+        return int(job.memory_gb * 1e9)
+    camera = job.scene.camera.camera
+    return int(CHUNK_MEMORY_BASE + CHUNK_MEMORY_PER_PIXEL * camera.width * camera.height)
+
+
 def plan(jobs: list[Job], workers: int = 1) -> list[Chunk]:
     """Every job's chunks, in order: :func:`chunk_frames` frames each (the last may be shorter), each after
     up to ``warm_frames`` frames of its job's range re-run unwritten (none for a job's first chunk)."""
@@ -173,9 +195,10 @@ def plan_lines(jobs: list[Job], chunks: list[Chunk]) -> list[str]:
         mine = [c for c in chunks if c.job == job.name]
         warm = sum(len(c.warm) for c in mine)
         size = max(len(c.frames) for c in mine)
+        memory = "" if job.memory_gb is not None else " (estimated: memory_gb sets it)"
         lines.append(f"{job.name}: {job.scene_path} frames {job.frames.start}:{job.frames.stop} "
                      f"({len(job.frames)}), {len(mine)} chunk(s) of {size}, "
-                     f"{warm} warm-up frame(s) re-run")
+                     f"{warm} warm-up frame(s) re-run, {chunk_memory(job) / 1e9:.1f} GB per chunk{memory}")
         for c in mine:
             lines.append(f"  {c.key}: frames {c.frames.start}:{c.frames.stop}"
                          + (f" after {c.warm.start}:{c.warm.stop}" if len(c.warm) else ""))
@@ -184,4 +207,4 @@ def plan_lines(jobs: list[Job], chunks: list[Chunk]) -> list[str]:
     return lines
 
 
-__all__ = ["Job", "Chunk", "load_jobs", "chunk_frames", "plan", "plan_lines"]
+__all__ = ["Job", "Chunk", "load_jobs", "chunk_frames", "chunk_memory", "plan", "plan_lines"]

@@ -8,6 +8,9 @@
   frames unwritten and its own frames written, into ``DIR/NAME/chunks/NNNN/``
   (``estimates.jsonl``, ``composite.mp4``), and ends by writing ``chunk.json``
   atomically: a chunk with a ``chunk.json`` is done and is not run again.
+- A chunk asks Ray for the memory it needs (:func:`~sunlit.batch.chunk_memory`,
+  at most the largest node's), so Ray runs at once only as many as a node holds;
+  ``chunk.json`` records the worker's measured peak.
 - A failed task is retried (Ray's ``max_retries``); one that fails every time is
   reported with its error in ``batch.json`` and the other jobs go on.
 - Each job's chunks, once all done, are merged in order: rows into
@@ -25,7 +28,7 @@ import sys
 import time
 from pathlib import Path
 
-from .batch import Chunk, Job
+from .batch import Chunk, Job, chunk_memory
 from .io.atomic import atomic_path, write_text
 from .linalg import run_alone
 
@@ -86,9 +89,18 @@ def run_chunk(scene_path: str, prep, chunk: Chunk, out_dir: str, alone: bool = F
                 out.frame(i, composite)
     write_estimates(rows, folder)
     record = {"job": chunk.job, "chunk": chunk.index, "frames": [chunk.frames.start, chunk.frames.stop],
-              "warm": [chunk.warm.start, chunk.warm.stop], "seconds": time.perf_counter() - t0, **worker}
+              "warm": [chunk.warm.start, chunk.warm.stop], "seconds": time.perf_counter() - t0,
+              "peak_rss_gb": round(_peak_rss() / 1e9, 3), **worker}
     write_text(folder / "chunk.json", json.dumps(record) + "\n")
     return record
+
+
+def _peak_rss() -> float:
+    """The process's peak resident memory in bytes (a reused worker's: over its tasks so far; the prepared
+    arrays it reads from the object store are in it)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0      # Linux gives KiB
 
 
 def _started(folder: Path) -> dict:
@@ -185,6 +197,7 @@ def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, wo
         n_chunks = sum(map(len, todo.values()))
         total = sum(len(c.frames) for mine in todo.values() for c in mine)
         alone = n_chunks >= ray.cluster_resources().get("CPU", 1)
+        largest = max((n["Resources"].get("memory", 0) for n in ray.nodes() if n.get("Alive")), default=0)
         with Steps(enabled=progress).step(f"{n_chunks} chunks", total=total) as advance:
             shown = finished = 0          # frames on the bar; frames of the chunks done
             for k, job in enumerate(jobs):
@@ -192,10 +205,11 @@ def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, wo
                     print(f"  {job.name}: preparing", file=sys.stderr, flush=True)
                 prep = prepared if k == 0 else prepare(job.scene, cache_dir=job.cache_dir, progress=False)[0]
                 ref = ray.put(prep)
+                task = remote.options(memory=_memory_request(job, largest, progress))
                 for c in todo[job.name]:
                     with contextlib.suppress(OSError):        # an earlier try's rows (the bar counts them)
                         (chunk_dir(out_dir, c) / "estimates.jsonl").unlink(missing_ok=True)
-                    pending[remote.remote(str(job.scene_path), ref, c, str(out_dir), alone)] = c
+                    pending[task.remote(str(job.scene_path), ref, c, str(out_dir), alone)] = c
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_EVERY_S)
                 for result in done:
@@ -214,15 +228,29 @@ def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, wo
         ray.shutdown()
 
 
+def _memory_request(job: Job, largest: float, progress: bool) -> int:
+    """What each of the job's chunks asks Ray for: :func:`chunk_memory`, at most the largest node's memory
+    (a task asking more would wait for ever)."""
+    need = chunk_memory(job)
+    if largest and need > largest:
+        if progress:
+            print(f"  {job.name}: a chunk needs ~{need / 1e9:.1f} GB, the largest node has {largest / 1e9:.1f} GB "
+                  "for tasks: its chunks run one at a time per node", file=sys.stderr, flush=True)
+        return int(largest)
+    return need
+
+
 def _summary(jobs: list[Job], chunks: list[Chunk], out_dir: Path, errors: dict[str, str], seconds: float) -> dict:
     out = {"engine": "ray", "seconds": seconds, "jobs": []}
     for job in jobs:
         mine = [c for c in chunks if c.job == job.name]
         failed = {c.key: errors[c.key] for c in mine if c.key in errors}
         frames = merge_job(out_dir, job, mine) if all(chunk_done(out_dir, c) for c in mine) else 0
-        spent = sum(json.loads((chunk_dir(out_dir, c) / "chunk.json").read_text())["seconds"]
-                    for c in mine if chunk_done(out_dir, c))
-        out["jobs"].append({"name": job.name, "chunks": len(mine), "frames": frames, "seconds": spent,
+        records = [json.loads((chunk_dir(out_dir, c) / "chunk.json").read_text()) for c in mine
+                   if chunk_done(out_dir, c)]
+        peak = max((r.get("peak_rss_gb", 0.0) for r in records), default=0.0)
+        out["jobs"].append({"name": job.name, "chunks": len(mine), "frames": frames,
+                            "seconds": sum(r["seconds"] for r in records), "peak_rss_gb": peak,
                             "status": "done" if not failed and frames == len(job.frames) else "failed",
                             **({"errors": failed} if failed else {})})
     return out
