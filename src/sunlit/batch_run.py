@@ -60,9 +60,11 @@ def _rows_written(out_dir: Path, chunk: Chunk) -> int:
         return 0
 
 
-def run_chunk(scene_path: str, prep, chunk: Chunk, out_dir: str, alone: bool = False) -> dict:
+def run_chunk(scene_path: str, prep, chunk: Chunk, out_dir: str, alone: bool = False,
+              cache_dir: str | None = None) -> dict:
     """One chunk, in a Ray worker (or here): warm-up frames run unwritten, then its frames written.
-    ``alone``: on one core (the chunks fill the cores: matmul's and Embree's threads would only contend)."""
+    ``alone``: on one core (the chunks fill the cores: matmul's and Embree's threads would only contend).
+    ``cache_dir``: the job's prepare cache, where the objects' traced set-up is read (or left for the rest)."""
     from .estimate.record import write_estimates
     from .pipeline import RunOutput, Runner, frame_reader
     from .scene import load_scene
@@ -74,7 +76,7 @@ def run_chunk(scene_path: str, prep, chunk: Chunk, out_dir: str, alone: bool = F
     if alone:
         run_alone()
     scene = load_scene(scene_path)
-    runner = Runner(scene, prepared=prep, progress=False)
+    runner = Runner(scene, prepared=prep, progress=False, cache_dir=cache_dir)
     reader = frame_reader(scene, keep=1)
     rows = []
     out = RunOutput(scene, folder, composite=True, save_frames=False, append=False)   # as sunlit run writes
@@ -209,7 +211,8 @@ def _run_chunks(jobs: list[Job], todo: dict[str, list[Chunk]], out_dir: Path, wo
                 for c in todo[job.name]:
                     with contextlib.suppress(OSError):        # an earlier try's rows (the bar counts them)
                         (chunk_dir(out_dir, c) / "estimates.jsonl").unlink(missing_ok=True)
-                    pending[task.remote(str(job.scene_path), ref, c, str(out_dir), alone)] = c
+                    pending[task.remote(str(job.scene_path), ref, c, str(out_dir), alone,
+                                        str(job.cache_dir) if job.cache_dir else None)] = c
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_EVERY_S)
                 for result in done:

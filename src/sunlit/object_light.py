@@ -446,20 +446,27 @@ class GlossySamples:
     @classmethod
     def build(cls, index: NDArray, position: NDArray, normal: NDArray, views: NDArray, f0: NDArray, alpha: NDArray,
               geometric: NDArray, *, combined: RayCaster, n_scene_faces: int, nodes: Nodes, objects: ObjectSurfaces,
-              probes: Probes, light_args: dict, seed: int, n_rays: int = SPECULAR_RAYS) -> GlossySamples | None:
+              probes: Probes, light_args: dict, seed: int, n_rays: int = SPECULAR_RAYS,
+              traced: dict | None = None) -> GlossySamples | None:
         """The glossy samples ``index`` (positions, shading normals, unit vectors to the camera, ``F0``,
         alpha, face normals); None when there are none. ``light_args``: :class:`ObjectLight`'s other
-        arguments. Rays into the face weigh 0 (:func:`gather_rays`)."""
+        arguments. Rays into the face weigh 0 (:func:`gather_rays`). ``traced``: the rays' ends, their two
+        weights and the samples' smoothing, by name, when an earlier build left them there (else they are
+        traced and left there)."""
         if not len(index):
             return None
-        dirs, owner, wa, wb = ggx_lobe(normal, views, alpha, n_rays, np.random.default_rng(seed))
-        keep = np.flatnonzero((wa + wb > 0) & (np.einsum("ij,ij->i", dirs, geometric[owner]) > 0))
-        ends = trace(combined, n_scene_faces, nodes, objects, position, geometric, dirs[keep], owner[keep])
-        smooth = smoothing_matrix(position, normal, light_args["radius"] * SMOOTH_RADIUS)
+        traced = {} if traced is None else traced
+        if "ends" not in traced:
+            dirs, owner, wa, wb = ggx_lobe(normal, views, alpha, n_rays, np.random.default_rng(seed))
+            keep = np.flatnonzero((wa + wb > 0) & (np.einsum("ij,ij->i", dirs, geometric[owner]) > 0))
+            traced["weights"] = [wa[keep] / np.pi, wb[keep] / np.pi]   # ObjectLight's pi x mean: the sum itself
+            traced["smooth"] = smoothing_matrix(position, normal, light_args["radius"] * SMOOTH_RADIUS)
+            traced["ends"] = trace(combined, n_scene_faces, nodes, objects, position, geometric, dirs[keep],
+                                   owner[keep])
         parts = []
-        for w in (wa[keep], wb[keep]):
-            rays = weighted(ends, w / np.pi)              # ObjectLight's pi x mean: the estimator's sum itself
-            parts.append((ObjectLight(rays, smooth, **light_args), rays, fold_back(rays, probes)))
+        for w in traced["weights"]:
+            rays = weighted(traced["ends"], w)
+            parts.append((ObjectLight(rays, traced["smooth"], **light_args), rays, fold_back(rays, probes)))
         return cls(index, position, normal, views, f0, alpha, parts)
 
     def radiance(self, sun: SunState, probe_sets: NDArray, node_sets: NDArray, vertex_sun: NDArray,

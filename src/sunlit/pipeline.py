@@ -29,13 +29,14 @@ from .io.frames import FrameReader, FrameSource
 from .io.images import read_hdr, write_png
 from .io.video import VideoWriter
 from .lighting import LightModel, SunState
-from .prepare import Prepared, adopt, prepare, replace_sun
+from .objects_cache import load_traced, objects_key, save_traced
+from .prepare import Prepared, adopt, cache_key, default_cache_dir, prepare, replace_sun
 from .probes import Probes, build_grid, default_bounds, default_spacing, gather_probes
 from .progress import Steps
 from .relight import Relighter
 from .report import plot_estimates
 from .scene import EstimationOptions, Frame, Scene
-from .shade import Compositor, place_objects, placement_warnings, unseen_object_warnings
+from .shade import CONTACT_REACH, Compositor, place_objects, placement_warnings, unseen_object_warnings
 from .solar import sun_direction
 from .stabilize import Registration, Stabilizer
 from .validate import InputError
@@ -156,6 +157,7 @@ class Runner:
                  composite: bool = True, overrides: dict | None = None, prepared: Prepared | None = None):
         self.scene = scene
         self.steps = Steps(enabled=progress)
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(scene)
         self.caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
         if prepared is not None:                  # made elsewhere (a batch's object store): this scene's
             adopt(scene, prepared)
@@ -209,11 +211,17 @@ class Runner:
             transfer = gather_probes(self.caster, grid.positions, self.prep.nodes,
                                      face_normals=scene.mesh.face_normals())
             self.probes = Probes(grid, transfer)
-        with self.steps.step("objects: pixels, occlusion"):
+        key = objects_key(cache_key(scene), self.placed, grid, scene.camera.camera, scene.prepare.seed,
+                          CONTACT_REACH)
+        traced = load_traced(self.cache_dir, key)
+        with self.steps.step("objects: pixels, occlusion" + (" (cached rays)" if traced is not None else "")):
             self.compositor = Compositor(scene.camera.camera, self.prep.camera, self.prep.nodes, self.caster,
                                          self.placed, self.probes, capture_ratio=self.light.capture_ratio(),
                                          node_albedo=self.prep.node_albedo, seed=scene.prepare.seed,
-                                         grain=scene.composite.grain)
+                                         grain=scene.composite.grain, traced=traced)
+        if traced is None and overrides is None:     # the bundle's own placement: the next run reads it
+            with contextlib.suppress(OSError):         # a read-only cache (a shared, prepared site) is only read
+                save_traced(self.cache_dir, key, self.compositor.traced)
         self.placement_warnings += unseen_object_warnings(self.placed, scene.camera.camera, self.compositor.coverage)
         self.sun.nodes = True
 

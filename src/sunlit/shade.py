@@ -322,14 +322,16 @@ class Compositor:
     """
 
     def __init__(self, camera: Camera, view: ViewMaps, nodes: Nodes, scene_caster: RayCaster, placed: PlacedObjects,
-                 probes: Probes, *, capture_ratio: NDArray, node_albedo: NDArray, seed: int = 0, grain: bool = False):
+                 probes: Probes, *, capture_ratio: NDArray, node_albedo: NDArray, seed: int = 0, grain: bool = False,
+                 traced: dict | None = None):
         self.camera = camera
+        # what the set-up traces (rays, their folds, the samples' smoothing): given (the objects' cache,
+        # :mod:`sunlit.objects_cache`) or traced here and kept, by name
+        self.traced = {} if traced is None else traced
         self.grain = grain
         self._grain_seed = seed + 7
         self._grain_rng = np.random.default_rng(self._grain_seed)     # the grain of frames given no index
-        self.placed = placed
-        self.probes = probes
-        self.scene_caster = scene_caster
+        self.placed, self.probes, self.scene_caster = placed, probes, scene_caster
         self.n_scene_faces = scene_caster.n_faces
         self.prune_ratio = float(np.mean(capture_ratio))
         self.objects_caster = RayCaster(placed.mesh.vertices, placed.mesh.faces)
@@ -347,10 +349,10 @@ class Compositor:
         nrm = view.normal.reshape(-1, 3)
         near = self.surface & _near_box(pos, placed.bounds, CONTACT_REACH * placed.radius)
         self.contact_pixels = np.flatnonzero(near)
-        self._contact = contact_rays(self.combined, self.scene_caster, self.n_scene_faces, nodes, self.surfaces,
-                                     pos[near], nrm[near], seed=seed + 1)
+        self._contact = _kept(self.traced, "contact", lambda: contact_rays(
+            self.combined, scene_caster, self.n_scene_faces, nodes, self.surfaces, pos[near], nrm[near], seed=seed + 1))
         self._nrm = nrm
-        self._contact_back = fold_back(self._contact, probes)
+        self._contact_back = _kept(self.traced, "contact_back", lambda: fold_back(self._contact, probes))
         self.shadow = ObjectShadow(camera, self.objects_caster, scene_caster, placed, self.surface, pos, nrm)
         self.sun_dir: NDArray | None = None
 
@@ -365,15 +367,16 @@ class Compositor:
         views = self.camera.position - s.position[g]
         views /= np.linalg.norm(views, axis=1, keepdims=True)
         self.glossy = GlossySamples.build(g, s.position[g], s.normal[g], views, f0[g], alpha[g], s.geometric[g],
-                                          combined=self.combined,
-                                          n_scene_faces=self.n_scene_faces, nodes=nodes, objects=self.surfaces,
-                                          probes=self.probes, light_args=light_args, seed=seed + 2)
-        rays = gather_rays(self.combined, self.n_scene_faces, nodes, self.surfaces, s.position, s.normal,
-                           seed=seed, geometric=s.geometric)
-        self._gather_back = fold_back(rays, self.probes)
-        self.light = ObjectLight(rays, smoothing_matrix(s.position, s.normal, SMOOTH_RADIUS * placed.radius),
-                                 **light_args)
-        self._gather = rays
+                                          combined=self.combined, n_scene_faces=self.n_scene_faces, nodes=nodes,
+                                          objects=self.surfaces, probes=self.probes, light_args=light_args,
+                                          seed=seed + 2, traced=_kept(self.traced, "glossy", dict))
+        kept = self.traced
+        self._gather = rays = _kept(kept, "gather", lambda: gather_rays(
+            self.combined, self.n_scene_faces, nodes, self.surfaces, s.position, s.normal, seed=seed,
+            geometric=s.geometric))
+        self._gather_back = _kept(kept, "gather_back", lambda: fold_back(rays, self.probes))
+        self.light = ObjectLight(rays, _kept(kept, "smooth", lambda: smoothing_matrix(
+            s.position, s.normal, SMOOTH_RADIUS * placed.radius)), **light_args)
         self.object_pixels = s.pixels
         local = np.searchsorted(s.pixels, s.pixel)
         self.sample_to_pixel = sp.csr_matrix((s.weight / np.pi, (local, np.arange(len(s.pixel)))),
@@ -560,6 +563,13 @@ def plate_noise(codes: NDArray) -> NDArray[np.float64]:
         resp = cv2.filter2D(plane, -1, NOISE_KERNEL)[1:-1:2, 1:-1:2]
         out[c] = float(np.median(np.abs(resp))) / (0.6745 * 6.0)
     return out
+
+
+def _kept(store: dict, name: str, make):
+    """``store[name]``, made by ``make()`` when it is not there yet."""
+    if name not in store:
+        store[name] = make()
+    return store[name]
 
 
 def _near_box(points: NDArray, box: NDArray, reach: float) -> NDArray[np.bool_]:

@@ -140,16 +140,17 @@ def save_prepared(prep: Prepared, cache_dir: Path, key: str, seconds: dict[str, 
     cache_dir.mkdir(parents=True, exist_ok=True)
     write_maps(prep, cache_dir / "maps")
     with atomic_path(cache_dir / "cache" / "prepared.npz") as tmp:
-        _write_npz(tmp, _cache_arrays(prep))
+        write_npz(tmp, _cache_arrays(prep))
     record = _record(prep, key, seconds, cache_dir / "maps")
     write_text(cache_dir / "prepare.json", json.dumps(record, indent=2, default=_json_default) + "\n")
 
 
-def _write_npz(path: Path, arrays: dict[str, NDArray], *, level: int = 1) -> None:
+def write_npz(path: Path, arrays: dict[str, NDArray], *, level: int | None = 1) -> None:
     """``np.savez_compressed`` at zlib level ``level``: level 1 keeps 96 % of level 6's saving (the ray
     counts and sorted column numbers compress well) in a third of its time (1.3 s against 3.8 s on the
-    courtyard's 109 MB)."""
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=level) as zf:
+    courtyard's 109 MB). ``level=None``: stored, as ``np.savez``."""
+    method = zipfile.ZIP_STORED if level is None else zipfile.ZIP_DEFLATED
+    with zipfile.ZipFile(path, "w", method, compresslevel=level) as zf:
         for name, value in arrays.items():
             with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
                 np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
