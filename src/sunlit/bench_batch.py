@@ -3,7 +3,8 @@
 
 The sequence is the bundled courtyard resampled to the frame size, its two hours of frames cut into
 ``frames`` timestamps (its 36 images in turn, each shown at the times nearest it), so the sun moves as
-it does over a real time-lapse of that length. It is prepared once, untimed; each repeat then times
+it does over a real time-lapse of that length. It is prepared once, untimed, and its objects' set-up
+traced once (the objects' cache a first run leaves, :mod:`sunlit.objects_cache`); each repeat then times
 both commands as child processes, wall clock from start to exit (imports, the cache's loading, Ray's
 start and the merge included), in alternating order. The CPU time of the sequential run gives the
 ceiling of any speed-up on this machine: its cores, over the cores the sequential run already keeps busy.
@@ -68,6 +69,7 @@ def bench_batch(*, frames: int = 360, workers: int = 2, size: tuple[int, int] | 
     medians of ``repeats``. ``keep``: a folder where the sequence and its prepared cache are kept."""
     from .bench import _write_result, kept_courtyard
     from .linalg import cores
+    from .pipeline import Runner
     from .prepare import prepare
     from .scene import load_scene
 
@@ -78,6 +80,7 @@ def bench_batch(*, frames: int = 360, workers: int = 2, size: tuple[int, int] | 
         print(f"benchmark: the courtyard at {width}x{height}, {frames} frames, sunlit run against sunlit batch "
               f"--workers {workers}, {repeats} repeat(s); preparing (not timed) ...", flush=True)
         prepare(load_scene(folder), progress=False, report=False)
+        Runner(load_scene(folder), progress=False)          # writes the objects' cache, as a first run does
         jobs = Path(tmp) / "jobs.toml"
         jobs.write_text(f'[[job]]\nscene = "{folder}"\nname = "sequence"\n')
         sunlit = [sys.executable, "-m", "sunlit"]
@@ -102,7 +105,7 @@ def bench_batch(*, frames: int = 360, workers: int = 2, size: tuple[int, int] | 
     result = {"benchmark": "batch", "size": [width, height], "frames": frames, "workers": workers, "chunks": chunks,
               "repeats": repeats, "sequential_s": s, "batch_s": b, "speedup": s / b, "target_speedup": TARGET_SPEEDUP,
               "sequential_cores_busy": busy, "ceiling": min(workers, machine / busy), "cpus": machine,
-              "series_s": {"sequential": seq, "batch": bat}, "machine": platform.platform(),
+              "series_s": {"sequential": seq, "batch": bat}, "objects_cache": True, "machine": platform.platform(),
               "load_average": os.getloadavg()[0]}
     print(f"  medians: sunlit run {s:.1f} s, sunlit batch {b:.1f} s ({chunks} chunks): {s / b:.2f}x "
           f"(target {TARGET_SPEEDUP}x)")

@@ -30,20 +30,25 @@ from numpy.typing import NDArray
 
 from . import __version__
 from .io.atomic import atomic_path
-from .object_light import CONTACT_RAYS, GATHER_RAYS, SMOOTH_RADIUS, SPECULAR_RAYS, HemisphereRays, RayEnds
+from . import object_light
+from .object_light import HemisphereRays, RayEnds
 from .prepare.cache import write_npz
 
 OBJECTS_FORMAT = 1            # raise when what the set-up traces, or how, changes
 FILE = Path("cache") / "objects.npz"
 DATACLASSES = {cls.__name__: cls for cls in (HemisphereRays, RayEnds)}
+# object_light's constants that shape the traced rays and their folds (the key reads them when it is made)
+TRACE_CONSTANTS = ("GATHER_RAYS", "CONTACT_RAYS", "SPECULAR_RAYS", "CONTACT_ALBEDO_GROUPS", "SMOOTH_RADIUS",
+                   "SMOOTH_COS")
 
 
 def objects_key(prepare_key: str, placed, grid, camera, seed: int, contact_reach: float) -> str:
     """Hash of everything the set-up's rays depend on: the prepare cache's key (the site, its maps and nodes),
     the placed objects' triangles and materials, the probe grid, the camera, the seed and the ray counts."""
     h = hashlib.sha256()
-    h.update(f"sunlit {__version__} objects {OBJECTS_FORMAT} {prepare_key} seed {seed} rays {GATHER_RAYS} "
-             f"{CONTACT_RAYS} {SPECULAR_RAYS} reach {contact_reach} smooth {SMOOTH_RADIUS}".encode())
+    constants = {name: getattr(object_light, name) for name in TRACE_CONSTANTS}     # as they are now
+    h.update(f"sunlit {__version__} objects {OBJECTS_FORMAT} {prepare_key} seed {seed} reach {contact_reach} "
+             f"{json.dumps(constants, sort_keys=True)}".encode())
     arrays = [placed.mesh.vertices, placed.mesh.faces, placed.vertex_normals, placed.face_albedo,
               placed.face_roughness, placed.face_metallic, grid.origin, np.asarray(grid.spacing), grid.cells,
               grid.refined, grid.index, grid.positions, camera.position, camera.rotation,
