@@ -194,8 +194,8 @@ def stratified_cosine_directions(normals: NDArray, n_rays: int,
     -------
     (N, n_rays, 3) float64
         Unit world directions, pdf ``cos(theta)/pi``. Computed in place in two (N, n_rays) buffers and
-        the result (4x less memory traffic than whole-array temporaries: 1.1 s against 2.8-5 s for
-        the 15 M contact rays of a 1080p frame's objects).
+        the result, not in whole-array temporaries: 1.1 s against 1.3-5 s for the 15 M contact rays of
+        a 1080p frame's objects, the same values.
     """
     n = len(normals)
     rows = int(np.floor(np.sqrt(n_rays)))
@@ -410,7 +410,9 @@ def denoise_operator(position: NDArray, normal: NDArray, footprint_m: NDArray | 
     rr, cc = np.nonzero(valid)                      # the surface pixels: row i of the matrix is pixel i
     n, window = len(rr), (2 * radius_px + 1) ** 2
     # each pixel's window neighbours side by side (n, window): the rows of the matrix, built as CSR directly
-    # (a COO of (row, column, weight) triples took 2.5x the memory: 8 GB at a peak of 1080p's)
+    # (COO triples with int64 rows and columns, converted and then scaled by a diagonal product, made most of
+    # the first 1080p frame's peak: its traced arrays peaked at 8.2 GB, 3.5 GB since, with the sky product's
+    # copy gone too)
     other = np.empty((n, window), np.int64 if n >= 2 ** 31 else np.int32)
     ok = np.empty((n, window), bool)
     wgt = np.empty((n, window), np.float32)

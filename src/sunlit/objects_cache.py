@@ -28,9 +28,8 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from . import __version__
+from . import __version__, object_light
 from .io.atomic import atomic_path
-from . import object_light
 from .object_light import HemisphereRays, RayEnds
 from .prepare.cache import write_npz
 

@@ -14,6 +14,7 @@ import json
 import math
 import sys
 from dataclasses import dataclass, replace
+from functools import cached_property
 from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
@@ -211,7 +212,7 @@ class Runner:
             transfer = gather_probes(self.caster, grid.positions, self.prep.nodes,
                                      face_normals=scene.mesh.face_normals())
             self.probes = Probes(grid, transfer)
-        key = objects_key(cache_key(scene), self.placed, grid, scene.camera.camera, scene.prepare.seed,
+        key = objects_key(self._prepare_key, self.placed, grid, scene.camera.camera, scene.prepare.seed,
                           CONTACT_REACH)
         traced = load_traced(self.cache_dir, key)
         with self.steps.step("objects: pixels, occlusion" + (" (cached rays)" if traced is not None else "")):
@@ -224,6 +225,11 @@ class Runner:
                 save_traced(self.cache_dir, key, self.compositor.traced)
         self.placement_warnings += unseen_object_warnings(self.placed, scene.camera.camera, self.compositor.coverage)
         self.sun.nodes = True
+
+    @cached_property
+    def _prepare_key(self) -> str:
+        """The prepare cache's key (it hashes the mesh and panorama files: once, not at every placement)."""
+        return cache_key(self.scene)
 
     @property
     def warnings(self) -> list[str]:
