@@ -42,6 +42,34 @@ def test_init_finds_the_files_and_lists_what_is_missing(files, capsys):
     assert main(["init", str(files)]) == 2                      # no overwrite without --force
 
 
+def test_an_unknown_heading_is_auto_and_marked_todo(files, capsys):
+    """Without --heading the key is written ("auto", a TODO) and listed: a missing key would mean north."""
+    assert main(["init", str(files), *FLAGS]) == 0
+    out = capsys.readouterr().out
+    line = next(t for t in (files / "scene.toml").read_text().splitlines() if t.startswith("heading_deg"))
+    assert line.startswith('heading_deg = "auto"') and "TODO" in line and "centre column" in line
+    assert "[envmap] heading_deg: unknown" in out
+    assert load_scene(files).envmap.heading_auto
+
+
+@pytest.mark.parametrize("flag, written, auto", [("-7.5", "heading_deg = -7.5 ", False),
+                                                 ("auto", 'heading_deg = "auto"', True)])
+def test_a_given_heading_is_written_and_not_listed(files, capsys, flag, written, auto):
+    assert main(["init", str(files), *FLAGS, "--heading", flag]) == 0
+    out = capsys.readouterr().out
+    line = next(t for t in (files / "scene.toml").read_text().splitlines() if t.startswith("heading_deg"))
+    assert line.startswith(written) and "TODO" not in line
+    assert "heading_deg" not in out
+    envmap = load_scene(files).envmap
+    assert envmap.heading_auto == auto and (auto or envmap.heading_deg == -7.5)
+
+
+def test_a_bad_heading_is_exit_2(files, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["init", str(files), "--heading", "north"])
+    assert info.value.code == 2 and "expected degrees or auto, got 'north'" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_init_on_the_courtyards_files_makes_a_bundle_sunlit_runs(files, tmp_path, capsys):
     assert main(["init", str(files), *FLAGS]) == 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import sys
 from collections import Counter
@@ -302,18 +303,36 @@ def _vector(text: str) -> list[float]:
     return parts
 
 
+def _heading(text: str) -> float | str:
+    """``--heading``: degrees, or ``auto`` (argparse reports a bad one as exit 2)."""
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected degrees or auto, got {text!r}")
+    return value
+
+
 def cmd_init(args: argparse.Namespace) -> int:
     found = init_bundle(Path(args.dir), force=args.force, mesh=args.mesh, panorama=args.panorama, video=args.video,
                         latitude=args.latitude, longitude=args.longitude, elevation_m=args.elevation_m,
                         timezone=args.timezone, envmap_position=args.envmap_position, captured_at=args.captured_at,
-                        position=args.camera_position, look_at=args.look_at, fov_deg=args.fov_deg,
-                        start=args.start, interval_s=args.interval_s)
+                        heading=args.heading, position=args.camera_position, look_at=args.look_at,
+                        fov_deg=args.fov_deg, start=args.start, interval_s=args.interval_s)
     for p in found.written:
         print(f"wrote {p}")
     if found.missing:
         print("still missing (marked TODO in scene.toml):")
         for m in found.missing:
             print(f"  {m}")
+    if found.rough:
+        print("written, but to check (marked TODO in scene.toml):")
+        for m in found.rough:
+            print(f"  {m}")
+    if found.missing or found.rough:
         print("then: sunlit prepare " + args.dir)
     else:
         print(f"complete: sunlit prepare {args.dir}, then sunlit run {args.dir} --out OUT")
@@ -471,6 +490,9 @@ def _add_init(sub: argparse._SubParsersAction) -> None:
     si.add_argument("--timezone", help="IANA time zone of naive times, e.g. Europe/Copenhagen")
     si.add_argument("--envmap-position", type=_vector, metavar="X,Y,Z", help="where the panorama was taken, ENU m")
     si.add_argument("--captured-at", metavar="TIME", help="when the panorama was taken (ISO 8601)")
+    si.add_argument("--heading", type=_heading, metavar="DEG|auto", help="azimuth of the panorama's centre column, "
+                    "degrees clockwise from north; auto: prepare finds it from the capture's shadows (the default, "
+                    "marked TODO)")
     si.add_argument("--camera-position", type=_vector, metavar="X,Y,Z", help="the camera's position, ENU m")
     si.add_argument("--look-at", type=_vector, metavar="X,Y,Z", help="a point the camera looks at, ENU m (--look-at=-1,2,3 when it starts with a minus)")
     si.add_argument("--fov-deg", type=float, help="horizontal field of view (default: EXIF FocalLengthIn35mmFilm)")

@@ -7,7 +7,9 @@ or one video) and the diffuse masks, reads what the files themselves say
 ``creation_time``; the site's position from EXIF GPS; the field of view from
 EXIF ``FocalLengthIn35mmFilm``), takes the rest from flags, and writes every
 key with what it means. What it could not find is written commented out,
-marked ``TODO``, and listed on the command line.
+marked ``TODO``, and listed on the command line; so is what it wrote but
+could only guess (the panorama's heading ``"auto"`` when ``--heading`` does not
+give it).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ class Found:
     values: dict[tuple[str, str], Any] = field(default_factory=dict)
     notes: dict[tuple[str, str], str] = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)
+    rough: list[str] = field(default_factory=list)       # written, but a guess or a default to check
     written: list[Path] = field(default_factory=list)
 
     def set(self, section: str, key: str, value: Any, note: str) -> None:
@@ -122,7 +125,23 @@ def _envmap(found: Found, folder: Path, args: dict) -> tuple[Path | None, tuple[
     found.set("envmap", "captured_at", args.get("captured_at"),
               "when the panorama was taken" if args.get("captured_at")
               else "when the panorama was taken, ISO 8601: TODO (--captured-at)")
+    _heading(found, args.get("heading"))
     return pano, sizes.get(pano)
+
+
+def _heading(found: Found, heading: float | str | None) -> None:
+    """``heading_deg``: ``--heading``'s degrees or ``"auto"``; without it ``"auto"`` too, marked TODO (a
+    missing key would mean 0, north, which nothing on the site said)."""
+    what = "azimuth of the panorama's centre column, degrees clockwise from north"
+    if heading is None:
+        found.set("envmap", "heading_deg", "auto", f"{what}: TODO if you know it; \"auto\": prepare finds it "
+                  "from the capture's shadows")
+        found.rough.append("[envmap] heading_deg: unknown, \"auto\": prepare finds it from the capture's "
+                           "shadows and prints it (--heading DEG when you know the centre column's azimuth)")
+    elif heading == "auto":
+        found.set("envmap", "heading_deg", "auto", f"{what}: \"auto\", prepare finds it from the capture's shadows")
+    else:
+        found.set("envmap", "heading_deg", float(heading), what)
 
 
 def _hdr_size(p: Path) -> tuple[int, int] | None:
@@ -259,7 +278,8 @@ def _toml(value: Any) -> str:
 
 def render(found: Found, objects: list[str]) -> str:
     """The commented ``scene.toml``."""
-    lines = ["# Written by sunlit init: every key with what it means. Keys marked TODO are still needed;",
+    lines = ["# Written by sunlit init: every key with what it means. Keys commented out and marked TODO are",
+             "# still needed; a TODO on a key that is set marks a guess to check.",
              "# examples/templates/stills.toml lists every key sunlit accepts.", ""]
     for sec in SECTIONS:
         lines.append(f"[{sec}]")
@@ -303,7 +323,8 @@ def init_bundle(folder: Path, *, force: bool = False, **args: Any) -> Found:
     _masks(found, folder, size, pano_size)
     order = {s: i for i, s in enumerate(SECTIONS)}
     found.values = dict(sorted(found.values.items(), key=lambda kv: order[kv[0][0]]))
-    found.missing.sort(key=lambda m: order.get(m[1:].split("]")[0], len(order)))
+    for notes in (found.missing, found.rough):
+        notes.sort(key=lambda m: order.get(m[1:].split("]")[0], len(order)))
     write_text(target, render(found, [_rel(folder, o) for o in objects]))
     found.written.append(target)
     return found
