@@ -1,10 +1,11 @@
+import argparse
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-from sunlit.cli import build_parser, main
+from sunlit.cli import attach_negative_values, build_parser, main, parse_args
 
 COMMANDS = ["prepare", "estimate", "run", "view", "eval", "demo", "bench", "calibrate", "init"]
 
@@ -20,6 +21,43 @@ def test_missing_scene_is_exit_code_2(tmp_path, capsys):
     assert main(["prepare", str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "scene.toml" in err[0] and "not found" in err[0]
+
+
+def _comma_flags():
+    """(subcommand, its parser, flag action) for every flag whose value is a comma list (X,Y,Z, T1,T2,...)."""
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return [(name, sp, a) for name, sp in sub.choices.items() for a in sp._actions
+            if a.option_strings and a.metavar and "," in a.metavar]
+
+
+def test_the_comma_flags_are_found():
+    assert {(name, a.dest) for name, _, a in _comma_flags()} >= {
+        ("init", "envmap_position"), ("init", "camera_position"), ("init", "look_at"), ("hdr", "exposures")}
+
+
+@pytest.mark.parametrize("name, flag", [(name, a.option_strings[-1]) for name, _, a in _comma_flags()])
+def test_every_comma_flag_takes_a_negative_value_as_typed(name, flag):
+    """``--envmap-position -1,-6,1.6`` was argparse's "expected one argument" (it starts with a minus)."""
+    sp, action = next((sp, a) for n, sp, a in _comma_flags() if n == name and flag in a.option_strings)
+    needed = []                                   # the subcommand's required arguments, any value
+    for a in sp._actions:
+        if not a.option_strings and a.dest != "help":
+            needed.append("x")
+        elif a.required:
+            needed += [a.option_strings[-1], "x"]
+    args = parse_args([name, *needed, flag, "-1,-6,1.6"])
+    value = getattr(args, action.dest)
+    assert value == [-1.0, -6.0, 1.6] if action.type is not None else value == "-1,-6,1.6"
+
+
+def test_negative_values_are_attached_only_where_argparse_refused_them():
+    assert attach_negative_values(["init", "d", "--look-at", "-0.5,3,0.8", "--fov-deg", "62"]) == \
+        ["init", "d", "--look-at=-0.5,3,0.8", "--fov-deg", "62"]
+    assert attach_negative_values(["--heading", "-2.5e-1"]) == ["--heading=-2.5e-1"]
+    for kept in (["--latitude", "-33.9"], ["--look-at=-1,2,3"], ["-h", "-1,2,3"], ["--", "--x", "-1,2,3"],
+                 ["--look-at", "-x,2,3"]):
+        assert attach_negative_values(kept) == kept
+    assert parse_args(["init", "d", "--latitude", "-33.9", "--heading", "-2.5e-1"]).heading == -0.25
 
 
 def test_argument_errors_are_exit_code_2():

@@ -42,6 +42,16 @@ def test_init_finds_the_files_and_lists_what_is_missing(files, capsys):
     assert main(["init", str(files)]) == 2                      # no overwrite without --force
 
 
+def test_negative_coordinates_as_a_user_types_them(files):
+    """``--envmap-position -1,-6,1.6`` (no ``=``) was argparse's "expected one argument"."""
+    assert main(["init", str(files), "--envmap-position", "-1,-6,1.6", "--camera-position", "-10,-17,4.5",
+                 "--look-at", "-0.5,3,0.8", "--latitude", "-33.9"]) == 0
+    text = (files / "scene.toml").read_text()
+    for line in ("position = [-1.0, -6.0, 1.6]", "position = [-10.0, -17.0, 4.5]", "look_at = [-0.5, 3.0, 0.8]",
+                 "latitude = -33.9"):
+        assert line in text
+
+
 def test_an_unknown_heading_is_auto_and_marked_todo(files, capsys):
     """Without --heading the key is written ("auto", a TODO) and listed: a missing key would mean north."""
     assert main(["init", str(files), *FLAGS]) == 0

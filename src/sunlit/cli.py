@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import sys
 from collections import Counter
 from pathlib import Path
@@ -34,6 +35,11 @@ from .scene import Scene, bundled_scene, load_scene
 from .validate import InputError
 
 RAY_CONNECT_S = 5.0       # seconds sunlit batch --ray waits for the head's port to answer
+
+# a value that starts with a minus: one number or a comma list ("-1,-6,1.6", "-2.5e-3")
+_NUMBER = r"(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+NEGATIVE_VALUE = re.compile(rf"-{_NUMBER}(?:,\s*[-+]?{_NUMBER})*")
+PLAIN_NEGATIVE = re.compile(r"-\d+|-\d*\.\d+")      # what argparse itself takes for a number
 
 
 def _sun_method_line(prep: Prepared) -> str:
@@ -494,7 +500,7 @@ def _add_init(sub: argparse._SubParsersAction) -> None:
                     "degrees clockwise from north; auto: prepare finds it from the capture's shadows (the default, "
                     "marked TODO)")
     si.add_argument("--camera-position", type=_vector, metavar="X,Y,Z", help="the camera's position, ENU m")
-    si.add_argument("--look-at", type=_vector, metavar="X,Y,Z", help="a point the camera looks at, ENU m (--look-at=-1,2,3 when it starts with a minus)")
+    si.add_argument("--look-at", type=_vector, metavar="X,Y,Z", help="a point the camera looks at, ENU m")
     si.add_argument("--fov-deg", type=float, help="horizontal field of view (default: EXIF FocalLengthIn35mmFilm)")
     si.add_argument("--start", metavar="TIME", help="a video's first frame time (default: its creation_time)")
     si.add_argument("--interval-s", type=float, help="seconds between a video's frames (default: 1 / its rate)")
@@ -595,9 +601,35 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def attach_negative_values(argv: list[str]) -> list[str]:
+    """``--flag -1,-6,1.6`` as ``--flag=-1,-6,1.6``, for every flag of every subcommand.
+
+    argparse reads a word that starts with a minus as an option unless it is one plain
+    negative number (:data:`PLAIN_NEGATIVE`), so a vector flag's value with a negative first
+    coordinate was "expected one argument". Only such words are joined to the long flag before
+    them: none names an option, and each was an error before, so no command line that parsed
+    then means anything else now. Words after ``--`` are left as they are.
+    """
+    out: list[str] = []
+    for i, word in enumerate(argv):
+        if word == "--":
+            return out + list(argv[i:])
+        before = out[-1] if out else ""
+        if (before.startswith("--") and "=" not in before
+                and NEGATIVE_VALUE.fullmatch(word) and not PLAIN_NEGATIVE.fullmatch(word)):
+            out[-1] = f"{before}={word}"
+        else:
+            out.append(word)
+    return out
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line (``sys.argv[1:]`` by default) parsed, negative vector values accepted."""
+    return build_parser().parse_args(attach_negative_values(sys.argv[1:] if argv is None else list(argv)))
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parse_args(argv)
     single_threaded_blas()
     try:
         return int(args.func(args) or 0)
