@@ -1,4 +1,5 @@
 import argparse
+import json
 import subprocess
 import sys
 
@@ -76,6 +77,47 @@ def test_prepare_cli_writes_the_outputs_and_reuses_its_cache(bundle_copy, tmp_pa
     assert (cache / "prepare.json").is_file() and (cache / "maps" / "camera_albedo.exr").is_file()
     second = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0 and "cache is current" in second.stdout
+
+
+FOUND = {"heading": {"heading_deg": 37.21, "heading_uncertainty_deg": 0.3, "start_deg": None, "contrast": 1.031,
+                     "source": "auto"},
+         "pose_correction": {"angle_deg": 0.4213, "shift_px": [1.31, -0.42], "roll_deg": 0.0209,
+                             "correlation": 0.712, "applied": True}}
+FOUND_LINES = ["heading: 37.2 deg +- 0.3 (found from the capture's shadows, contrast 1.03)",
+               "camera pose: turned by 0.42 deg (shift 1.3, -0.4 px, roll 0.02 deg), correlation 0.71"]
+
+
+def test_prepare_prints_the_heading_and_pose_it_found(courtyard, tmp_path, capsys, monkeypatch):
+    """``heading_deg = "auto"`` and ``refine_pose`` were found and kept in prepare.json only."""
+    from types import SimpleNamespace
+
+    import sunlit.cli
+
+    def found(scene, *, cache_dir, **kwargs):      # what prepare returns, without its minutes of work
+        (cache_dir / "prepare.json").parent.mkdir(parents=True, exist_ok=True)
+        (cache_dir / "prepare.json").write_text(json.dumps({"seconds": {"total": 1.0}}))
+        return SimpleNamespace(sun_irradiance=np.ones(3), sun_irradiance_source="given",
+                               info=dict(FOUND, warnings=[])), False
+
+    monkeypatch.setattr(sunlit.cli, "prepare", found)
+    assert main(["prepare", str(courtyard), "--cache", str(tmp_path / "cache")]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert [f"  {line}" for line in FOUND_LINES] == [line for line in out if line.startswith(("  heading", "  camera"))]
+
+
+def test_estimate_prints_the_heading_and_pose_its_prepare_found(bundle_copy, cache, tmp_path, capsys):
+    """``sunlit run`` and ``estimate`` prepare first (here a current cache, read back): they say it too."""
+    import shutil
+
+    scene = bundle_copy / "scene.toml"
+    scene.write_text(scene.read_text().replace('timestamps = "frames.csv"', 'timestamps = "frames.csv"\ncount = 2'))
+    mine = tmp_path / "cache"
+    shutil.copytree(cache, mine)
+    record = json.loads((mine / "prepare.json").read_text())
+    record["info"].update(FOUND)
+    (mine / "prepare.json").write_text(json.dumps(record))
+    assert main(["estimate", str(bundle_copy), "--cache", str(mine), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    assert capsys.readouterr().out.splitlines()[:2] == FOUND_LINES
 
 
 def test_estimate_cli_bad_options_are_exit_code_2(courtyard, tmp_path, capsys):

@@ -39,3 +39,49 @@ def test_draw_samples_colours_the_sample_pixels():
     assert tuple(out[1, 1]) == SAMPLE_COLOURS[SAMPLE_DIRECT]
     assert tuple(out[39, 59]) == SAMPLE_COLOURS[SAMPLE_REJECTED]
     assert tuple(out[30, 10]) == (0, 0, 0)
+
+
+HEADING = {"heading_deg": 37.21, "heading_uncertainty_deg": 0.3, "start_deg": 36.04, "contrast": 1.031,
+           "source": "auto"}
+POSE = {"angle_deg": 0.4213, "rotation_camera_deg": [0.1, 0.4, 0.02], "shift_px": [1.31, -0.42], "roll_deg": 0.0209,
+        "correlation": 0.712, "look_at": [0.0, 0.0, 0.0], "up": [0.0, 0.0, 1.0], "applied": True}
+
+
+def test_found_lines_say_the_heading_and_pose_prepare_found():
+    from sunlit.report import found_lines
+
+    assert found_lines({"heading": HEADING, "pose_correction": POSE, "warnings": []}) == [
+        "heading: 37.2 deg +- 0.3 (found from the capture's shadows, contrast 1.03)",
+        "camera pose: turned by 0.42 deg (shift 1.3, -0.4 px, roll 0.02 deg), correlation 0.71"]
+    # a heading the scene gave, and no refine_pose: nothing found, nothing said
+    assert found_lines({"heading": {"heading_deg": 12.0, "heading_uncertainty_deg": None, "source": "given"}}) == []
+    assert found_lines({}) == []
+
+
+def test_found_lines_read_the_records_defensively():
+    """A record's keys may grow (residuals, uncertainties) or be fewer (an older cache, no sky for a start)."""
+    from sunlit.report import found_lines
+
+    grown = dict(POSE, residual_px=0.314, uncertainty_deg=[0.01, 0.02])
+    assert found_lines({"pose_correction": grown}) == [
+        "camera pose: turned by 0.42 deg (shift 1.3, -0.4 px, roll 0.02 deg, residual 0.314 px, "
+        "uncertainty 0.01, 0.02 deg), correlation 0.71"]
+    assert found_lines({"heading": {"heading_deg": -7.0, "start_deg": None, "source": "auto"},
+                        "pose_correction": {"angle_deg": 0.5}}) == [
+        "heading: -7.0 deg (found from the capture's shadows)", "camera pose: turned by 0.50 deg"]
+    skyline = dict(HEADING, found_by="skyline", contrast=0.02)
+    assert found_lines({"heading": skyline}) == [
+        "heading: 37.2 deg +- 0.3 (found from the panorama's skyline, the shadows' contrast 0.02 too low)"]
+
+
+def test_a_pose_left_uncorrected_says_so_and_its_warning_once():
+    from sunlit.report import found_lines
+
+    warning = "[camera] refine_pose: the first frame aligns with the model only 4.2 deg away"
+    kept = {"angle_deg": 4.2, "correlation": 0.5, "applied": False, "warning": warning}
+    assert found_lines({"pose_correction": kept}) == [
+        f"camera pose: not corrected, the surveyed pose kept (the frame aligned 4.20 deg away, correlation 0.50): "
+        f"{warning}"]
+    assert found_lines({"pose_correction": kept, "warnings": [warning]}) == [   # printed as a warning already
+        "camera pose: not corrected, the surveyed pose kept (the frame aligned 4.20 deg away, correlation 0.50); "
+        "the warning says why"]

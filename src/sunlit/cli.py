@@ -31,6 +31,7 @@ from .linalg import cores, single_threaded_blas
 from .options import CompositeOptions, EstimationOptions, add_cli_flags, apply_cli_flags
 from .pipeline import output_folder, run_estimate, run_run, scene_rows
 from .prepare import Prepared, default_cache_dir, prepare
+from .report import found_lines
 from .scene import Scene, bundled_scene, load_scene
 from .validate import InputError
 
@@ -59,6 +60,8 @@ def _print_prepare_summary(scene: Scene, prep: Prepared, cache_dir: Path, reused
     print(f"{'cache is current: reused' if reused else 'prepared'} {scene.root}")
     print(f"  sun irradiance at capture ({_sun_method_line(prep)}): "
           + ", ".join(f"{x:.4g}" for x in prep.sun_irradiance))
+    for line in found_lines(prep.info):
+        print(f"  {line}")
     total = record.get("seconds", {}).get("total")
     if total is not None:
         print(f"  offline stage took {total:.1f} s ({prep.info.get('rays_cast', 0) / 1e6:.1f} M rays)")

@@ -29,6 +29,7 @@ from .io.images import to_levels
 from .io.stream import Backoff, LiveFrame, LiveSource, SegmentWriter
 from .linalg import run_alone
 from .pipeline import Runner, StagedSun, angle_deg, output_folder, sun_at
+from .report import found_lines
 from .scene import EstimationOptions, Frame, Scene
 from .validate import InputError
 
@@ -258,6 +259,8 @@ def run_live(scene: Scene, out_dir: Path, url: str, options: LiveOptions, *, cac
     cam = scene.camera.camera
     if runner is None:
         runner = Runner(scene, cache_dir=cache_dir, options=estimation, progress=progress)
+    for line in found_lines(runner.prep.info):
+        log(line)
     for w in runner.warnings:
         log(f"warning: {w}")
     first_index, start = _resumed(out_dir, options)

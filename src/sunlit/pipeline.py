@@ -35,7 +35,7 @@ from .prepare import Prepared, adopt, cache_key, default_cache_dir, prepare, rep
 from .probes import Probes, build_grid, default_bounds, default_spacing, gather_probes
 from .progress import Steps
 from .relight import Relighter
-from .report import plot_estimates
+from .report import found_lines, plot_estimates
 from .scene import EstimationOptions, Frame, Scene
 from .shade import CONTACT_REACH, Compositor, place_objects, placement_warnings, unseen_object_warnings
 from .solar import sun_direction
@@ -528,6 +528,8 @@ def run_sequence(scene: Scene, out_dir: Path, *, composite: bool, save_frames: b
     if runner is None:
         runner = Runner(scene, cache_dir=cache_dir, model=model, albedo=albedo, options=options,
                         progress=progress, composite=composite)
+    for line in found_lines(runner.prep.info):       # the heading and pose prepare found, as it printed them
+        print(line)
     for w in runner.warnings:
         print(f"warning: {w}", file=sys.stderr)
     _continue_from(runner.estimator, rows)

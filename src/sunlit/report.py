@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -169,10 +169,80 @@ def prepare_report(scene: Scene, prep: Prepared, out_dir: Path, *, caster: RayCa
              f"sun irradiance at capture ({prep.sun_irradiance_source}): "
              + ", ".join(f"{x:.4g}" for x in prep.sun_irradiance),
              "sun direction at capture (ENU): " + ", ".join(f"{x:.4f}" for x in prep.sun_dir_capture)]
+    lines += found_lines(prep.info)
     for k, v in prep.info.items():
         lines.append(f"{k}: {v}")
     write_text(out_dir / "prepare.txt", "\n".join(lines) + "\n")
     return written
+
+
+def found_lines(info: dict[str, Any]) -> list[str]:
+    """What ``prepare`` found that the scene file left to it, a line each: the panorama's heading
+    (``heading_deg = "auto"``) and the camera's pose correction (``[camera] refine_pose``).
+
+    ``info`` is ``Prepared.info``. Its records are read defensively (a key missing from an older
+    cache is left out of the line; residuals and uncertainties are shown when there).
+    """
+    lines = []
+    heading = info.get("heading") or {}
+    if heading.get("source", "given") != "given" and heading.get("heading_deg") is not None:
+        lines.append(_heading_line(heading))
+    pose = info.get("pose_correction")
+    if pose:
+        lines.append(_pose_line(pose, info.get("warnings", [])))
+    return lines
+
+
+def _heading_line(heading: dict[str, Any]) -> str:
+    spread = heading.get("heading_uncertainty_deg")
+    contrast = heading.get("contrast")
+    by = heading.get("found_by", "shadows") if heading.get("source") == "auto" else heading["source"]
+    if by == "shadows":
+        how = "found from the capture's shadows" + (f", contrast {contrast:.2f}" if contrast is not None else "")
+    elif by == "skyline":
+        how = "found from the panorama's skyline" + (f", the shadows' contrast {contrast:.2f} too low"
+                                                     if contrast is not None else "")
+    else:
+        how = f"found by {by}"
+    spread_text = f" +- {spread:.1f}" if spread is not None else ""
+    return f"heading: {heading['heading_deg']:.1f} deg{spread_text} ({how})"
+
+
+def _pose_line(pose: dict[str, Any], warnings: list[str]) -> str:
+    detail = []
+    if pose.get("shift_px") is not None:
+        detail.append("shift " + ", ".join(f"{x:.1f}" for x in pose["shift_px"]) + " px")
+    if pose.get("roll_deg") is not None:
+        detail.append(f"roll {pose['roll_deg']:.2f} deg")
+    detail += [_quantity(k, v) for k, v in pose.items() if k.startswith("residual") or "uncertainty" in k]
+    detail_text = f" ({', '.join(detail)})" if detail else ""
+    correlation = f", correlation {pose['correlation']:.2f}" if pose.get("correlation") is not None else ""
+    angle = pose.get("angle_deg")
+    if pose.get("applied", angle is not None):
+        return f"camera pose: turned by {angle:.2f} deg{detail_text}{correlation}"
+    line = "camera pose: not corrected, the surveyed pose kept"
+    if angle is not None:
+        line += f" (the frame aligned {angle:.2f} deg away{correlation})"
+    warning = pose.get("warning")
+    if warning and warning not in warnings:        # prepare's warnings are printed on their own
+        line += f": {warning}"
+    elif warning:
+        line += "; the warning says why"
+    return line
+
+
+def _quantity(key: str, value: Any) -> str:
+    """``residual_px: 0.31`` as ``residual 0.31 px`` (a list or table of numbers in turn)."""
+    name, _, unit = key.rpartition("_") if key.rsplit("_", 1)[-1] in ("px", "deg", "m") else (key, "", "")
+    return f"{name.replace('_', ' ')} {_numbers(value)}" + (f" {unit}" if unit else "")
+
+
+def _numbers(value: Any) -> str:
+    if isinstance(value, dict):
+        return ", ".join(f"{k} {_numbers(v)}" for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return ", ".join(_numbers(v) for v in value)
+    return f"{value:.3g}" if isinstance(value, (int, float)) and not isinstance(value, bool) else str(value)
 
 
 def estimates_figure(rows: list[dict], *, title: str = "", truth: list[dict] | None = None,
