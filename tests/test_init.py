@@ -80,10 +80,36 @@ def test_a_bad_heading_is_exit_2(files, capsys):
     assert info.value.code == 2 and "expected degrees or auto, got 'north'" in capsys.readouterr().err
 
 
+def test_init_says_what_is_rough_and_never_complete(files, capsys):
+    """Every key given: still not "complete", since the pose and fov were typed in and no object is placed."""
+    assert main(["init", str(files), *FLAGS, "--heading", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "complete" not in out and "still missing" not in out
+    rough = out.split("still rough or to do:\n")[1].splitlines()
+    assert rough[0] == ("  [camera] position, look_at, fov_deg: as the flags gave them, not fitted to the frames: "
+                        f"sunlit calibrate {files} --points PAIRS.csv --fit-fov --write fits them to point pairs")
+    assert rough[1].startswith("  [[objects]]: statue.ply written commented out")
+    assert rough[2].startswith("nothing missing: sunlit prepare") and len(rough) == 3
+
+
+def test_no_object_and_an_exif_fov_are_listed(tmp_path, capsys):
+    d = tmp_path / "cam"
+    d.mkdir()
+    for k in range(2):
+        exif = Image.Exif()
+        exif.get_ifd(0x8769)[0xA405] = 28                  # FocalLengthIn35mmFilm
+        Image.fromarray(np.full((60, 80, 3), 90, np.uint8)).save(d / f"img{k}.jpg", exif=exif)
+    assert main(["init", str(d), "--camera-position", "1,2,3"]) == 0
+    out = capsys.readouterr().out
+    assert "[camera] position: as the flags gave them" in out
+    assert "[camera] fov_deg: from the EXIF 35 mm focal length" in out
+    assert "[[objects]]: none: add one to composite" in out
+
+
 @pytest.mark.slow
 def test_init_on_the_courtyards_files_makes_a_bundle_sunlit_runs(files, tmp_path, capsys):
     assert main(["init", str(files), *FLAGS]) == 0
-    assert "complete" in capsys.readouterr().out
+    assert "nothing missing" in capsys.readouterr().out
     scene = load_scene(files)
     assert len(scene.frames.frames) == 36 and scene.camera.diffuse_mask is not None
     assert main(["run", str(files), "--out", str(tmp_path / "out"), "--quiet"]) == 0

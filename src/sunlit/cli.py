@@ -338,13 +338,14 @@ def cmd_init(args: argparse.Namespace) -> int:
         for m in found.missing:
             print(f"  {m}")
     if found.rough:
-        print("written, but to check (marked TODO in scene.toml):")
+        print("still rough or to do:")
         for m in found.rough:
             print(f"  {m}")
-    if found.missing or found.rough:
-        print("then: sunlit prepare " + args.dir)
-    else:
-        print(f"complete: sunlit prepare {args.dir}, then sunlit run {args.dir} --out OUT")
+    if found.missing:
+        print(f"then: sunlit prepare {args.dir}")
+    else:         # never "complete": init places no object, and a pose it has is one typed in
+        print(f"nothing missing: sunlit prepare {args.dir}, then sunlit run {args.dir} --out OUT, run it as it is; "
+              "the above is what is left")
     return 0
 
 

@@ -7,9 +7,10 @@ or one video) and the diffuse masks, reads what the files themselves say
 ``creation_time``; the site's position from EXIF GPS; the field of view from
 EXIF ``FocalLengthIn35mmFilm``), takes the rest from flags, and writes every
 key with what it means. What it could not find is written commented out,
-marked ``TODO``, and listed on the command line; so is what it wrote but
-could only guess (the panorama's heading ``"auto"`` when ``--heading`` does not
-give it).
+marked ``TODO``, and listed on the command line; so is what is still rough
+or to do: the panorama's heading ``"auto"`` when ``--heading`` does not give
+it, a camera pose and field of view no calibration has fitted, the objects
+(never placed: init cannot know where they go).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from .io.meshes import MESH_SUFFIXES, load_mesh
 from .validate import InputError
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".avi", ".m4v", ".webm")
+CALIBRATE = "sunlit calibrate {folder} --points PAIRS.csv --fit-fov --write"   # what fits a typed-in pose
 
 
 @dataclass
@@ -41,7 +43,7 @@ class Found:
     values: dict[tuple[str, str], Any] = field(default_factory=dict)
     notes: dict[tuple[str, str], str] = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)
-    rough: list[str] = field(default_factory=list)       # written, but a guess or a default to check
+    rough: list[str] = field(default_factory=list)       # written but rough (a guess, a flag's value), or to do
     written: list[Path] = field(default_factory=list)
 
     def set(self, section: str, key: str, value: Any, note: str) -> None:
@@ -232,7 +234,7 @@ def _timestamps(found: Found, folder: Path, stills: list[Path]) -> str | None:
     return _rel(folder, out)
 
 
-def _camera(found: Found, args: dict, stills: list[Path], size: tuple[int, int] | None) -> None:
+def _camera(found: Found, folder: Path, args: dict, stills: list[Path], size: tuple[int, int] | None) -> None:
     found.set("camera", "width", size[0] if size else None, "the frames' size in pixels")
     found.set("camera", "height", size[1] if size else None, "")
     fov = args.get("fov_deg") or (exif_fov(stills[0], *size) if stills else None)
@@ -242,8 +244,27 @@ def _camera(found: Found, args: dict, stills: list[Path], size: tuple[int, int] 
         value = args.get(key)
         found.set("camera", key, value, f"{what}, ENU metres" if value is not None
                   else f"{what}, ENU metres: TODO (sunlit calibrate finds it from point pairs)")
+    # a pose typed in is a guess or a survey: nothing here has fitted it to the frames
+    given = [key for key in ("position", "look_at", "fov_deg") if args.get(key) is not None]
+    calibrate = CALIBRATE.format(folder=folder)
+    if given:
+        found.rough.append(f"[camera] {', '.join(given)}: as the flags gave them, not fitted to the frames: "
+                           f"{calibrate} fits them to point pairs")
+    if fov and not args.get("fov_deg"):
+        found.rough.append(f"[camera] fov_deg: from the EXIF 35 mm focal length (rounded; a crop or a video mode "
+                           f"changes it): {calibrate} fits it")
     found.set("camera", "up", [0.0, 0.0, 1.0], "the image's up direction")
     found.set("camera", "transfer", "srgb", "tone curve: srgb, linear, gamma:<g> or a response-curve file")
+
+
+def _objects(found: Found, objects: list[str]) -> None:
+    """No object is placed: init cannot know where one goes (the other meshes are written commented out)."""
+    if objects:
+        found.rough.append(f"[[objects]]: {', '.join(objects)} written commented out: give each its position, "
+                           "rotation_deg and scale and uncomment it (sunlit view shows where it stands)")
+    else:
+        found.rough.append("[[objects]]: none: add one to composite (sunlit run without one writes the frames "
+                           "as they are; sunlit estimate and export need none)")
 
 
 def _has_offset(t: str) -> bool:
@@ -319,12 +340,13 @@ def init_bundle(folder: Path, *, force: bool = False, **args: Any) -> Found:
     if found.values[("site", "timezone")] is None and all(_has_offset(t) for t in _times(found, folder)):
         found.missing.pop(found.missing.index(next(m for m in found.missing if m.startswith("[site] timezone"))))
         found.values.pop(("site", "timezone"))     # every time carries its offset: no zone needed
-    _camera(found, args, stills, size)
+    _camera(found, folder, args, stills, size)
     _masks(found, folder, size, pano_size)
     order = {s: i for i, s in enumerate(SECTIONS)}
     found.values = dict(sorted(found.values.items(), key=lambda kv: order[kv[0][0]]))
     for notes in (found.missing, found.rough):
         notes.sort(key=lambda m: order.get(m[1:].split("]")[0], len(order)))
+    _objects(found, [_rel(folder, o) for o in objects])
     write_text(target, render(found, [_rel(folder, o) for o in objects]))
     found.written.append(target)
     return found
