@@ -1,4 +1,9 @@
-"""Plots and figures: the estimates plot with its frame marker, sample points."""
+"""Plots and figures: the estimates plot with its frame marker, sample points; what prepare found,
+as lines; which figure checks what."""
+
+import re
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -85,3 +90,41 @@ def test_a_pose_left_uncorrected_says_so_and_its_warning_once():
     assert found_lines({"pose_correction": kept, "warnings": [warning]}) == [   # printed as a warning already
         "camera pose: not corrected, the surveyed pose kept (the frame aligned 4.20 deg away, correlation 0.50); "
         "the warning says why"]
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_shadow_over_frame0_does_not_depend_on_the_panorama(courtyard, tmp_path):
+    """The alignment check is the camera's shadow at frame 0's time: camera pose, times and site only.
+    Drawn for a scene without its panorama, it is the same picture (so it cannot show the heading)."""
+    from dataclasses import replace
+
+    from sunlit.conventions import camera_rays
+    from sunlit.geometry import RayCaster, cast_view
+    from sunlit.io.images import read_ldr_codes
+    from sunlit.report import _shadow_over_first_frame
+    from sunlit.scene import load_scene
+
+    scene = load_scene(courtyard)
+    caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
+    cam = scene.camera.camera
+    position, normal, depth = cast_view(caster, cam.position, camera_rays(cam))
+    prep = SimpleNamespace(camera=SimpleNamespace(position=position, normal=normal, depth=depth))
+    with_panorama = _shadow_over_first_frame(scene, prep, tmp_path / "a", caster)
+    without = _shadow_over_first_frame(replace(scene, envmap=None), prep, tmp_path / "b", caster)
+    assert np.array_equal(read_ldr_codes(with_panorama), read_ldr_codes(without))
+
+
+def test_the_readme_checks_the_heading_in_a_figure_of_the_panorama():
+    """'Your own site' sent a turned shadow in shadow_over_frame0.png to the heading (issue #18): the
+    heading is checked in a panorama map, named as prepare's report writes it."""
+    from sunlit.report import map_images
+
+    step = next(p for p in (REPO / "README.md").read_text().split("\n\n") if "report/shadow_over_frame0.png" in p)
+    assert step.index("envmap_sun_visibility.png") < step.index("heading_deg")
+    view = SimpleNamespace(**{k: np.zeros((2, 4, 3)) for k in ("albedo", "normal", "position")},
+                           **{k: np.zeros((2, 4)) for k in ("depth", "sky_visibility", "sun_visibility")})
+    written = {f"{v}_{name}.png" for v in ("envmap", "camera") for name in [*map_images(view), "maps"]}
+    written |= {"envmap_radiance.png", "shadow_over_frame0.png", "sun_measurement.png"}
+    assert set(re.findall(r"[a-z0-9_]+\.png", step)) <= written
