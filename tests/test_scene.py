@@ -160,6 +160,15 @@ def test_a_video_bundle_loads_with_times_from_start_and_interval(bundle_copy):
     assert (scene.frames.frames[1].time - scene.frames.frames[0].time).total_seconds() == 20.0
 
 
+def test_one_rotation_angle_is_an_error_that_says_the_convention(bundle_copy):
+    """``rotation_deg = 20`` most likely means a turn about the vertical: the message says how to write it."""
+    edit_toml(bundle_copy, "rotation_deg = [0.0, 0.0, 20.0]", "rotation_deg = 20")
+    with pytest.raises(InputError, match=r"objects\[0\]\.rotation_deg: .*x, then y, then z.*got 20: a turn about "
+                       r"the vertical is \[0, 0, 20\] \(a positive angle turns the object counter-clockwise seen "
+                       r"from above"):
+        load_scene(bundle_copy)
+
+
 def test_unknown_section_and_missing_section(bundle_copy):
     text = (bundle_copy / "scene.toml").read_text()
     (bundle_copy / "scene.toml").write_text(text + "\n[lighting]\nx = 1\n")

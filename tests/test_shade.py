@@ -16,6 +16,27 @@ def test_rotation_is_about_world_x_then_y_then_z():
     np.testing.assert_allclose(rotation_matrix([0, 0, 0]), np.eye(3))
 
 
+def test_the_placement_conventions_the_readme_states():
+    """README's [[objects]] row: the mesh's own origin goes to ``position``; a positive z angle turns the
+    object counter-clockwise seen from above (east toward north); x, then y, then z about the world axes."""
+    from pathlib import Path
+
+    off_origin = Mesh(np.array([[5, 0, 0], [6, 0, 0], [5, 1, 0]], float), np.array([[0, 1, 2]]))
+    placed = place_objects([_Obj(off_origin, position=[100, 200, 3])])
+    np.testing.assert_allclose(placed.mesh.vertices[0], [105, 200, 3])    # not its centre or base: its origin
+    east, north = np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+    for angle in (10.0, 90.0):                                   # counter-clockwise from above: +x toward +y
+        turned = rotation_matrix([0, 0, angle]) @ east
+        assert np.cross(east, turned)[2] > 0 and turned @ north > 0
+    row = next(line for line in (Path(__file__).resolve().parents[1] / "README.md").read_text().splitlines()
+               if line.startswith("| `[[objects]]`"))
+    for said in ("`R·(scale·v) + position`", "the mesh's own origin", "x first, then y, then z",
+                 "a positive z angle turns the object counter-clockwise seen from above, from east toward north",
+                 "`[0, 0, 90]` turns the mesh's +x from east to north"):
+        assert said in row
+    np.testing.assert_allclose(rotation_matrix([0, 0, 90]) @ east, north, atol=1e-12)
+
+
 class _Obj:
     def __init__(self, mesh, **kw):
         self.mesh = mesh

@@ -313,8 +313,11 @@ def render(found: Found, objects: list[str]) -> str:
         lines.append("")
     for obj in objects:
         lines += ["# [[objects]]                              # a virtual object: TODO place it (then uncomment)",
-                  f'# mesh = "{obj}"', "# position = [0.0, 0.0, 0.0]", "# rotation_deg = [0.0, 0.0, 0.0]",
-                  "# scale = 1.0", ""]
+                  f'# mesh = "{obj}"',
+                  "# position = [0.0, 0.0, 0.0]               # where the mesh's own origin goes, ENU metres",
+                  "# rotation_deg = [0.0, 0.0, 0.0]           # degrees about world x, then y, then z; a positive z "
+                  "angle turns it counter-clockwise seen from above",
+                  "# scale = 1.0                              # about the mesh's origin", ""]
     return "\n".join(lines)
 
 

@@ -143,6 +143,19 @@ MIN_ROUGHNESS = 0.05   # glTF roughness; below it a reflection is sharper than t
 
 @dataclass
 class SceneObject:
+    """An ``[[objects]]`` table: a mesh vertex ``v`` goes to ``R @ (scale * v) + position`` (``place_objects``).
+
+    Attributes
+    ----------
+    position : (3,) float64
+        Where the mesh's own origin goes, world ENU metres (not its centre or base).
+    rotation_deg : (3,) float64
+        Degrees about the world x, then y, then z axis (extrinsic, ``R = Rz @ Ry @ Rx``), right-handed:
+        a positive z angle turns the object counter-clockwise seen from above, from east toward north.
+    scale : float
+        About the mesh's origin.
+    """
+
     mesh_path: Path
     mesh: Mesh
     position: NDArray[np.float64]
@@ -445,6 +458,11 @@ def _objects(items: Any, f: Path, root: Path) -> list[SceneObject]:
         reject_unknown(t, SECTIONS["objects"], f, sec)
         path, mesh = _mesh(root, _need(t, "mesh", f, sec), f, f"{sec}.mesh")
         position = expect_vector(t.get("position", [0.0, 0.0, 0.0]), f, f"{sec}.position")
+        if isinstance(t.get("rotation_deg"), (int, float)) and not isinstance(t["rotation_deg"], bool):
+            turn = t["rotation_deg"]         # one angle: the likely meaning is a turn about the vertical
+            raise InputError(f, f"{sec}.rotation_deg", f"expected [x, y, z], degrees about the world x, then y, then "
+                             f"z axis, got {turn!r}: a turn about the vertical is [0, 0, {turn!r}] (a positive angle "
+                             "turns the object counter-clockwise seen from above, from east toward north)")
         rotation = expect_vector(t.get("rotation_deg", [0.0, 0.0, 0.0]), f, f"{sec}.rotation_deg")
         scale = float(expect_number(t.get("scale", 1.0), f, f"{sec}.scale", positive=True))
         albedo = None
