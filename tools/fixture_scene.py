@@ -76,6 +76,26 @@ def courtyard() -> list[Part]:
     return parts
 
 
+def plaza() -> list[Part]:
+    """Another site than the courtyard (for fixtures the code was not developed on): a long hall, a tower,
+    a kiosk in the open, a low bench wall, two columns and two windows, on the same 200 m ground."""
+    parts = [quad("ground", np.array([-100.0, -100.0, 0.0]), np.array([200.0, 0, 0]),
+                  np.array([0, 200.0, 0]), uv_scale_m=3.0, material="paving", subdiv=16)]
+    parts += box("hall", [-12.0, 8.0, 0.0], [6.0, 16.0, 0.0 + 9.0], wall="brick", roof="roof", uv_scale_m=2.5)
+    parts += box("tower", [8.0, 2.0, 0.0], [12.0, 6.0, 14.0], wall="plaster", roof="roof")
+    parts += box("kiosk", [-4.0, -1.0, 0.0], [-1.5, 1.5, 3.0], wall="concrete", roof="roof", uv_scale_m=1.5)
+    parts += box("bench", [-10.0, -4.0, 0.0], [-9.6, 2.0, 1.2], wall="concrete", roof="concrete", uv_scale_m=1.0)
+    parts += box("column_w", [2.75, -2.25, 0.0], [3.25, -1.75, 4.0], wall="concrete", roof="concrete",
+                 uv_scale_m=1.0)
+    parts += box("column_e", [5.75, -2.25, 0.0], [6.25, -1.75, 4.0], wall="concrete", roof="concrete",
+                 uv_scale_m=1.0)
+    parts.append(quad("window_hall", np.array([-6.0, 7.98, 2.0]), np.array([3.0, 0, 0]),
+                      np.array([0, 0, 2.5]), uv_scale_m=1.0, material="window", diffuse=False))
+    parts.append(quad("window_tower", np.array([7.98, 5.0, 4.0]), np.array([0, -2.0, 0]),
+                      np.array([0, 0, 3.0]), uv_scale_m=1.0, material="window", diffuse=False))
+    return parts
+
+
 def _periodic_noise(n: int, scale_px: float, rng: np.random.Generator) -> np.ndarray:
     """Tileable smooth noise, zero mean, unit std, (n, n)."""
     f = np.fft.fftfreq(n)

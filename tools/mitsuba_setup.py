@@ -109,12 +109,16 @@ def write_ply_uv(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.nda
     path.write_bytes(("\n".join(header) + "\n").encode() + vdata + fdata)
 
 
+SEED_OFFSET = 0   # render_fixture.py --seed: another sampler draw for every render of a fixture
+
+
 def render(mi, scene_dict: dict, spp_total: int, spp_pass: int = 32) -> np.ndarray:
-    """Render in passes of ``spp_pass`` (bounded memory) and average; (H, W, C) float32."""
+    """Render in passes of ``spp_pass`` (bounded memory) and average; (H, W, C) float32. The passes'
+    seeds start at :data:`SEED_OFFSET`."""
     passes = max(1, int(np.ceil(spp_total / spp_pass)))
     acc = None
     scene = mi.load_dict(scene_dict)
     for k in range(passes):
-        img = np.asarray(mi.render(scene, spp=spp_pass, seed=k * 7919 + 1), dtype=np.float64)
+        img = np.asarray(mi.render(scene, spp=spp_pass, seed=k * 7919 + 1 + SEED_OFFSET), dtype=np.float64)
         acc = img if acc is None else acc + img
     return (acc / passes).astype(np.float32)

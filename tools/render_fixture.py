@@ -48,6 +48,30 @@ SKY_HEIGHT = 256
 STATUE = {"position": [3.0, 10.0, 0.0], "rotation_deg": [0.0, 0.0, 20.0], "scale": 1.0,
           "albedo": [0.72, 0.70, 0.66]}   # the virtual object: in the bundle, rendered only into the composites
 
+# a second site (``--layout plaza``): its own buildings, camera, capture point, statue and car lane
+LAYOUTS = {
+    "courtyard": {"parts": "courtyard", "camera": dict(CAMERA), "envmap_position": ENVMAP_POSITION.tolist(),
+                  "statue": dict(STATUE), "car_y": 7.5},
+    "plaza": {"parts": "plaza",
+              "camera": {"width": 320, "height": 240, "fov_deg": 56.0, "position": [15.0, -15.0, 5.5],
+                         "look_at": [-1.0, 5.0, 1.0], "up": [0.0, 0.0, 1.0]},
+              "envmap_position": [0.5, -4.5, 1.6],
+              "statue": {"position": [4.5, -5.0, 0.0], "rotation_deg": [0.0, 0.0, -35.0], "scale": 1.0,
+                         "albedo": [0.62, 0.66, 0.70]},
+              "car_y": -9.0},
+}
+CAR_Y = 7.5
+
+
+def use_layout(name: str) -> list:
+    """Set the module's camera, capture point, statue and car lane to layout ``name``; its parts."""
+    global CAMERA, ENVMAP_POSITION, STATUE, CAR_Y
+    layout = LAYOUTS[name]
+    CAMERA, STATUE = dict(layout["camera"]), dict(layout["statue"])
+    ENVMAP_POSITION, CAR_Y = np.array(layout["envmap_position"], float), float(layout["car_y"])
+    return getattr(fixture_scene, layout["parts"])()
+
+
 CAR_SIZE = np.array([4.4, 1.8, 1.45])          # a car-sized box, in neither the geometry nor the panorama
 CAR_ALBEDO = [0.55, 0.07, 0.05]
 AOV = {"type": "aov", "aovs": "alb:albedo"}    # the true albedo, Mitsuba's albedo AOV
@@ -212,7 +236,7 @@ def default_frames(n: int) -> list[FrameSpec]:
             elif 13 <= i <= 17:
                 fs.sun_scale, fs.sky_scale = 0.25, 0.9
             if 22 <= i <= 29:
-                fs.car = (-1.0 + 2.0 * (i - 22), 7.5)
+                fs.car = (-1.0 + 2.0 * (i - 22), CAR_Y)
         frames.append(fs)
     return frames
 
@@ -225,6 +249,10 @@ def main(argv=None) -> int:
     ap.add_argument("--frame-spp", type=int, default=256)
     ap.add_argument("--frames", type=int, default=36)
     ap.add_argument("--variant", default=None)
+    ap.add_argument("--layout", choices=sorted(LAYOUTS), default="courtyard",
+                    help="the site: the courtyard, or another one the code was not developed on")
+    ap.add_argument("--texture-seed", type=int, default=7, help="the albedo textures' draw")
+    ap.add_argument("--seed", type=int, default=0, help="the sampler's draw (every render's seeds offset by it)")
     ap.add_argument("--no-composites", action="store_true",
                     help="skip the truth composites (each frame again with the statue in place)")
     args = ap.parse_args(argv)
@@ -237,8 +265,9 @@ def main(argv=None) -> int:
     (out / "truth").mkdir()
     work = out / ".mitsuba"
     work.mkdir()
-    parts = fixture_scene.courtyard()
-    tex = fixture_scene.textures()
+    parts = use_layout(args.layout)
+    mitsuba_setup.SEED_OFFSET = 104729 * args.seed
+    tex = fixture_scene.textures(args.texture_seed)
     sky = fixture_scene.Sky()
     lat, lon, elev = SITE["latitude"], SITE["longitude"], SITE["elevation_m"]
 
