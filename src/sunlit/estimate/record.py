@@ -38,7 +38,9 @@ STATUS_ADVICE = {
     "poor-fit": "the light model explains this frame poorly (its fit leaves a relative residual above "
                 "[estimation] poor_fit, or keeps under a quarter of its samples): the shadows it casts may not "
                 "fall where the frame's do; check the "
-                "frame times (and their UTC offset), [site] latitude/longitude, the camera pose and the geometry",
+                "frame times (and their UTC offset), [site] latitude/longitude, the camera pose, the geometry, and "
+                "the panorama the albedo was measured from ([envmap] image, heading_deg and position: prepare.json's "
+                "panorama_check and sun_measurement)",
 }
 
 _COLUMN = {"column": True}

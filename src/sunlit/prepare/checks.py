@@ -8,11 +8,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..capture_sun import SunMeasurement, capture_warnings
+from ..conventions import equirect_solid_angle
 from ..scene import Scene
 from ..validate import InputError
 
 MIN_CAMERA_SEEN = 0.5  # share of the camera's surface the panorama should see (else its albedo is a guess)
 MIN_SKY_SHARE = 0.01   # share of the panorama's pixels that must see sky (else nothing measures its light)
+MAX_SUN_SPREAD = 1.0   # a sun measured with a larger spread over its regions or pairs measured nothing ...
+ZERO_SUN_SHARE = 0.1   # ... unless it is a zero: under this share of the sky's irradiance (an overcast capture)
 
 
 def require_sky(scene: Scene, sky: NDArray[np.bool_]) -> None:
@@ -29,6 +32,35 @@ def require_measured(scene: Scene, measured: NDArray[np.bool_]) -> None:
     if not measured.any():
         raise InputError(scene.file, "envmap.diffuse_mask", "the panorama sees no usable diffuse, unclipped "
                          "surface: nothing measures the albedo (check [envmap] diffuse_mask and position)")
+
+
+def seen_sky_irradiance(radiance: NDArray, sky: NDArray[np.bool_]) -> float:
+    """The irradiance on a horizontal plane from the sky pixels of an (H, 2H) panorama, mean over channels
+    (the sky the panorama sees: hidden sky adds nothing)."""
+    h = radiance.shape[0]
+    weight = equirect_solid_angle(h) * np.clip(np.cos(np.pi * (np.arange(h) + 0.5) / h), 0.0, None)
+    return float(np.einsum("r,rc,rck->", weight, sky.astype(np.float64), radiance) / radiance.shape[-1])
+
+
+def require_sun_measured(scene: Scene, sun: SunMeasurement, sky_irradiance: float) -> None:
+    """Raise when the sun's strength was measured with a spread over :data:`MAX_SUN_SPREAD` and is not a
+    zero (under :data:`ZERO_SUN_SHARE` of ``sky_irradiance``, :func:`seen_sky_irradiance`): the capture's
+    shadows are not where the model casts them, so the value is no measurement. The heading is named
+    first when it was left at its default (north), the capture time otherwise."""
+    if sun.method not in ("regions", "pairs") or float(np.max(sun.spread)) <= MAX_SUN_SPREAD:
+        return
+    if float(np.mean(sun.irradiance)) < ZERO_SUN_SHARE * sky_irradiance:
+        return
+    raw = scene.raw["envmap"]
+    unset = "heading_deg" not in raw
+    key = "envmap.heading_deg" if unset else "envmap.captured_at"
+    first = ("[envmap] heading_deg was left unset, so the panorama's centre column is taken to look north: "
+             'give its azimuth, or "auto"; then ' if unset else "")
+    raise InputError(scene.file, key, f"the sun's strength at capture was measured with a spread of "
+                     f"{float(np.max(sun.spread)):.0%} over its {sun.method} (value "
+                     f"{np.round(sun.irradiance, 3).tolist()}): the panorama's shadows do not fall where the model "
+                     f"casts them at the capture time. {first}check [envmap] captured_at (and its UTC offset), "
+                     "heading_deg, [site] latitude/longitude; or give [envmap] sun_irradiance")
 
 
 def scale_warnings(scene: Scene, *, smallest_m: float = 2.0, largest_m: float = 50_000.0) -> list[str]:

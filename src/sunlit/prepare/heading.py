@@ -14,6 +14,11 @@
 
 The uncertainty is half the span of headings whose score is within 1 % of the
 peak's lead over the scan's median (at least a tenth of a degree).
+
+When the panorama's skyline fixes its heading (:mod:`.panorama_check`), the
+scan starts from there instead of from the sky, and where the shadows give no
+contrast (an overcast capture, a sun hidden from every surface) the skyline's
+heading is the answer; with neither, the heading is not found.
 """
 
 from __future__ import annotations
@@ -38,6 +43,8 @@ FINE_STEP_DEG = 0.1
 TILE_ROWS = 16              # tiles of H/16 pixels, as the sun measurement's regions
 MIN_CLASS_PIXELS = 4        # a tile counts when it holds this many predicted-lit and -shadowed pixels
 PEAK_SHARE = 0.01           # the uncertainty: headings within 1 % of the peak's lead over the median
+MIN_CONTRAST = 0.1          # a shadow scan whose peak steps less than this (log luminance) found nothing
+SKYLINE_SPAN_DEG = 4.0      # the scan round the skyline's heading
 
 
 class HeadingNotFound(ValueError):
@@ -57,16 +64,19 @@ class Heading:
         The sky's start (None when the panorama shows too little sky).
     contrast : float
         The peak's score: the median log-luminance step from shadowed to lit inside tiles.
+    found_by : str
+        ``"shadows"`` (the scan) or ``"skyline"`` (the shadows gave no contrast).
     """
 
     heading_deg: float
     uncertainty_deg: float
     start_deg: float | None
     contrast: float
+    found_by: str = "shadows"
 
     def record(self) -> dict[str, Any]:
         return {"heading_deg": self.heading_deg, "heading_uncertainty_deg": self.uncertainty_deg,
-                "start_deg": self.start_deg, "contrast": self.contrast}
+                "start_deg": self.start_deg, "contrast": self.contrast, "found_by": self.found_by}
 
 
 def sky_start(envmap: Envmap, caster: RayCaster, sun_dir: NDArray) -> float | None:
@@ -118,21 +128,38 @@ def _tiled_log_luminance(envmap: Envmap) -> tuple[NDArray, NDArray]:
     return log_lum, (rows // size) * (w // size + 1) + cols // size
 
 
-def find_heading(envmap: Envmap, caster: RayCaster, sun_dir: NDArray) -> Heading:
-    """The panorama's heading (see the module's text). ``sun_dir``: the solar model's at capture."""
-    start = sky_start(envmap, caster, sun_dir)
+def find_heading(envmap: Envmap, caster: RayCaster, sun_dir: NDArray, *,
+                 skyline: tuple[float, float] | None = None) -> Heading:
+    """The panorama's heading (see the module's text). ``sun_dir``: the solar model's at capture;
+    ``skyline``: the heading the panorama's skyline fits best and its uncertainty, degrees, when it
+    fixes one.
+
+    Raises
+    ------
+    HeadingNotFound
+        Neither the shadows nor the skyline fix the heading.
+    """
+    start = skyline[0] if skyline is not None else sky_start(envmap, caster, sun_dir)
+    span = SKYLINE_SPAN_DEG if skyline is not None else COARSE_SPAN_DEG
     if start is None:
         coarse = np.arange(-180.0, 180.0, COARSE_STEP_DEG)
     else:
-        coarse = start + np.arange(-COARSE_SPAN_DEG, COARSE_SPAN_DEG + 1e-9, COARSE_STEP_DEG)
+        coarse = start + np.arange(-span, span + 1e-9, COARSE_STEP_DEG)
     shared = _tiled_log_luminance(envmap)
     scores = np.array([shadow_contrast(envmap, caster, sun_dir, h, shared) for h in coarse])
     best = float(coarse[int(np.argmax(scores))])
     fine = best + np.arange(-1.5 * COARSE_STEP_DEG, 1.5 * COARSE_STEP_DEG + 1e-9, FINE_STEP_DEG)
     fine_scores = np.array([shadow_contrast(envmap, caster, sun_dir, h, shared) for h in fine])
     k = int(np.argmax(fine_scores))
-    if not np.isfinite(fine_scores[k]):
-        raise HeadingNotFound("the panorama shows no surface with both sun and shadow on it at any heading")
+    if not np.isfinite(fine_scores[k]) or fine_scores[k] < MIN_CONTRAST:
+        if skyline is not None:
+            contrast = float(fine_scores[k]) if np.isfinite(fine_scores[k]) else 0.0
+            heading = float((skyline[0] + 180.0) % 360.0 - 180.0)
+            return Heading(heading, skyline[1], start, contrast, "skyline")
+        seen = f"a step of {fine_scores[k]:.3f}" if np.isfinite(fine_scores[k]) else "no surface"
+        raise HeadingNotFound(f"the panorama shows {seen} between the surfaces the model puts in sun and in "
+                              f"shadow at its best heading (a clear capture shows {MIN_CONTRAST} or more), "
+                              "and its skyline fixes no heading either")
     peak, floor = float(fine_scores[k]), float(np.median(scores[np.isfinite(scores)]))
     near = fine[fine_scores >= peak - PEAK_SHARE * (peak - floor)]
     uncertainty = max(FINE_STEP_DEG, 0.5 * float(near.max() - near.min()))

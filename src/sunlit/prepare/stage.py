@@ -21,7 +21,8 @@ from .cache import cache_is_current, cache_key, default_cache_dir, load_prepared
 from .camera_pose import camera_of, refine_camera
 from .capture import CaptureSky, capture_sky, sun_at_capture
 from .heading import HeadingNotFound, find_heading
-from .checks import prepare_warnings
+from .checks import prepare_warnings, require_sun_measured, seen_sky_irradiance
+from .panorama_check import GOOD_LEAD, check_panorama
 from .maps import camera_maps, panorama_maps
 from .prepared import Prepared
 from .transport import hemisphere_rays, surface_nodes
@@ -40,12 +41,16 @@ def run_prepare(scene: Scene, *, caster: RayCaster | None = None, steps: Steps |
     if caster is None:
         with steps.step("ray-casting scene"):
             caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
+    with steps.step("panorama against the model"):
+        panorama = check_panorama(scene, caster)
     if envmap.heading_auto:
         with steps.step("panorama heading"):
             sun_dir = sun_direction([envmap.captured_at], scene.site.latitude, scene.site.longitude,
                                     scene.site.elevation_m)[0]
+            skyline = ((panorama["skyline_heading_deg"], panorama["skyline_heading_uncertainty_deg"])
+                       if panorama["skyline_lead"] >= GOOD_LEAD else None)
             try:
-                found = find_heading(envmap, caster, sun_dir)
+                found = find_heading(envmap, caster, sun_dir, skyline=skyline)
             except HeadingNotFound as exc:
                 raise InputError(scene.file, "envmap.heading_deg", f'"auto": {exc}; give the heading in degrees '
                                  "(the azimuth of the panorama's centre column)") from None
@@ -75,9 +80,11 @@ def run_prepare(scene: Scene, *, caster: RayCaster | None = None, steps: Steps |
     env_maps = panorama_maps(env, env_node, sun, albedo, transfers["envmap"])
     with steps.step("camera maps"):
         cam_maps = camera_maps(caster, envmap, camera, env, cam, cam_node, sun, transfers["camera"], capture, albedo)
+    require_sun_measured(scene, albedo.sun, seen_sky_irradiance(capture.radiance, ~env.surface))
     warnings = prepare_warnings(scene, ~env.surface, sun.direction, albedo.sun, cam_maps.from_panorama, pose)
     info = _info(nodes, capture, albedo.sun, warnings, cam_maps.from_panorama, caster, transfers, pose)
     info["heading"] = heading
+    info["panorama_check"] = panorama
     return Prepared(env_maps, cam_maps.maps, nodes, albedo.nodes, capture.node_measured, sun.nodes.astype(np.float32),
                     transfers, capture.sky_bins, capture.sky_bins_seen, sun.direction, albedo.sun.irradiance,
                     albedo.sun.method, info, camera_rotation=camera.rotation, sun_pixels=_sun_pixels(albedo.sun))
