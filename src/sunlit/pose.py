@@ -473,13 +473,17 @@ def refine_pose(frames: list[tuple[NDArray, NDArray]], caster: RayCaster, camera
              for sigma, _ in LEVELS}
     sets = {sigma: [(static, s)] + [(e, [f]) for e, f in zip(shadows, s)] for sigma, s in steps.items()}
     turned = _register(camera, sets, np.eye(3) * ROTATION_ONLY, len(static), shadows)
+    position_refined = False
     if position_prior_m > 0:
         moved = _register(camera, sets, np.eye(3) / position_prior_m ** 2, len(static), shadows)
         # the position moves only where the frames need it: a rotation explains a survey's error at a
         # distance, and edge offsets that share a bias (texture beside an edge, JPEG) pull a free position
         if moved[1].residual_px < (1.0 - POSITION_GAIN) * turned[1].residual_px:
-            turned = moved
+            turned, position_refined = moved, True
     params, fit = turned
+    if not position_refined:
+        params[3:] = 0.0
+        fit.covariance[3:, :] = fit.covariance[:, 3:] = 0.0
     lift = edge_lift(_moved(camera, params), static, steps[LEVELS[-1][0]], LEVELS[-1][1])
     if lift < MIN_EDGE_LIFT:
         raise PoseNotFound(f"the frames show no more of a step at the model's edges than beside them (the "
