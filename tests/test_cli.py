@@ -81,10 +81,12 @@ def test_prepare_cli_writes_the_outputs_and_reuses_its_cache(bundle_copy, tmp_pa
 
 FOUND = {"heading": {"heading_deg": 37.21, "heading_uncertainty_deg": 0.3, "start_deg": None, "contrast": 1.031,
                      "source": "auto"},
-         "pose_correction": {"angle_deg": 0.4213, "shift_px": [1.31, -0.42], "roll_deg": 0.0209,
-                             "correlation": 0.712, "applied": True}}
+         "pose_correction": {"angle_deg": 0.4213, "shift_m": [0.0, 0.0, 0.0], "shift_px": [1.31, -0.42],
+                             "roll_deg": 0.0209, "residual_px": 0.214, "edge_points": 412, "frames": 8,
+                             "applied": True}}
 FOUND_LINES = ["heading: 37.2 deg +- 0.3 (found from the capture's shadows, contrast 1.03)",
-               "camera pose: turned by 0.42 deg (shift 1.3, -0.4 px, roll 0.02 deg), correlation 0.71"]
+               "camera pose: turned by 0.42 deg (shift 1.3, -0.4 px, roll 0.02 deg), residual 0.214 px, "
+               "412 edge points, 8 frames"]
 
 
 def test_prepare_prints_the_heading_and_pose_it_found(courtyard, tmp_path, capsys, monkeypatch):

@@ -64,13 +64,20 @@ def test_found_lines_say_the_heading_and_pose_prepare_found():
 
 
 def test_found_lines_read_the_records_defensively():
-    """A record's keys may grow (residuals, uncertainties) or be fewer (an older cache, no sky for a start)."""
+    """A record's keys may grow (the edge registration's residual, uncertainty, position move) or be
+    fewer (an older cache, no sky for a start)."""
     from sunlit.report import found_lines
 
-    grown = dict(POSE, residual_px=0.314, uncertainty_deg=[0.01, 0.02])
-    assert found_lines({"pose_correction": grown}) == [
-        "camera pose: turned by 0.42 deg (shift 1.3, -0.4 px, roll 0.02 deg, residual 0.314 px, "
-        "uncertainty 0.01, 0.02 deg), correlation 0.71"]
+    edges = dict(POSE, shift_m=[0.05, -0.1, 0.0], residual_px=0.214, edge_points=412, uncertainty_deg=0.0123,
+                 uncertainty_m=[0.021, 0.034, 0.011], uncertainty_px=0.11, frames=8, edge_lift=1.6)
+    del edges["correlation"]
+    assert found_lines({"pose_correction": edges}) == [
+        "camera pose: turned by 0.42 deg, moved 0.11 m (shift 1.3, -0.4 px, roll 0.02 deg), residual 0.214 px, "
+        "uncertainty 0.0123 deg / 0.021, 0.034, 0.011 m / 0.11 px, 412 edge points, 8 frames"]
+    rotation_only = dict(edges, shift_m=[0.0, 0.0, 0.0], uncertainty_m=[0.0, 0.0, 0.0])
+    assert found_lines({"pose_correction": rotation_only}) == [      # the position kept: no move, no spread
+        "camera pose: turned by 0.42 deg (shift 1.3, -0.4 px, roll 0.02 deg), residual 0.214 px, "
+        "uncertainty 0.0123 deg / 0.11 px, 412 edge points, 8 frames"]
     assert found_lines({"heading": {"heading_deg": -7.0, "start_deg": None, "source": "auto"},
                         "pose_correction": {"angle_deg": 0.5}}) == [
         "heading: -7.0 deg (found from the capture's shadows)", "camera pose: turned by 0.50 deg"]
@@ -82,14 +89,17 @@ def test_found_lines_read_the_records_defensively():
 def test_a_pose_left_uncorrected_says_so_and_its_warning_once():
     from sunlit.report import found_lines
 
-    warning = "[camera] refine_pose: the first frame aligns with the model only 4.2 deg away"
-    kept = {"angle_deg": 4.2, "correlation": 0.5, "applied": False, "warning": warning}
+    warning = "[camera] refine_pose: the frames align with the model only 4.2 deg away"
+    kept = {"angle_deg": 4.2, "residual_px": 0.5, "applied": False, "warning": warning}
     assert found_lines({"pose_correction": kept}) == [
-        f"camera pose: not corrected, the surveyed pose kept (the frame aligned 4.20 deg away, correlation 0.50): "
+        f"camera pose: not corrected, the surveyed pose kept (the frames aligned 4.20 deg away, residual 0.5 px): "
         f"{warning}"]
     assert found_lines({"pose_correction": kept, "warnings": [warning]}) == [   # printed as a warning already
-        "camera pose: not corrected, the surveyed pose kept (the frame aligned 4.20 deg away, correlation 0.50); "
+        "camera pose: not corrected, the surveyed pose kept (the frames aligned 4.20 deg away, residual 0.5 px); "
         "the warning says why"]
+    not_found = {"applied": False, "frames": 8, "warning": warning}
+    assert found_lines({"pose_correction": not_found, "warnings": [warning]}) == [
+        "camera pose: not corrected, the surveyed pose kept; the warning says why"]
 
 
 REPO = Path(__file__).resolve().parents[1]

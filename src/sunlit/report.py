@@ -209,20 +209,30 @@ def _heading_line(heading: dict[str, Any]) -> str:
 
 
 def _pose_line(pose: dict[str, Any], warnings: list[str]) -> str:
+    angle, moved = pose.get("angle_deg"), pose.get("shift_m")
     detail = []
     if pose.get("shift_px") is not None:
         detail.append("shift " + ", ".join(f"{x:.1f}" for x in pose["shift_px"]) + " px")
     if pose.get("roll_deg") is not None:
         detail.append(f"roll {pose['roll_deg']:.2f} deg")
-    detail += [_quantity(k, v) for k, v in pose.items() if k.startswith("residual") or "uncertainty" in k]
-    detail_text = f" ({', '.join(detail)})" if detail else ""
-    correlation = f", correlation {pose['correlation']:.2f}" if pose.get("correlation") is not None else ""
-    angle = pose.get("angle_deg")
+    how = [_quantity(k, v) for k, v in pose.items() if k.startswith("residual")]
+    spread = [f"{_numbers(v)} {k.rpartition('_')[2]}" for k, v in pose.items()     # all 0: not estimated
+              if k.startswith("uncertainty_") and np.any(np.asarray(v, dtype=float) != 0)]
+    if spread:
+        how.append("uncertainty " + " / ".join(spread))
+    how += [f"{pose[k]} {what}" for k, what in (("edge_points", "edge points"), ("frames", "frames"))
+            if pose.get(k) is not None]
+    if pose.get("correlation") is not None:           # the record of an older refine_pose
+        how.append(f"correlation {pose['correlation']:.2f}")
+    how_text = f", {', '.join(how)}" if how else ""
     if pose.get("applied", angle is not None):
-        return f"camera pose: turned by {angle:.2f} deg{detail_text}{correlation}"
+        turned = f"turned by {angle:.2f} deg" if angle is not None else "corrected"
+        if moved is not None and any(moved):
+            turned += f", moved {float(np.linalg.norm(moved)):.2f} m"
+        return f"camera pose: {turned}" + (f" ({', '.join(detail)})" if detail else "") + how_text
     line = "camera pose: not corrected, the surveyed pose kept"
     if angle is not None:
-        line += f" (the frame aligned {angle:.2f} deg away{correlation})"
+        line += f" (the frames aligned {angle:.2f} deg away{how_text})"
     warning = pose.get("warning")
     if warning and warning not in warnings:        # prepare's warnings are printed on their own
         line += f": {warning}"
@@ -242,7 +252,7 @@ def _numbers(value: Any) -> str:
         return ", ".join(f"{k} {_numbers(v)}" for k, v in value.items())
     if isinstance(value, (list, tuple)):
         return ", ".join(_numbers(v) for v in value)
-    return f"{value:.3g}" if isinstance(value, (int, float)) and not isinstance(value, bool) else str(value)
+    return f"{value:.3g}" if isinstance(value, float) else str(value)
 
 
 def estimates_figure(rows: list[dict], *, title: str = "", truth: list[dict] | None = None,
