@@ -34,6 +34,7 @@ from ..conventions import equirect_directions
 from ..geometry import RayCaster
 from ..scene import Scene
 from ..validate import InputError
+from .checks import require_sky
 from .views import view_hits
 
 FLIPS = {"mirrored left-right": (slice(None), slice(None, None, -1)),
@@ -141,6 +142,7 @@ def check_panorama(scene: Scene, caster: RayCaster) -> dict[str, Any]:
     height = radiance.shape[0]
     steps = image_steps(radiance)
     sky = model_skyline(caster, env.position, height)
+    require_sky(scene, sky)          # a capture point inside the geometry has no skyline to check
     given = skyline_fit(steps, sky)
     record: dict[str, Any] = {"skyline_score": given.best, "skyline_lead": given.lead,
                               "skyline_heading_deg": given.best_deg,
