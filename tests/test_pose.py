@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from sunlit.conventions import camera_rays, look_at_rotation, project
 from sunlit.geometry import RayCaster, cast_view
-from sunlit.pose import PoseCorrection, PoseNotFound, model_image, refine_pose, shadow_edges, static_edges
+from sunlit.pose import PoseCorrection, PoseNotFound, model_view, refine_pose, shadow_edges, static_edges
 from sunlit.prepare.camera_pose import pose_frames
 from sunlit.scene import load_scene
 
@@ -109,7 +109,8 @@ def test_the_model_s_edge_points_project_onto_its_own_edges(site, rng):
     scene = load_scene(SITES[site])
     caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
     cam = scene.camera.camera
-    edges = static_edges(caster, cam, rng)
+    view = model_view(caster, cam)
+    edges = static_edges(caster, cam, view, rng)
     assert len(edges) > 500
     np.testing.assert_allclose(np.linalg.norm(edges.normals, axis=1), 1.0, atol=1e-6)
     u, v, depth = project(cam, edges.points)
@@ -118,16 +119,5 @@ def test_the_model_s_edge_points_project_onto_its_own_edges(site, rng):
     # centre crossing (the edge lies between two pixel centres, so |frac - 0.5| <= 0.5 on that axis)
     assert np.all((u >= 0) & (u <= cam.width) & (v >= 0) & (v <= cam.height))
     sun = np.array([0.3, -0.6, 0.74]) / np.linalg.norm([0.3, -0.6, 0.74])
-    shadows = shadow_edges(caster, cam, sun, rng)
+    shadows = shadow_edges(caster, cam, view, sun, rng)
     assert len(shadows) > 50
-
-
-def test_model_image_is_bright_sky_over_shaded_faces(courtyard):
-    from sunlit.solar import sun_direction
-
-    scene = load_scene(courtyard)
-    cam = scene.camera.camera
-    sun = sun_direction([scene.frames.frames[0].time], scene.site.latitude, scene.site.longitude)[0]
-    img = model_image(RayCaster(scene.mesh.vertices, scene.mesh.faces), cam, sun)
-    assert img.shape == (cam.height, cam.width, 3) and img.dtype == np.float32
-    assert img.max() == pytest.approx(1.0) and 0 < img.min() < 0.2

@@ -36,7 +36,7 @@ Drummond, T., Cipolla, R. (2002). Real-time visual tracking of complex structure
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -47,7 +47,6 @@ from .conventions import Camera, camera_rays, pixel_rays, project, vector_to_azi
 from .geometry import RayCaster, cast_view, sun_visibility
 from .tolerances import tol
 
-SKY_SHADE = 3.0                 # the model image's sky, against surfaces shaded 0.2 .. 1.2
 DEPTH_STEP = 0.05               # neighbours whose depths differ by this share stand on two surfaces
 CREASE_COS = np.cos(np.radians(25.0))   # neighbours whose normals turn by more lie on two faces
 BISECTIONS = 5                  # an edge found to 1/32 px between its two pixels
@@ -119,8 +118,7 @@ class PoseCorrection:
     uncertainty_m: NDArray[np.float64]
     uncertainty_px: float
     frames: int
-    edge_lift: float = 0.0
-    covariance: NDArray[np.float64] = field(repr=False, default_factory=lambda: np.zeros((6, 6)))
+    edge_lift: float
 
     def record(self, distance_m: float) -> dict[str, Any]:
         """``prepare.json``'s ``pose_correction``; ``look_at`` at ``distance_m`` along the new axis."""
@@ -139,18 +137,6 @@ class PoseCorrection:
 
 class PoseNotFound(ValueError):
     """The frames do not constrain the pose (the message says why, with numbers)."""
-
-
-def model_image(caster: RayCaster, camera: Camera, sun_dir: NDArray) -> NDArray[np.float32]:
-    """What the model shows the camera: sky bright, faces shaded by their normal and the sun, (H, W, 3)
-    codes-like values in [0, 1] (no texture, no albedo)."""
-    pos, nrm, depth = cast_view(caster, camera.position, camera_rays(camera))
-    surface = np.isfinite(depth)
-    shade = np.full(surface.shape, SKY_SHADE, np.float32)
-    n = nrm[surface].astype(np.float64)
-    s = sun_visibility(caster, pos[surface], n, sun_dir)
-    shade[surface] = 0.2 + 0.25 * np.clip(n[:, 2], 0.0, 1.0) + s * np.clip(n @ sun_dir, 0.0, 1.0)
-    return np.repeat((shade / SKY_SHADE)[..., None], 3, axis=-1).astype(np.float32)
 
 
 # ---------------------------------------------------------------- the model's edges
@@ -229,19 +215,41 @@ def _bisect(caster: RayCaster, camera: Camera, a: tuple[NDArray, NDArray], b: tu
     return cast(lo)[0].astype(np.float64)
 
 
-def _view(caster: RayCaster, camera: Camera):
+@dataclass
+class ModelView:
+    """The model seen by the camera, what every edge set is found in.
+
+    Attributes
+    ----------
+    position : (H, W, 3) float32
+        Hit position, world ENU metres; NaN on sky.
+    normal : (H, W, 3) float64
+        Unit normal facing the camera; 0 on sky.
+    depth : (H, W) float32
+        Metres; inf on sky.
+    surface : (H, W) bool
+    """
+
+    position: NDArray[np.float32]
+    normal: NDArray[np.float64]
+    depth: NDArray[np.float32]
+    surface: NDArray[np.bool_]
+
+
+def model_view(caster: RayCaster, camera: Camera) -> ModelView:
+    """The camera's pixel rays cast into the model."""
     pos, nrm, depth = cast_view(caster, camera.position, camera_rays(camera))
     surface = np.isfinite(depth)
-    return pos, np.nan_to_num(nrm.astype(np.float64)), np.where(surface, depth, np.inf), surface
+    return ModelView(pos, np.nan_to_num(nrm.astype(np.float64)), np.where(surface, depth, np.inf), surface)
 
 
 def _draw(count: int, most: int, rng: np.random.Generator) -> NDArray[np.int64]:
     return np.arange(count) if count <= most else np.sort(rng.choice(count, most, replace=False))
 
 
-def static_edges(caster: RayCaster, camera: Camera, rng: np.random.Generator) -> Edges:
-    """The model's silhouettes, depth steps and creases seen by ``camera``."""
-    _, n, d, surface = _view(caster, camera)
+def static_edges(caster: RayCaster, camera: Camera, view: ModelView, rng: np.random.Generator) -> Edges:
+    """The model's silhouettes, depth steps and creases seen by ``camera`` (its :func:`model_view`)."""
+    n, d, surface = view.normal, view.depth, view.surface
 
     def edge(a: tuple, b: tuple) -> NDArray[np.bool_]:
         both = surface[a] & surface[b]
@@ -277,10 +285,12 @@ def static_edges(caster: RayCaster, camera: Camera, rng: np.random.Generator) ->
     return Edges(points[ok], normals[ok])
 
 
-def shadow_edges(caster: RayCaster, camera: Camera, sun_dir: NDArray, rng: np.random.Generator) -> Edges:
-    """The edges of the sun's shadows on the model seen by ``camera`` (``sun_dir``: unit, towards the sun),
-    where they cross one surface (a shadow along a crease or silhouette is a static edge already)."""
-    pos, n, d, surface = _view(caster, camera)
+def shadow_edges(caster: RayCaster, camera: Camera, view: ModelView, sun_dir: NDArray,
+                 rng: np.random.Generator) -> Edges:
+    """The edges of the sun's shadows on the model seen by ``camera`` (its :func:`model_view`; ``sun_dir``:
+    unit, towards the sun), where they cross one surface (a shadow along a crease or silhouette is a
+    static edge already)."""
+    pos, n, d, surface = view.position, view.normal, view.depth, view.surface
     lit = np.zeros(surface.shape, bool)
     lit[surface] = sun_visibility(caster, pos[surface].astype(np.float64), n[surface], sun_dir) > tol.sunlit
 
@@ -467,8 +477,9 @@ def refine_pose(frames: list[tuple[NDArray, NDArray]], caster: RayCaster, camera
     rng = np.random.default_rng(seed)
     reference = Stabilizer(frames[0][0])
     shifts = [np.zeros(2)] + [reference.register(codes).shift for codes, _ in frames[1:]]
-    static = static_edges(caster, camera, rng)
-    shadows = [shadow_edges(caster, camera, sun, rng) for _, sun in frames]
+    view = model_view(caster, camera)
+    static = static_edges(caster, camera, view, rng)
+    shadows = [shadow_edges(caster, camera, view, sun, rng) for _, sun in frames]
     steps = {sigma: [frame_steps(codes, sigma, shift) for (codes, _), shift in zip(frames, shifts)]
              for sigma, _ in LEVELS}
     sets = {sigma: [(static, s)] + [(e, [f]) for e, f in zip(shadows, s)] for sigma, s in steps.items()}
@@ -552,5 +563,4 @@ def _correction(camera: Camera, params: NDArray, fit: _Fit, n_frames: int, lift:
         roll_deg=float(rotvec[2]), residual_px=fit.residual_px, edge_points=fit.inliers,
         uncertainty_deg=float(np.degrees(np.sqrt(np.max(np.diag(fit.covariance)[:3])))),
         uncertainty_m=np.sqrt(np.diag(fit.covariance)[3:]),
-        uncertainty_px=float(np.sqrt(np.max(spread.sum(axis=1)))), frames=n_frames, edge_lift=lift,
-        covariance=fit.covariance)
+        uncertainty_px=float(np.sqrt(np.max(spread.sum(axis=1)))), frames=n_frames, edge_lift=lift)

@@ -59,9 +59,6 @@ class Tolerances:
     pure_fraction
         A panorama pixel's footprint counts as wholly lit when its lit fraction
         is within this of 1, and as wholly shadowed within this of 0.
-    ecc_convergence
-        The ECC alignment of ``refine_pose`` stops when its correlation
-        coefficient changes by less than this between iterations.
     min_footprint_m
         Floor of a pixel's footprint on its surface (metres) in the width of
         the denoising kernel, which divides by it.
@@ -103,7 +100,6 @@ class Tolerances:
     min_angle_rad: float = 1e-6
     lookup_weight: float = 1e-6
     pure_fraction: float = 1e-6
-    ecc_convergence: float = 1e-6
     min_footprint_m: float = 1e-6
     min_weight_sum: float = 1e-30
     min_norm: float = 1e-300

@@ -75,10 +75,10 @@ def camera_of(scene: Scene, prep: Prepared) -> Camera:
     """The camera the prepared maps were made with: the scene's, turned and moved by ``refine_pose``'s
     correction."""
     cam = scene.camera.camera
-    position = prep.info.get("pose_correction", {}).get("position") if prep.info else None
-    moved = position is not None and prep.info["pose_correction"].get("applied")
-    if (prep.camera_rotation is None or np.array_equal(prep.camera_rotation, cam.rotation)) and not moved:
-        return cam
+    pose = (prep.info or {}).get("pose_correction") or {}
     rotation = cam.rotation if prep.camera_rotation is None else np.asarray(prep.camera_rotation, dtype=np.float64)
-    return replace(cam, rotation=rotation,
-                   position=np.asarray(position, dtype=np.float64) if moved else cam.position)
+    position = (np.asarray(pose["position"], dtype=np.float64) if pose.get("applied") and "position" in pose
+                else cam.position)
+    if np.array_equal(rotation, cam.rotation) and np.array_equal(position, cam.position):
+        return cam
+    return replace(cam, rotation=rotation, position=position)

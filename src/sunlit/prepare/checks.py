@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..capture_sun import SunMeasurement, capture_warnings
-from ..conventions import equirect_solid_angle
+from ..conventions import equirect_angles, equirect_solid_angle
 from ..scene import Scene
 from ..validate import InputError
 
@@ -38,7 +38,8 @@ def seen_sky_irradiance(radiance: NDArray, sky: NDArray[np.bool_]) -> float:
     """The irradiance on a horizontal plane from the sky pixels of an (H, 2H) panorama, mean over channels
     (the sky the panorama sees: hidden sky adds nothing)."""
     h = radiance.shape[0]
-    weight = equirect_solid_angle(h) * np.clip(np.cos(np.pi * (np.arange(h) + 0.5) / h), 0.0, None)
+    theta, _ = equirect_angles(h)
+    weight = equirect_solid_angle(h) * np.clip(np.cos(theta), 0.0, None)
     return float(np.einsum("r,rc,rck->", weight, sky.astype(np.float64), radiance) / radiance.shape[-1])
 
 

@@ -138,7 +138,7 @@ def check_panorama(scene: Scene, caster: RayCaster) -> dict[str, Any]:
         heading than the stated one (``envmap.heading_deg``), or from elsewhere (``envmap.position``).
     """
     env = scene.envmap
-    radiance = _working(env.radiance)
+    radiance = _at_most(env.radiance, WORKING_HEIGHT)
     height = radiance.shape[0]
     steps = image_steps(radiance)
     sky = model_skyline(caster, env.position, height)
@@ -157,7 +157,7 @@ def check_panorama(scene: Scene, caster: RayCaster) -> dict[str, Any]:
                              f"({given.best:.2f}; 0.5 is no fit): export the panorama again as an "
                              "equirectangular image seen from inside, zenith at the top, east to the right of "
                              "north")
-    moved = _best_position(env.position, caster, radiance, given)
+    moved = _best_position(env.position, caster, radiance, steps, given)
     record["skyline_score_best_position"] = moved.best
     if moved.best > given.best + BETTER_BY and moved.lead >= GOOD_LEAD:
         raise InputError(scene.file, "envmap.position", f"the panorama's skyline fits the model better seen "
@@ -191,28 +191,27 @@ class _Moved:
     lead: float
 
 
-def _working(radiance: NDArray) -> NDArray[np.float32]:
-    """The panorama at :data:`WORKING_HEIGHT` rows at most (area-averaged)."""
+def _at_most(radiance: NDArray, rows: int) -> NDArray[np.float32]:
+    """The panorama at ``rows`` rows at most (area-averaged)."""
     import cv2
 
-    h = radiance.shape[0]
-    if h <= WORKING_HEIGHT:
-        return np.asarray(radiance, np.float32)
-    size = (2 * WORKING_HEIGHT, WORKING_HEIGHT)
-    return cv2.resize(np.asarray(radiance, np.float32), size, interpolation=cv2.INTER_AREA)
+    image = np.asarray(radiance, np.float32)
+    if image.shape[0] <= rows:
+        return image
+    return cv2.resize(image, (2 * rows, rows), interpolation=cv2.INTER_AREA)
 
 
-def _best_position(start: NDArray, caster: RayCaster, radiance: NDArray, given: SkylineFit) -> _Moved:
+def _best_position(start: NDArray, caster: RayCaster, radiance: NDArray, steps: tuple[NDArray, NDArray],
+                   given: SkylineFit) -> _Moved:
     """The capture point around ``start`` whose skyline fits the image best: a grid of
-    :data:`POSITION_STEPS_M` at :data:`SEARCH_HEIGHT` rows, then a search along the axes with halving
-    steps from the given point and the grid's best few; scored at the image's working height."""
-    import cv2
-
-    small = cv2.resize(radiance, (2 * SEARCH_HEIGHT, SEARCH_HEIGHT), interpolation=cv2.INTER_AREA)
-    steps = image_steps(small)
+    :data:`POSITION_STEPS_M` at :data:`SEARCH_HEIGHT` rows at most, then a search along the axes with halving
+    steps from the given point and the grid's best few; scored on ``radiance``'s ``steps`` (the image at
+    its working height)."""
+    image = _at_most(radiance, SEARCH_HEIGHT)
+    small, rows = image_steps(image), image.shape[0]
 
     def fit_at(point: NDArray) -> _Moved:
-        fit = skyline_fit(steps, model_skyline(caster, point, SEARCH_HEIGHT))
+        fit = skyline_fit(small, model_skyline(caster, point, rows))
         return _Moved(point, fit.best, fit.lead)
 
     grid = [fit_at(start)]
@@ -226,7 +225,7 @@ def _best_position(start: NDArray, caster: RayCaster, radiance: NDArray, given: 
     out = max((_axis_search(m, fit_at) for m in starts), key=lambda m: m.best)
     if out.position is start:
         return _Moved(start, given.best, given.lead)
-    full = skyline_fit(image_steps(radiance), model_skyline(caster, out.position, radiance.shape[0]))
+    full = skyline_fit(steps, model_skyline(caster, out.position, radiance.shape[0]))
     return _Moved(out.position, full.best, full.lead)
 
 
