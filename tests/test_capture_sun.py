@@ -5,6 +5,7 @@ taken at eye height in the open, where every shadow edge lies on the ground metr
 """
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sunlit.capture_sun import (SunNotMeasured, footprint_sun_fraction, measure_sun_irradiance, pair_measurement,
+from sunlit.capture_sun import (SunNotMeasured, _summary, footprint_sun_fraction, measure_sun_irradiance, pair_measurement,
                                 pure_classes, region_measurement)
 from sunlit.conventions import equirect_directions
 from sunlit.geometry import RayCaster, cast_view, sun_visibility
@@ -147,6 +148,32 @@ def _measured(bundle):
     with np.errstate(divide="ignore", invalid="ignore"):
         rel = np.abs(np.asarray(record["sun_irradiance"]) / truth - 1)
     return record, truth, rel
+
+
+def test_a_few_discordant_regions_have_the_standard_error_their_spread_gives():
+    """The plaza's four regions (values +-12 % apart, one heavy): a normal sample's error from the
+    MAD said 2.4 % and the region median (+7 % off the truth) was taken over 254 shadow-edge pairs."""
+    values = np.array([[2.775, 2.81, 2.632], [2.569, 2.435, 2.161], [3.181, 3.069, 2.805], [3.259, 3.115, 2.897]])
+    weights = np.array([3.3, 4.5, 7.5, 3.6])
+    few = _summary(values, weights, "regions")
+    assert few["relative_std_error"] > 0.05
+    rng = np.random.default_rng(1)                  # many parts agreeing to 3 %: a small error
+    many = _summary(3.0 * (1 + 0.03 * rng.standard_normal((400, 3))), np.ones(400), "pairs")
+    assert many["relative_std_error"] < 0.005
+    # parts in a few clusters (pairs on the same stones) count as those clusters
+    clustered = _summary(np.repeat(values, 100, axis=0), np.ones(400), "pairs", clusters=np.repeat(np.arange(4), 100))
+    assert clustered["relative_std_error"] > 0.05
+
+
+def test_the_plaza_panorama_measures_its_sun_within_4_percent(tmp_path):
+    """A site the measurements were not developed on (examples/plaza: few regions, 254 pairs)."""
+    bundle = tmp_path / "plaza"
+    shutil.copytree(REPO / "examples" / "plaza", bundle, ignore=shutil.ignore_patterns(".sunlit", "truth"))
+    shutil.copy(REPO / "examples" / "plaza" / "truth.json", bundle / "truth.json")
+    record, truth, rel = _measured(bundle)
+    print(f"plaza: {np.round(record['sun_irradiance'], 4).tolist()} by {record['sun_irradiance_method']}, "
+          f"truth {truth.tolist()}, relative error {np.round(rel, 4).tolist()}")
+    assert np.all(rel <= 0.04)
 
 
 @pytest.mark.slow

@@ -4,6 +4,7 @@ tracer's truth, the flight envelope, outputs, resume. Ground truth: truth.json (
 import csv
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -366,3 +367,18 @@ def test_a_wrong_date_or_swapped_coordinates_is_flagged(bundle_copy, tmp_path, c
     # so a frame may fall under it by the luck of its samples: over seven estimator seeds, 0 to 2 of the
     # 36 December frames were plain ok. What holds whatever the draw: nearly all are flagged.
     assert statuses.count("ok") <= 0.1 * len(statuses)
+
+
+def test_the_plaza_estimates_its_light_where_shadows_are_in_view(tmp_path):
+    """A site the estimator was not developed on (examples/plaza): 2 % of its view is in shadow and
+    most of that is lit by bounce light. Until 13:20 no shadow is wide enough for kappa (the
+    frames say ``no-shadow-samples`` and carry the capture's Pd/Pa); the frames after are ok."""
+    plaza = Path(__file__).resolve().parents[1] / "examples" / "plaza"
+    truth = json.loads((plaza / "truth.json").read_text())["frames"]
+    rows = run_estimate(load_scene(plaza), tmp_path, cache_dir=tmp_path / "cache", progress=False)
+    ok = [i for i, r in enumerate(rows) if r["status"] == "ok"]
+    assert len(ok) >= 30 and {r["status"] for r in rows} <= {"ok", "no-shadow-samples"}
+    m = light_metrics([rows[i] for i in ok], [truth[i] for i in ok])
+    _report("plaza, ok frames", m)
+    e = m["median_rel_error"]
+    assert e["ratio"] <= 0.10 and e["ambient"] <= 0.08 and e["direct"] <= 0.05

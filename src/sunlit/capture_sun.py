@@ -55,6 +55,7 @@ MIN_REGIONS = 3                  # regions needed for the region measurement to 
 MIN_REGION_PIXELS = 6            # pure pixels needed on each side of a region
 REGION_TILES = 16                # regions: the panorama's height over this, in pixels, square ...
 REGION_PLANE_M = 0.1             # ... on one plane (normal, and offset to this)
+BOOTSTRAP_DRAWS = 200            # draws of a measurement's bootstrap standard error
 
 
 class SunNotMeasured(ValueError):
@@ -220,19 +221,36 @@ def _summary(per_part: NDArray, weights: NDArray, count_name: str, *, clusters: 
              ) -> dict[str, Any]:
     """Weighted median, spread (MAD over value) and the median's relative standard error.
 
-    ``clusters``: parts that share a cluster (pairs in one tile, on the same
-    stones) are not independent; the standard error counts clusters then.
+    The standard error is a bootstrap's, over clusters: parts that share a cluster (pairs in one
+    tile, on the same stones) are not independent and are drawn together. A normal sample's
+    ``1.25 sigma / sqrt(n)`` from the MAD said 2.4 % for four regions whose values spread
+    +-12 % (the weighted median of four is the heaviest one's value); the bootstrap says 7 %.
     """
     value = _weighted_median(per_part, weights)
     mad = _weighted_median(np.abs(per_part - value), weights)
     spread = mad / np.maximum(np.abs(value), tol.min_irradiance)
-    n_eff = float(weights.sum() ** 2 / np.sum(weights ** 2))
-    if clusters is not None:
-        n_eff = min(n_eff, float(len(np.unique(clusters))))
-    # standard error of a median of a normal sample, 1.2533 sigma / sqrt(n), sigma = 1.4826 MAD
-    std_error = 1.2533 * 1.4826 * float(np.mean(mad / np.maximum(np.abs(value), tol.min_irradiance))) / np.sqrt(n_eff)
+    std_error = _bootstrap_error(per_part, weights, value, clusters)
     return {"value": value.tolist(), "spread": spread.tolist(), count_name: int(len(per_part)),
             "relative_std_error": std_error}
+
+
+def _bootstrap_error(per_part: NDArray, weights: NDArray, value: NDArray, clusters: NDArray | None) -> float:
+    """The weighted median's relative standard error (mean over channels), by a bootstrap of
+    :data:`BOOTSTRAP_DRAWS` draws of the clusters (each part its own cluster when None), seeded."""
+    n = len(per_part)
+    ids = np.arange(n) if clusters is None else np.unique(clusters, return_inverse=True)[1].ravel()
+    k = int(ids.max()) + 1
+    rng = np.random.default_rng(0)
+    drawn = rng.multinomial(k, np.full(k, 1.0 / k), size=BOOTSTRAP_DRAWS)      # (B, clusters) counts
+    w = drawn[:, ids] * weights[None, :]                                          # (B, parts)
+    medians = np.empty((BOOTSTRAP_DRAWS, per_part.shape[1]))
+    for c in range(per_part.shape[1]):
+        order = np.argsort(per_part[:, c])
+        cw = np.cumsum(w[:, order], axis=1)
+        at = np.argmax(cw >= 0.5 * cw[:, -1:], axis=1)
+        medians[:, c] = per_part[order[at], c]
+    rel = medians.std(axis=0) / np.maximum(np.abs(value), tol.min_irradiance)
+    return float(np.mean(rel))
 
 
 def region_measurement(radiance: NDArray, lit: NDArray[np.bool_], shadow: NDArray[np.bool_], n_dot_l: NDArray,

@@ -120,3 +120,27 @@ def test_marks_report_only_the_examined_candidates():
 def test_penumbra_width_zero_keeps_everything(synthetic, penumbra_px):
     pool = _pool(synthetic, penumbra_px=penumbra_px)
     assert pool.kappa.all() == (penumbra_px == 0)
+
+
+def test_draw_gives_a_small_class_half_the_draw_and_a_large_one_its_share(synthetic, rng):
+    """Pa's error goes with the shadow class's count: a view that is 2 % shadow (the plaza's) would
+    give it ~40 of 2000 uniform draws; stratified, it gets half where it has the pixels."""
+    pool = _pool(synthetic, penumbra_px=2)
+    n = 4000
+    lit = pool.lit[pool.draw(rng, n)]
+    share = np.mean(pool.lit[pool.candidates])               # the view's own share (a third is shadow)
+    assert abs(lit.mean() - share) < 0.03                    # both classes large: drawn as the view is
+    small = pool.candidates[~pool.lit[pool.candidates]][:60]  # a shadow class of 60 candidates, 3 %
+    pool.candidates = np.concatenate([pool.candidates[pool.lit[pool.candidates]], small])
+    pool._classes = (pool.candidates[pool.lit[pool.candidates]], small)
+    assert round(400 * 60 / len(pool.candidates)) < 15        # its share of a 400 draw
+    idx = pool.draw(rng, 400)
+    assert np.count_nonzero(~pool.lit[idx]) == 60            # as many draws as it has pixels (under n/2)
+    idx = pool.draw(rng, 100)
+    assert np.count_nonzero(~pool.lit[idx]) == 50            # half the draw
+    assert set(idx[~pool.lit[idx]]) <= set(small)
+    assert not np.all(np.diff(np.flatnonzero(~pool.lit[idx])) == 1)   # in random order, not a block
+    pool.update_sun(synthetic.sun.camera, 2)
+    pool._classes = (pool._classes[0], pool._classes[0][:0])  # no shadow at all: every draw is lit
+    pool.candidates = pool._classes[0]
+    assert pool.lit[pool.draw(rng, 500)].all()

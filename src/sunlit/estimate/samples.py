@@ -190,6 +190,7 @@ class SamplePool:
         self.kappa: NDArray[np.bool_] | None = None
         self.lit: NDArray[np.bool_] | None = None
         self.candidates = np.zeros(0, np.int64)
+        self._classes = (self.candidates, self.candidates)    # the candidates lit, and shadowed
 
     def __len__(self) -> int:
         return len(self.pool)
@@ -203,6 +204,7 @@ class SamplePool:
         self.kappa = kappa.ravel()[self.pixel_index]
         self.lit = terms.sun_visibility[self.pool] > tol.sunlit
         self.candidates = np.flatnonzero(self.kappa)
+        self._classes = (self.candidates[self.lit[self.candidates]], self.candidates[~self.lit[self.candidates]])
         self.terms = terms           # its table holds the coefficients
 
     def coefficients(self, idx: NDArray) -> NDArray[np.float32]:
@@ -215,10 +217,23 @@ class SamplePool:
         return np.take(self.albedo, idx, axis=0), self.coefficients(idx)
 
     def draw(self, rng: np.random.Generator, n: int) -> NDArray[np.int64]:
-        """``n`` candidates drawn with replacement (pool indices)."""
+        """``n`` candidates drawn with replacement (pool indices), in random order.
+
+        Stratified by class: each class (lit, shadow) gets its share of the view, or half of the
+        draw where its share is smaller and it has the pixels (as many draws as it has pixels, at
+        most). A view that is 2 % shadow would otherwise give Pa ~40 of 2000 samples, and Pa's error
+        goes with the smaller class's count; a least-squares fit is not biased by weighting a class."""
         if not n or not len(self.candidates):
             return np.zeros(0, np.int64)
-        return self.candidates[rng.integers(0, len(self.candidates), size=n)]
+        classes = [c for c in self._classes if len(c)]
+        if len(classes) < 2:
+            return self.candidates[rng.integers(0, len(self.candidates), size=n)]
+        small = min(classes, key=len)
+        big = max(classes, key=len)
+        n_small = max(int(round(n * len(small) / len(self.candidates))), min(n // 2, len(small)))
+        idx = np.concatenate([small[rng.integers(0, len(small), size=n_small)],
+                              big[rng.integers(0, len(big), size=n - n_small)]])
+        return idx[rng.permutation(n)]
 
     def difference(self, linear: NDArray, idx: NDArray, ambient: NDArray, direct: NDArray) -> NDArray[np.bool_]:
         """``Delta`` at pool samples: chromaticity of ``P/rho`` against the prediction of (Pa, Pd)."""
