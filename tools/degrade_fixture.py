@@ -8,7 +8,8 @@ frame, in this order:
    gain, ``2^e`` with ``e`` uniform in ``+-exposure_stops``, and per-channel
    red and blue gains uniform in ``1 +- white_balance`` (green 1);
 2. **wind shake**: a sub-pixel translation of the whole image, uniform in a
-   disc of ``shake_px`` (bilinear, edges replicated);
+   disc of ``shake_px``, and a roll about its centre uniform in
+   ``+-shake_roll_deg`` (bilinear, edges replicated);
 3. **sensor noise**: Gaussian, ``noise_levels`` 8-bit levels, in code values;
 4. **JPEG** at ``jpeg_quality`` with 4:2:0 chroma subsampling (Pillow).
 
@@ -27,10 +28,14 @@ would output from this input.
 
 Presets (``--preset``; any setting can be overridden by its own flag):
 
-| preset | jpeg_quality | noise_levels | white_balance | exposure_stops | shake_px | pose_deg |
-|---|---|---|---|---|---|---|
-| mild  | 75 | 1.5 | 0.05 | 0.2 | 0.6 | 0.15 |
-| harsh | 50 | 3.0 | 0.10 | 0.3 | 2.0 | 0.5 |
+| preset | jpeg_quality | noise_levels | white_balance | exposure_stops | shake_px | shake_roll_deg | pose_deg |
+|---|---|---|---|---|---|---|---|
+| mild  | 75 | 1.5 | 0.05 | 0.2 | 0.6 | 0 | 0.15 |
+| harsh | 50 | 3.0 | 0.10 | 0.3 | 2.0 | 0 | 0.5 |
+| shake | 95 | 0   | 0    | 0   | 2.0 | 0.3 | 0 |
+| still | 95 | 0   | 0    | 0   | 0   | 0 | 0 |
+
+``shake`` against ``still`` is what the shake alone costs (the same JPEG on both).
 """
 
 from __future__ import annotations
@@ -51,7 +56,13 @@ PRESETS = {
                  pose_deg=0.15),
     "harsh": dict(jpeg_quality=50, noise_levels=3.0, white_balance=0.10, exposure_stops=0.3, shake_px=2.0,
                   pose_deg=0.5),
+    "shake": dict(jpeg_quality=95, noise_levels=0.0, white_balance=0.0, exposure_stops=0.0, shake_px=2.0,
+                  shake_roll_deg=0.3, pose_deg=0.0),
+    "still": dict(jpeg_quality=95, noise_levels=0.0, white_balance=0.0, exposure_stops=0.0, shake_px=0.0,
+                  pose_deg=0.0),
 }
+for _preset in PRESETS.values():
+    _preset.setdefault("shake_roll_deg", 0.0)
 
 
 def _srgb_decode(c):
@@ -69,11 +80,16 @@ def _read(path: Path) -> np.ndarray:
     return np.asarray(Image.open(path).convert("RGB"), dtype=np.float64) / 255.0
 
 
-def _shift(image: np.ndarray, dx: float, dy: float) -> np.ndarray:
-    """The image content moved by (dx, dy) pixels (bilinear, edges replicated)."""
+def _shift(image: np.ndarray, dx: float, dy: float, roll_deg: float = 0.0) -> np.ndarray:
+    """The image content moved by (dx, dy) pixels and turned by ``roll_deg`` about its centre (clockwise
+    on screen; bilinear, edges replicated)."""
     import cv2
 
-    m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
+    h, w = image.shape[:2]
+    c, s = np.cos(np.radians(roll_deg)), np.sin(np.radians(roll_deg))
+    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    rot = np.array([[c, -s], [s, c]])
+    m = np.column_stack([rot, centre + [dx, dy] - rot @ centre])
     return cv2.warpAffine(image.astype(np.float32), m, (image.shape[1], image.shape[0]), flags=cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
 
@@ -130,10 +146,12 @@ def degrade(src: Path, out: Path, settings: dict, seed: int = 0) -> dict:
         gain = 2.0 ** stops * wb
         r, a = settings["shake_px"] * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
         dx, dy = r * np.cos(a), r * np.sin(a)
+        # drawn only when asked for: the presets without a roll keep their noise realisations
+        roll = rng.uniform(-1, 1) * settings["shake_roll_deg"] if settings["shake_roll_deg"] else 0.0
         noise = rng.normal(0.0, settings["noise_levels"] / 255.0, plain.shape)
 
         def camera(codes):                                   # steps 1-3, in 8-bit codes
-            lin = _shift(_srgb_decode(codes) * gain, dx, dy)
+            lin = _shift(_srgb_decode(codes) * gain, dx, dy, roll)
             return np.clip(np.rint((_srgb_encode(lin) + noise) * 255.0), 0, 255)
 
         plain_codes = camera(plain)
@@ -150,7 +168,7 @@ def degrade(src: Path, out: Path, settings: dict, seed: int = 0) -> dict:
         f["file"] = name
         for key in ("direct", "ambient"):
             f[key] = (np.asarray(f[key]) * gain).tolist()
-        f["degrade"] = {"gain": gain.tolist(), "exposure_stops": stops, "shift_px": [dx, dy]}
+        f["degrade"] = {"gain": gain.tolist(), "exposure_stops": stops, "shift_px": [dx, dy], "roll_deg": roll}
         records.append(f["degrade"])
     with (out / scene["frames"]["timestamps"]).open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0].keys()))

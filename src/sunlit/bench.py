@@ -543,7 +543,7 @@ def bench_run(*, repeats: int = 3, out: Path | None = None, small: bool = False,
         test_only = [s for s, derived in timed if not derived]
         derive = [s for s, derived in timed if derived]
         # the same steady frames with [camera] stabilize on (registration, warps in and out), in this run
-        runner.stabilizer = make_stabilizer(replace_camera_flags(scene, stabilize=True), runner.prep)
+        runner.stabilizer = make_stabilizer(replace_camera_flags(scene, stabilize=True), runner.prep, runner.light)
         stabilized = [s for s, _ in _steady_frames(runner, frames[0], codes[0], suns[0], n_frames)]
         runner.stabilizer = None
         moves, rebases = _time_run_sun_moves(runner, frames, codes, suns, repeats)

@@ -40,6 +40,7 @@ from .scene import EstimationOptions, Frame, Scene
 from .shade import CONTACT_REACH, Compositor, place_objects, placement_warnings, unseen_object_warnings
 from .solar import sun_direction
 from .stabilize import Registration, Stabilizer
+from .tolerances import tol
 from .validate import InputError
 
 STILLS_FPS = 8.0   # composite.mp4 frame rate for a sequence of stills
@@ -173,7 +174,7 @@ class Runner:
         self.light = self._light(self.options.model)
         self.estimator = make_estimator(scene, self.prep, self.light, albedo=albedo, options=self.options)
         self.sun = SunTracker(self.light, self.options.sun_tolerance_deg, nodes=composite and bool(scene.objects))
-        self.stabilizer = make_stabilizer(scene, self.prep)
+        self.stabilizer = make_stabilizer(scene, self.prep, self.light)
         self.placement_warnings: list[str] = []
         self.compositor: Compositor | None = None
         self.probes: Probes | None = None
@@ -309,32 +310,31 @@ class Runner:
             rec.recon_mean_levels = rec.recon_std_levels = np.nan
         if not good or not composite:    # unreadable: nothing; no estimate yet: the frame as it is
             return rec, codes
-        return rec, self.composite(codes, sun, rec.ambient, rec.direct, aligned=aligned, registration=reg,
+        return rec, self.composite(codes, sun, rec.ambient, rec.direct, registration=reg,
                                    frame_index=frame.index)
 
     def composite(self, codes: NDArray, sun: NDArray, ambient: NDArray, direct: NDArray, *,
-                  aligned: NDArray | None = None, registration: Registration | None = None,
+                  registration: Registration | None = None,
                   frame_index: int | None = None) -> NDArray:
         """The frame with the objects in for a given sun and light (the frame itself when there are none);
         ``frame_index`` seeds its grain, when on (:meth:`Compositor.composite`).
 
-        With ``[camera] stabilize``, the objects are composited in the reference view, with the
-        compositor's pixels moved there exactly, and what changed is moved back onto ``codes``;
-        ``aligned`` and ``registration`` are the frame's :func:`stabilized` when already at hand."""
+        With ``[camera] stabilize``, the compositor's layers (the objects, the shadow ratio) are made in
+        the reference view and moved to where the scene is in the frame, over the frame's own pixels;
+        ``registration`` is the frame's (:func:`stabilized`) when already at hand."""
         comp = self.compositor
         if comp is None:
             return codes
         if self.stabilizer is not None and registration is None:
-            aligned, registration = stabilized(self.stabilizer, codes)
+            registration = self.stabilizer.register(codes)
         self.sun_state(sun)
         tone = self.scene.camera.tone_curve
         if registration is None:
             return comp.composite(codes, ambient, direct, tone, frame_index=frame_index)
         stab = self.stabilizer
         box = stab.box(comp.touched, registration)
-        stab.refine(aligned, codes, registration, box)
-        out = comp.composite(aligned, ambient, direct, tone, frame_index=frame_index)
-        return stab.to_frame(codes, out, aligned, registration, box, comp.touched)
+        return comp.composite_moved(codes, ambient, direct, tone, lambda layers: stab.from_reference(
+            layers, registration, box), box, frame_index=frame_index)
 
 
 def sun_at(scene: Scene, times: Iterable[datetime]) -> NDArray[np.float64]:
@@ -370,16 +370,54 @@ def iter_estimates(scene: Scene, estimator: Estimator, sun: SunTracker, suns: ND
         yield rec.row(frame, suns[frame.index])
 
 
-def make_stabilizer(scene: Scene, prep: Prepared) -> Stabilizer | None:
-    """The frame stabiliser of ``[camera] stabilize`` (None when off): the first frame is the reference."""
+ANCHOR_FRAMES = 8       # frames spread over the sequence that register the stabiliser's reference to the model
+
+
+def make_stabilizer(scene: Scene, prep: Prepared, light: LightModel | None = None) -> Stabilizer | None:
+    """The frame stabiliser of ``[camera] stabilize`` (None when off), registering to the first frame.
+
+    With ``light``, its reference view is the model's: :data:`ANCHOR_FRAMES` frames spread over the
+    sequence are registered to the model's picture of them (:func:`model_picture`). The first frame is
+    as shaken as any other: taken as the model's view, 0.25 deg and 0.3 px off it, it put every
+    object that far off (the courtyard shaken by 2 px: 38.4 dB against 42.6 with the true anchor)."""
     if not scene.camera.stabilize:
         return None
-    codes, error = frame_source(scene).first()
+    reader = FrameReader(frame_source(scene), keep=1)
+    codes, error = reader.read(0)
     if codes is None:
         first = scene.frames.frames[0]
         raise InputError(first.file or scene.frames.video, "camera.stabilize",
                          f"the first frame, the stabiliser's reference, cannot be read ({error})")
-    return Stabilizer(codes, surface=prep.camera.surface)
+    stab = Stabilizer(codes, surface=prep.camera.surface)
+    if light is None:
+        return stab
+    n = len(scene.frames.frames)
+    chosen = np.unique(np.linspace(0, n - 1, min(ANCHOR_FRAMES, n)).round().astype(int))
+    suns = frame_suns(scene)
+    pairs = []
+    for i in chosen:
+        frame_codes = codes if i == 0 else reader.read(int(i))[0]
+        if frame_codes is not None and suns[i][2] > 0:          # a night frame shows the model nothing
+            pairs.append((frame_codes, model_picture(scene, prep, light, suns[i])))
+    if pairs:
+        stab.anchor_to_model(pairs)
+    return stab
+
+
+def model_picture(scene: Scene, prep: Prepared, light: LightModel, sun_dir: NDArray) -> NDArray[np.float32]:
+    """The model's picture of a frame in the camera's view, code values (H, W, 3): the prepared albedo lit
+    by the sun at ``sun_dir`` and the sky in the capture's ``Pd/Pa`` (the gain does not matter), the
+    sky a flat grey."""
+    surface = prep.camera.surface
+    terms = light.sun_state(np.asarray(sun_dir, np.float64), nodes=False).camera
+    ratio = light.capture_ratio()
+    albedo = np.nan_to_num(prep.camera.albedo.reshape(-1, 3)[surface.ravel()])
+    lit = albedo / np.pi * (terms.table[:, 0:3] + terms.table[:, 3:6] * ratio)
+    out = np.empty((surface.size, 3), np.float32)
+    bright = float(np.percentile(lit, 99)) + tol.tiny
+    out[surface.ravel()] = lit / bright
+    out[~surface.ravel()] = 1.0
+    return scene.camera.tone_curve.encode(np.clip(out, 0.0, 1.0)).reshape(*surface.shape, 3).astype(np.float32)
 
 
 def replace_camera_flags(scene: Scene, **flags) -> Scene:
@@ -397,8 +435,8 @@ def stabilized(stabilizer: Stabilizer | None, codes: NDArray | None) -> tuple[ND
 
 
 def _record_shift(rec: FrameEstimate, reg: Registration | None) -> None:
-    rec.shift_x_px, rec.shift_y_px = (float(reg.shift[0]), float(reg.shift[1])) if reg is not None \
-        else (np.nan, np.nan)
+    rec.shift_x_px, rec.shift_y_px, rec.roll_deg = (float(reg.shift[0]), float(reg.shift[1]), reg.roll_deg) \
+        if reg is not None else (np.nan, np.nan, np.nan)
 
 
 def _resume_rows(scene: Scene, out_dir: Path) -> list[dict]:

@@ -327,14 +327,15 @@ def shadow_edges(caster: RayCaster, camera: Camera, view: ModelView, sun_dir: ND
 @dataclass
 class FrameSteps:
     """One frame's step image at one smoothing: the gradient of its smoothed log luminance, (H, W) each,
-    scaled so that frames weigh alike, and where the frame's content lies against the first frame's."""
+    scaled so that frames weigh alike, and where the frame's content lies against the first frame's
+    (:meth:`sunlit.stabilize.Registration.affine`: the first frame's pixel ``p`` is at ``motion @ (p, 1)``)."""
 
     gx: NDArray[np.float32]
     gy: NDArray[np.float32]
-    shift: NDArray[np.float64]
+    motion: NDArray[np.float64]
 
 
-def frame_steps(codes: NDArray, sigma_px: float, shift: NDArray) -> FrameSteps:
+def frame_steps(codes: NDArray, sigma_px: float, motion: NDArray) -> FrameSteps:
     """The :class:`FrameSteps` of a frame's code values (H, W, 3)."""
     import cv2
 
@@ -343,7 +344,7 @@ def frame_steps(codes: NDArray, sigma_px: float, shift: NDArray) -> FrameSteps:
     gx = cv2.Sobel(log, cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(log, cv2.CV_32F, 0, 1, ksize=3) / 8.0
     scale = np.float32(np.percentile(np.hypot(gx, gy), 90) + tol.min_structure_scale)
-    return FrameSteps(gx / scale, gy / scale, np.asarray(shift, np.float64))
+    return FrameSteps(gx / scale, gy / scale, np.asarray(motion, np.float64))
 
 
 def edge_offsets(steps: list[FrameSteps], uv: NDArray, normals: NDArray, reach_px: float
@@ -369,9 +370,12 @@ def edge_offsets(steps: list[FrameSteps], uv: NDArray, normals: NDArray, reach_p
 
     s = np.arange(-reach_px - CONTEXT_PX, reach_px + CONTEXT_PX + 1e-9, SEARCH_STEP_PX)
     profile = np.zeros((len(uv), len(s)), np.float32)
+    px = uv[:, 0, None] + s[None] * normals[:, 0, None] - 0.5        # pixel centres at integers
+    py = uv[:, 1, None] + s[None] * normals[:, 1, None] - 0.5
     for f in steps:
-        x = (uv[:, 0, None] + f.shift[0] + s[None] * normals[:, 0, None] - 0.5).astype(np.float32)
-        y = (uv[:, 1, None] + f.shift[1] + s[None] * normals[:, 1, None] - 0.5).astype(np.float32)
+        (a, b, tx), (c, d, ty) = f.motion
+        x = (a * px + b * py + tx).astype(np.float32)
+        y = (c * px + d * py + ty).astype(np.float32)
         gx = cv2.remap(f.gx, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         gy = cv2.remap(f.gy, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         profile += np.abs(gx * normals[:, 0, None].astype(np.float32) + gy * normals[:, 1, None].astype(np.float32))
@@ -461,7 +465,7 @@ def refine_pose(frames: list[tuple[NDArray, NDArray]], caster: RayCaster, camera
     ----------
     frames : list of ((H, W, 3) float, (3,) float)
         Frames' code values and the sun at each frame's time (unit, towards the sun, ENU); the first is
-        the reference view (the others are registered to it by their shift).
+        the reference view (the others are registered to it by their shift and roll).
     camera : Camera
         The surveyed (or calibrated) camera.
     position_prior_m : float
@@ -476,11 +480,11 @@ def refine_pose(frames: list[tuple[NDArray, NDArray]], caster: RayCaster, camera
 
     rng = np.random.default_rng(seed)
     reference = Stabilizer(frames[0][0])
-    shifts = [np.zeros(2)] + [reference.register(codes).shift for codes, _ in frames[1:]]
+    motions = [np.eye(2, 3)] + [reference.register(codes).affine() for codes, _ in frames[1:]]
     view = model_view(caster, camera)
     static = static_edges(caster, camera, view, rng)
     shadows = [shadow_edges(caster, camera, view, sun, rng) for _, sun in frames]
-    steps = {sigma: [frame_steps(codes, sigma, shift) for (codes, _), shift in zip(frames, shifts)]
+    steps = {sigma: [frame_steps(codes, sigma, motion) for (codes, _), motion in zip(frames, motions)]
              for sigma, _ in LEVELS}
     sets = {sigma: [(static, s)] + [(e, [f]) for e, f in zip(shadows, s)] for sigma, s in steps.items()}
     turned = _register(camera, sets, np.eye(3) * ROTATION_ONLY, len(static), shadows)

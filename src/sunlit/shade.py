@@ -483,16 +483,10 @@ class Compositor:
 
     # ---------------------------------------------------------- per frame
 
-    def _frame_parts(self, codes: NDArray, ambient: NDArray, direct: NDArray,
-                     tone_curve: ToneCurve) -> tuple[NDArray, NDArray, NDArray]:
-        """Per touched pixel, the plate's linear value and its ratio-rule scale, and per object pixel the
-        objects' light, premultiplied by their coverage (linear)."""
+    def _light_parts(self, ambient: NDArray, direct: NDArray) -> tuple[NDArray, NDArray]:
+        """Per touched pixel the ratio-rule scale, and per object pixel the objects' light, premultiplied
+        by their coverage (linear): what the light alone gives, without the plate."""
         pa, pd = np.asarray(ambient, np.float32), np.asarray(direct, np.float32)
-        plate = codes.reshape(-1, 3)[self.touched]
-        if plate.dtype == np.uint8:            # 8-bit levels (a live stream's frames): a table
-            linear = np.take(tone_curve.decode(np.arange(256, dtype=np.float32) / np.float32(255.0)), plate)
-        else:
-            linear = tone_curve.decode(plate).astype(np.float32, copy=False)
         with np.errstate(divide="ignore", invalid="ignore"):
             scale = self.num.at(pa, pd)
             scale /= self.den.at(pa, pd)
@@ -502,7 +496,14 @@ class Compositor:
             d = self._dark if fast else slice(None)
             num, den = (LinearLight(t.ambient[d], t.direct[d]).at(pa, pd) for t in (self.num, self.den))
             scale[d] = np.where(den > tol.tiny, num / den, 1.0)
-        return linear, scale, self.object_light.at(pa, pd)
+        return scale, self.object_light.at(pa, pd)
+
+    def _frame_parts(self, codes: NDArray, ambient: NDArray, direct: NDArray,
+                     tone_curve: ToneCurve) -> tuple[NDArray, NDArray, NDArray]:
+        """Per touched pixel, the plate's linear value and its ratio-rule scale, and per object pixel the
+        objects' light, premultiplied by their coverage (linear)."""
+        scale, obj = self._light_parts(ambient, direct)
+        return _linear(codes.reshape(-1, 3)[self.touched], tone_curve), scale, obj
 
     def composite(self, codes: NDArray, ambient: NDArray, direct: NDArray, tone_curve: ToneCurve, *,
                   frame_index: int | None = None) -> NDArray:
@@ -516,19 +517,61 @@ class Compositor:
         io = self._io
         bg *= scale
         bg[io] = bg[io] * (1.0 - self.coverage[:, None]) + obj
-        if out.dtype == np.uint8 and not self.grain:      # levels straight from the linear values: a table
-            out[self.touched] = encode_levels(tone_curve, bg)
-            return out.reshape(h, w, 3)
+        out[self.touched] = self._encoded(bg, io, self.coverage, codes, out.dtype, tone_curve, frame_index)
+        return out.reshape(h, w, 3)
+
+    def composite_moved(self, codes: NDArray, ambient: NDArray, direct: NDArray, tone_curve: ToneCurve,
+                        move, box: tuple[slice, slice], *, frame_index: int | None = None) -> NDArray:
+        """:meth:`composite` of a frame whose content is this compositor's view moved (a shaken camera,
+        ``[camera] stabilize``): the layers are made in this view over ``box`` (which holds every touched
+        pixel), ``move`` takes each (bh, bw, C) layer to the frame's view, and the frame's own pixels are
+        blended under them. The plate is never resampled: its texture stays as sharp as the frame's."""
+        h, w = self.camera.height, self.camera.width
+        (r0, r1), (c0, c1) = (box[0].start, box[0].stop), (box[1].start, box[1].stop)
+        bw = c1 - c0
+        local = self._box_index(box)                         # the touched pixels' flat indices in the box
+        scale, obj = self._light_parts(ambient, direct)
+        layers = np.zeros(((r1 - r0) * bw, 8), np.float32)   # shadow ratio, object RGBA, touched
+        layers[:, :3] = 1.0
+        layers[local, :3] = scale
+        layers[local[self._io], 3:6] = obj
+        layers[local[self._io], 6] = self.coverage
+        layers[local, 7] = 1.0
+        moved = move(layers.reshape(r1 - r0, bw, 8)).reshape(-1, 8)
+        at = np.flatnonzero(moved[:, 7] > 0)    # the frame's pixels the change reaches (bilinear: all of them)
+        part = moved[at]
+        flat = (at // bw + r0) * w + at % bw + c0
+        out = codes.reshape(-1, 3).copy()
+        a = part[:, 6:7]
+        bg = _linear(out[flat], tone_curve) * part[:, :3] * (1.0 - a) + part[:, 3:6]
+        out[flat] = self._encoded(bg, np.arange(len(at)), a[:, 0], codes, out.dtype, tone_curve, frame_index)
+        return out.reshape(h, w, 3)
+
+    def _box_index(self, box: tuple[slice, slice]) -> NDArray[np.int64]:
+        """The touched pixels' flat indices in ``box`` (kept for the last box and touched pixels: a steady
+        camera's are the same from frame to frame)."""
+        key = (box[0].start, box[0].stop, box[1].start, box[1].stop)
+        kept = getattr(self, "_box_kept", None)
+        if kept is None or kept[0] != key or kept[1] is not self.touched:
+            rows, cols = np.divmod(self.touched, self.camera.width)
+            kept = self._box_kept = (key, self.touched, (rows - key[0]) * (key[3] - key[2]) + cols - key[2])
+        return kept[2]
+
+    def _encoded(self, bg: NDArray, io: NDArray, coverage: NDArray, codes: NDArray, dtype, tone_curve: ToneCurve,
+                 frame_index: int | None) -> NDArray:
+        """Linear composite values ``bg`` as the frame's codes (its dtype), with the grain on the objects'
+        share ``coverage`` of the pixels ``io``."""
+        if dtype == np.uint8 and not self.grain:      # levels straight from the linear values: a table
+            return encode_levels(tone_curve, bg)
         encoded = tone_curve.encode(np.maximum(bg, 0.0))
         if self.grain:          # the plate's noise on the objects' share of their pixels
             sigma = plate_noise(codes)
             rng = self._grain_rng if frame_index is None else np.random.default_rng((self._grain_seed, frame_index))
-            encoded[io] += rng.standard_normal((len(io), 3)) * sigma * self.coverage[:, None]
+            encoded[io] += rng.standard_normal((len(io), 3)) * sigma * coverage[:, None]
         encoded = np.clip(encoded, 0.0, 1.0)
-        if out.dtype == np.uint8:
+        if dtype == np.uint8:
             encoded = encoded * np.float32(255.0) + np.float32(0.5)
-        out[self.touched] = encoded
-        return out.reshape(h, w, 3)
+        return encoded
 
     def layers(self, codes: NDArray, ambient: NDArray, direct: NDArray,
                tone_curve: ToneCurve) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
@@ -547,6 +590,13 @@ class Compositor:
     def object_mask(self) -> NDArray[np.float64]:
         """Coverage of each pixel by the objects, (H, W)."""
         return self.samples.coverage.reshape(self.camera.height, self.camera.width)
+
+
+def _linear(plate: NDArray, tone_curve: ToneCurve) -> NDArray[np.float32]:
+    """Code values (K, 3), in [0, 1] or uint8 levels, as linear light."""
+    if plate.dtype == np.uint8:            # 8-bit levels (a live stream's frames): a table
+        return np.take(tone_curve.decode(np.arange(256, dtype=np.float32) / np.float32(255.0)), plate)
+    return tone_curve.decode(plate).astype(np.float32, copy=False)
 
 
 NOISE_KERNEL = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]], np.float32)

@@ -2,12 +2,20 @@
 
 A camera on a pole moves with the wind by a pixel or two; the prepared maps
 (albedo, normals, shadows) are of one view, so a frame is first brought into
-that view and the objects are drawn back where the scene moved. The shift
-is found by phase correlation (sub-pixel) of the frame's and the reference's
-high-passed log luminance over the surface pixels: a gain (exposure, white
-balance, a cloud) is a constant in log space and the high pass takes it
-out; the sky (clouds move) is left out; a car or a person is a small part of
-the correlation surface, whose peak is the static scene's.
+that view and the objects are drawn back where the scene moved. The motion
+is a rigid one of the image (a shift and a roll about its centre: a small pan
+or tilt of the camera is a shift, a turn about its axis a roll), found from
+the shifts of nine overlapping tiles, each by phase correlation (sub-pixel)
+of the frame's and the reference's high-passed log luminance over the
+surface pixels, fitted robustly (a tile that disagrees, where a car passes,
+is left out). A gain (exposure, white balance, a cloud) is a constant in log
+space and the high pass takes it out; the sky (clouds move) is left out.
+
+The reference is the first frame. With ``[camera] refine_pose`` the model is
+registered in that frame's view (``refine_pose`` brings its frames there by
+the same registration), so every frame is registered against the model
+through it: a mount that settles over days or a preset a little off is
+followed, frame by frame, as far as :data:`MAX_SHIFT_PX`.
 
 References
 ----------
@@ -28,6 +36,10 @@ HIGHPASS_SIGMA_PX = 2.0        # the high pass removes light varying slower than
 SMOOTH_SIGMA_PX = 0.7          # ... and noise (and JPEG blocks) finer than this
 WORKING_WIDTH = 320            # frames wider than this are registered at a power-of-two reduction
 MAX_SHIFT_PX = 8               # the largest shake looked for, in working pixels
+TILE_CORNERS = ((0, 0), (0, 1), (1, 0), (1, 1), (0.5, 0.5))   # tiles half the image a side: its quarters, its centre
+MIN_TILE_RESPONSE = 0.05       # a tile whose correlation peak is under this shares nothing with the reference
+TILE_OUTLIER_PX = 0.5          # a tile further than this (or 3 median residuals) from the fit is left out
+MIN_ROLL_TILES = 4             # fewer agreeing tiles than this fix a shift only
 
 
 @dataclass
@@ -37,13 +49,34 @@ class Registration:
     Attributes
     ----------
     shift : (2,) float64
-        ``(dx, dy)`` pixels: the frame's content is the reference's moved by this.
+        ``(dx, dy)`` pixels: the frame's content at the image's centre is the reference's moved by this.
     response : float
-        Phase correlation peak (0..1): low when the frame shares little with the reference.
+        Phase correlation peak (0..1, the tiles' median): low when the frame shares little with the
+        reference.
+    roll_deg : float
+        The frame's content turned by this about the image's centre (positive: clockwise on screen,
+        image y pointing down).
+    matrix : (2, 3) float64
+        The reference pixel ``(x, y)`` is at ``matrix @ (x, y, 1)`` in the frame (pixel centres at
+        integers); the shift alone when None.
     """
 
     shift: NDArray[np.float64]
     response: float
+    roll_deg: float = 0.0
+    matrix: NDArray[np.float64] | None = None
+
+    def affine(self) -> NDArray[np.float64]:
+        """:attr:`matrix`, or the shift as one."""
+        if self.matrix is not None:
+            return self.matrix
+        return np.array([[1.0, 0.0, self.shift[0]], [0.0, 1.0, self.shift[1]]])
+
+    def reach(self, shape: tuple[int, int]) -> float:
+        """The largest distance a pixel of an image of ``shape`` moves, pixels."""
+        h, w = shape
+        corners = np.array([[0.0, 0.0, 1.0], [w - 1.0, 0.0, 1.0], [0.0, h - 1.0, 1.0], [w - 1.0, h - 1.0, 1.0]])
+        return float(np.max(np.linalg.norm(corners @ self.affine().T - corners[:, :2], axis=1)))
 
 
 def structure(codes: NDArray, factor: int = 1) -> NDArray[np.float32]:
@@ -100,20 +133,25 @@ def phase_shift(ref_spectrum: NDArray, image: NDArray[np.float32], window: NDArr
 
 
 class Stabilizer:
-    """Registers frames to a reference frame and moves images between the two views.
+    """Registers frames to a reference view and moves images between the two views.
 
     Parameters
     ----------
     reference : (H, W, 3) float
-        Code values of the reference view (the first frame).
+        Code values of the first frame, which the frames are registered to.
     surface : (H, W) bool, optional
         Pixels that see the static scene (the prepared camera surface); the rest is left out.
+
+    The reference view is the first frame's until :meth:`anchor_to_model` makes it the model's:
+    the first frame is as shaken as any other.
     """
 
     def __init__(self, reference: NDArray, surface: NDArray[np.bool_] | None = None):
         import cv2
 
         self.shape = reference.shape[:2]
+        self.surface = surface
+        self.anchor = np.eye(3)            # the first frame's motion against the reference view
         self.factor = 1
         while self.shape[1] // (2 * self.factor) >= WORKING_WIDTH:
             self.factor *= 2
@@ -124,12 +162,86 @@ class Stabilizer:
             # the sky left out, with a soft edge so that the mask's own outline does not correlate
             soft = cv2.resize(surface.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
             self.window = (self.window * cv2.GaussianBlur(soft, (0, 0), 2.0)).astype(np.float32)
-        self._ref_spectrum = spectrum(self.reference, self.window)
+        th, tw = h // 2, w // 2
+        tile_window = cv2.createHanningWindow((tw, th), cv2.CV_32F)
+        self.tiles = []
+        for fr, fc in TILE_CORNERS:
+            r, c = int(round(fr * (h - th))), int(round(fc * (w - tw)))
+            part = (slice(r, r + th), slice(c, c + tw))
+            weight = self.window[part] if surface is not None else np.ones((th, tw), np.float32)
+            window = (tile_window * weight / max(float(weight.max()), tol.tiny)).astype(np.float32)
+            centre = (c + (tw - 1) / 2.0, r + (th - 1) / 2.0)
+            self.tiles.append((part, window, spectrum(self.reference[part], window), centre))
 
     def register(self, codes: NDArray) -> Registration:
-        """The shift of ``codes``' content against the reference (sub-pixel)."""
-        shift, response = phase_shift(self._ref_spectrum, structure(codes, self.factor), self.window)
-        return Registration(self.factor * shift, response)
+        """The rigid motion of ``codes``' content against the reference (sub-pixel).
+
+        Two passes: the tiles' motion, then the tiles again on the frame moved back by it (bicubic: a
+        bilinear move shifts the phase of fine texture by up to a tenth of a pixel), for what is left
+        (a correlation peak's centroid is biased towards its whole pixel; near zero it is not). On
+        the shaken plaza the corners' error falls from 0.43 px to 0.15 px at most."""
+        import cv2
+
+        image = structure(codes, self.factor)
+        h, w = self.reference.shape
+        first, _ = self._tile_motion(image)
+        back = cv2.warpAffine(image, first[:2], (w, h), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
+        rest, response = self._tile_motion(back)
+        motion = first @ rest
+        centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+        roll = float(np.arctan2(motion[1, 0], motion[0, 0]))
+        return self._full(motion[:2, :2] @ centre + motion[:2, 2] - centre, roll, response)
+
+    def _tile_motion(self, image: NDArray[np.float32]) -> tuple[NDArray[np.float64], float]:
+        """The rigid motion (3x3, working pixels) of a structure image against the reference, by its
+        tiles (:func:`_rigid_fit`), and the tiles' median response."""
+        found = [(phase_shift(spec, image[part], window), centre) for part, window, spec, centre in self.tiles]
+        shifts = np.array([f[0][0] for f in found])
+        responses = np.array([f[0][1] for f in found])
+        h, w = self.reference.shape
+        centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+        shift, roll = _rigid_fit(shifts, responses, np.array([f[1] for f in found]) - centre)
+        return _rigid(shift, roll, centre), float(np.median(responses))
+
+    def _full(self, shift: NDArray, roll: float, response: float) -> Registration:
+        """A working-size motion against the first frame (shift at the centre, roll in radians) at the
+        frame's size, against the reference view."""
+        h, w = self.shape
+        centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+        return self._registration(_rigid(self.factor * np.asarray(shift, np.float64), roll, centre) @ self.anchor,
+                                  response)
+
+    def _registration(self, matrix: NDArray, response: float) -> Registration:
+        """The :class:`Registration` of a 3x3 rigid motion at the frame's size."""
+        h, w = self.shape
+        centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+        return Registration(matrix[:2, :2] @ centre + matrix[:2, 2] - centre, response,
+                            float(np.degrees(np.arctan2(matrix[1, 0], matrix[0, 0]))), matrix[:2].copy())
+
+    def anchor_to_model(self, frames: list[tuple[NDArray, NDArray]]) -> Registration:
+        """Make the reference view the model's: ``frames`` are (code values, the model's picture of them)
+        pairs spread over the sequence, the picture in the model's view (the prepared albedo lit by the
+        frame's sun). Each frame registered to its picture and to the first frame gives the first
+        frame's motion against the model; their median is the anchor. Returns the first frame's
+        registration against the model.
+
+        The pictures' light is rough (the capture's Pd/Pa), their texture is the panorama's: a gain
+        and a blur, which the registration does not see. One pair leaves 0.06-0.37 px at the corners
+        on the shaken fixtures; eight, 0.09-0.17 px."""
+        self.anchor = np.eye(3)
+        h, w = self.shape
+        centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+        found, responses = [], []
+        for codes, picture in frames:
+            against_model = Stabilizer(picture, surface=self.surface).register(codes)
+            to_first = np.vstack([self.register(codes).affine(), [0.0, 0.0, 1.0]])
+            first = np.linalg.inv(to_first) @ np.vstack([against_model.affine(), [0.0, 0.0, 1.0]])
+            found.append([*(first[:2, :2] @ centre + first[:2, 2] - centre), np.arctan2(first[1, 0], first[0, 0])])
+            responses.append(against_model.response)
+        shift_x, shift_y, roll = np.median(np.asarray(found), axis=0)
+        self.anchor = _rigid(np.array([shift_x, shift_y]), float(roll), centre)
+        return self._registration(self.anchor, float(np.median(responses)))
 
     def box(self, touched: NDArray | None, reg: Registration) -> tuple[slice, slice]:
         """The bounding box of the flat pixel indices ``touched`` (all of the image for None), grown by
@@ -137,18 +249,24 @@ class Stabilizer:
         h, w = self.shape
         if touched is None or len(touched) == 0:
             return slice(0, h), slice(0, w)
-        margin = int(np.ceil(np.abs(reg.shift).max())) + 2
+        margin = int(np.ceil(reg.reach(self.shape))) + 2
         rows, cols = np.divmod(np.asarray(touched), w)
         return (slice(max(0, int(rows.min()) - margin), min(h, int(rows.max()) + 1 + margin)),
                 slice(max(0, int(cols.min()) - margin), min(w, int(cols.max()) + 1 + margin)))
 
     def to_reference(self, codes: NDArray, reg: Registration) -> NDArray:
-        """The frame moved into the reference view by whole pixels (the nearest).
+        """The frame moved into the reference view, each pixel from the nearest one.
 
         Enough for the estimator, whose samples lie on flat surfaces 3 px or more from any edge, where
-        half a pixel changes nothing; :meth:`refine` moves the compositor's pixels by the exact shift.
+        half a pixel changes nothing; :meth:`refine` moves the compositor's pixels by the exact motion.
+        A roll that moves no pixel by a quarter pixel more than the shift does is a shift (whole pixels).
         """
+        import cv2
+
         h, w = self.shape
+        if abs(np.radians(reg.roll_deg)) * 0.5 * np.hypot(h, w) > 0.25:
+            return cv2.warpAffine(np.ascontiguousarray(codes), reg.affine(), (w, h),
+                                  flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
         dx, dy = (int(round(v)) for v in reg.shift)
         if not (dx or dy):
             return codes.copy()
@@ -156,79 +274,77 @@ class Stabilizer:
         cols = np.clip(np.arange(w) + dx, 0, w - 1)
         return codes[rows[:, None], cols[None, :]]
 
-    def refine(self, aligned: NDArray, codes: NDArray, reg: Registration, box: tuple[slice, slice]) -> None:
-        """``aligned`` (from :meth:`to_reference`) moved by the exact, sub-pixel shift inside ``box``, in place."""
-        aligned[box] = _translate(_source(codes, box, reg.shift), -reg.shift, box)
-
-    def to_frame(self, original: NDArray, composite: NDArray, aligned: NDArray, reg: Registration,
-                 box: tuple[slice, slice] | None = None, touched: NDArray | None = None) -> NDArray:
-        """The frame's own pixels, with what the compositor changed (in the reference view) moved
-        back to where the scene is in this frame.
-
-        Parameters
-        ----------
-        original : (H, W, 3) float
-            The frame as read.
-        composite, aligned : (H, W, 3) float
-            The composite made in the reference view, and the aligned frame it was made from.
-        box : (rows, cols) slices, optional
-            Where the compositor may have changed pixels (:meth:`box` of its ``touched``).
-        touched : (K,) int, optional
-            Flat indices of the pixels the compositor changes (else found by comparing the box).
-        """
-        import cv2
-
-        if composite is aligned:
-            return original
-        h, w = self.shape
-        box = box or (slice(0, h), slice(0, w))
-        rows, cols = box[0].start, box[1].start
-        bh, bw = box[0].stop - rows, box[1].stop - cols
-        if touched is None:
-            changed = np.any(composite[box] != aligned[box], axis=-1).astype(np.float32)
-        else:                       # the compositor's pixels are the ones it changes
-            changed = np.zeros((bh, bw), np.float32)
-            r, c = np.divmod(np.asarray(touched), w)
-            changed[r - rows, c - cols] = 1.0
-        if not changed.any():
-            return original
-        weight = _translate(cv2.dilate(changed, np.ones((3, 3), np.uint8)), reg.shift)
-        moved = _translate(composite[box], reg.shift)
-        out = original.copy()
-        sub = original[box]
-        out[box] = sub + (moved - sub) * weight[..., None]          # exactly the frame where the weight is 0
-        return out
+    def from_reference(self, image: NDArray, reg: Registration, box: tuple[slice, slice]) -> NDArray:
+        """``image``, the reference view's ``box`` (bh, bw, C), moved to where the scene is in the frame
+        (bilinear, edges replicated): the compositor's layers, blended under the frame's own pixels."""
+        return _warp(image, _inverse(reg.affine()), box, box)
 
 
-def _translate(image: NDArray, shift: NDArray, box: tuple[slice, slice] | None = None) -> NDArray:
-    """``image``'s content moved by ``shift`` (bilinear, edges replicated); with ``box``, ``image`` is
-    the :func:`_source` of that box and the result is the box."""
+def _rigid_fit(shifts: NDArray, responses: NDArray, centres: NDArray) -> tuple[NDArray[np.float64], float]:
+    """The shift at the centre and the roll (radians) of tile shifts ``(dx, dy)`` found at tile
+    ``centres`` (relative to the image's centre): ``d = t + roll * (-y, x)``.
+
+    Least median of squares over the motions that pairs of tiles give (a car can make a third of
+    the tiles agree on its own motion: a least-squares start would follow it), then least squares,
+    weighted by the tiles' responses, over the tiles within :data:`TILE_OUTLIER_PX` of it (or 3
+    median residuals). Fewer than :data:`MIN_ROLL_TILES` such tiles: their weighted mean shift,
+    no roll."""
+    usable = responses > MIN_TILE_RESPONSE
+    if not usable.any():
+        usable = responses >= responses.max()
+    a = np.zeros((len(shifts), 2, 3))
+    a[:, 0, 0] = a[:, 1, 1] = 1.0
+    a[:, 0, 2] = -centres[:, 1]
+    a[:, 1, 2] = centres[:, 0]
+
+    idx = np.flatnonzero(usable)
+    if len(idx) < 2:
+        return shifts[idx[0]].astype(np.float64), 0.0
+    i, j = np.triu_indices(len(idx), 1)
+    i, j = idx[i], idx[j]
+    perp = np.column_stack([-centres[:, 1], centres[:, 0]])          # d = t + roll * perp
+    dp = perp[j] - perp[i]
+    roll = np.einsum("ij,ij->i", shifts[j] - shifts[i], dp) / np.maximum(np.einsum("ij,ij->i", dp, dp), tol.tiny)
+    t = 0.5 * (shifts[i] + shifts[j] - roll[:, None] * (perp[i] + perp[j]))
+    off = np.linalg.norm(t[:, None, :] + roll[:, None, None] * perp[None] - shifts[None], axis=-1)   # (P, T)
+    medians = np.median(off[:, usable], axis=1)
+    k = int(np.argmin(medians))
+    best, best_median = np.array([t[k, 0], t[k, 1], roll[k]]), float(medians[k])
+    keep = usable & (np.linalg.norm(a @ best - shifts, axis=1) < max(TILE_OUTLIER_PX, 3.0 * best_median))
+    if keep.sum() < MIN_ROLL_TILES:
+        wgt = responses * keep
+        return (wgt @ shifts) / max(float(wgt.sum()), tol.tiny), 0.0
+    wgt = np.sqrt(responses[keep])[:, None, None]
+    x = np.linalg.lstsq((a[keep] * wgt).reshape(-1, 3), (shifts[keep, :, None] * wgt).ravel(), rcond=None)[0]
+    return x[:2], float(x[2])
+
+
+def _rigid(shift: NDArray, roll: float, centre: NDArray) -> NDArray[np.float64]:
+    """The 3x3 matrix of a motion by ``shift`` at ``centre`` and a turn by ``roll`` (radians) about it."""
+    c, s = np.cos(roll), np.sin(roll)
+    rot = np.array([[c, -s], [s, c]])
+    out = np.eye(3)
+    out[:2, :2], out[:2, 2] = rot, centre + np.asarray(shift, np.float64) - rot @ centre
+    return out
+
+
+def _inverse(matrix: NDArray) -> NDArray[np.float64]:
+    """The inverse of a 2x3 affine map."""
+    lin = np.linalg.inv(matrix[:, :2])
+    return np.column_stack([lin, -lin @ matrix[:, 2]])
+
+
+def _warp(image: NDArray, matrix: NDArray, box: tuple[slice, slice], image_box: tuple[slice, slice]
+          ) -> NDArray:
+    """``box`` of the image whose pixel ``p`` is at ``matrix @ (p, 1)`` of the image that ``image`` is the
+    ``image_box`` part of (bilinear, edges replicated)."""
     import cv2
 
-    if box is None:
-        size, ox, oy = (image.shape[1], image.shape[0]), 0.0, 0.0
-    else:
-        size = (box[1].stop - box[1].start, box[0].stop - box[0].start)
-        ox, oy = image.origin
-        image = image.pixels
-    m = np.array([[1.0, 0.0, shift[0] + ox], [0.0, 1.0, shift[1] + oy]], dtype=np.float64)
-    out = cv2.warpAffine(np.ascontiguousarray(image), m, size, flags=cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)
+    size = (box[1].stop - box[1].start, box[0].stop - box[0].start)
+    corner = np.array([box[1].start, box[0].start], np.float64)
+    origin = np.array([image_box[1].start, image_box[0].start], np.float64)
+    lin, t = matrix[:, :2], matrix[:, 2]
+    local = np.column_stack([lin, lin @ corner + t - origin])       # dst(i) = image(matrix (i + corner) - origin)
+    out = cv2.warpAffine(np.ascontiguousarray(image), local, size,
+                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
     return out.astype(image.dtype, copy=False)
-
-
-@dataclass
-class _Source:
-    """A crop of an image around a box: its pixels, and its corner relative to the box's, (x, y) pixels."""
-
-    pixels: NDArray
-    origin: tuple[float, float]
-
-
-def _source(image: NDArray, box: tuple[slice, slice], shift: NDArray) -> _Source:
-    """The part of ``image`` that a box moved by ``-shift`` reads from, with its offset."""
-    h, w = image.shape[:2]
-    pad = int(np.ceil(np.abs(shift).max())) + 2
-    r0, r1 = max(0, box[0].start - pad), min(h, box[0].stop + pad)
-    c0, c1 = max(0, box[1].start - pad), min(w, box[1].stop + pad)
-    return _Source(image[r0:r1, c0:c1], (float(c0 - box[1].start), float(r0 - box[0].start)))

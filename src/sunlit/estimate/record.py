@@ -91,6 +91,7 @@ class FrameEstimate:
     recon_std_levels: float | None = _column()
     shift_x_px: float | None = _column()
     shift_y_px: float | None = _column()
+    roll_deg: float | None = _column()
     advice: str = _column("")
     samples: Samples | None = None
 

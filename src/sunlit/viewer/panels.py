@@ -68,7 +68,8 @@ def _sample_lines(rec: FrameEstimate) -> list[str]:
         lines.append(f"reconstruction: mean {rec.recon_mean_levels:+.2f}, std {rec.recon_std_levels:.2f} "
                      "(8-bit levels)")
     if _known(rec.shift_x_px):
-        lines.append(f"stabilised: the frame is moved ({rec.shift_x_px:+.2f}, {rec.shift_y_px:+.2f}) px "
+        roll = f", turned {rec.roll_deg:+.3f} deg" if _known(rec.roll_deg) else ""
+        lines.append(f"stabilised: the frame is moved ({rec.shift_x_px:+.2f}, {rec.shift_y_px:+.2f}) px{roll} "
                      "from the first")
     return lines
 
