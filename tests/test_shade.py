@@ -162,3 +162,39 @@ def test_grain_gives_the_objects_the_plates_noise(courtyard, cache):
     assert np.all(inside(out[False]) < 0.005)                 # CG: its shading's detail only, half the plate's
     assert inside(out[True]) == pytest.approx([0.01] * 3, rel=0.35)
     assert plate_noise(plate) == pytest.approx([0.01] * 3, rel=0.1)
+
+
+def test_the_contact_shadow_in_the_shade_is_smooth_not_speckled(courtyard, cache):
+    """The statue moved into the shadow of a building all afternoon (6.7, 5.9): there, where nothing
+    else changes, the occlusion its contact rays trace (64 a pixel, drawn independently) was a
+    binomial speckle of 2.6 % of the light from pixel to pixel. Averaged over its neighbours on the
+    same surface it is under 1.5 %, and the light it takes away in all is kept (to 1 %)."""
+    import cv2
+
+    from sunlit.pipeline import Runner
+    from sunlit.scene import load_scene
+    from sunlit.shade import Compositor
+
+    scene = load_scene(courtyard)
+    runner = Runner(scene, cache_dir=cache, progress=False, overrides={0: {"position": [6.69, 5.88, 0.0]}})
+    comp = runner.compositor
+    runner.sun_state(runner.suns[20])
+    light = (np.full(3, 0.2), np.full(3, 2.0))
+
+    def ratio(c: Compositor):
+        rgba, shadow = c.layers(np.zeros((240, 320, 3), np.float32), *light, scene.camera.tone_curve)
+        s = shadow[..., 1]
+        free = (rgba[..., 3] == 0) & (s < 0.999)
+        return s, free, float(np.std((s - cv2.GaussianBlur(s, (0, 0), 1.5))[free]))
+
+    smooth, free, speckle = ratio(comp)
+    comp._contact_smooth = type(comp._contact_smooth)(np.eye(len(comp.contact_pixels)))   # as traced, unaveraged
+    comp.sun_dir = None
+    comp.update_sun(runner.sun.at(runner.suns[20]))
+    raw, raw_free, raw_speckle = ratio(comp)
+    print(f"contact ratio speckle: {raw_speckle:.4f} as traced, {speckle:.4f} averaged")
+    assert raw_speckle > 0.02 and speckle < 0.015
+    ground = free | raw_free                            # the light taken away, over every pixel it reaches
+    taken, raw_taken = float((1 - smooth[ground]).sum()), float((1 - raw[ground]).sum())
+    print(f"light taken away: {taken:.1f} averaged, {raw_taken:.1f} as traced (pixel-ratio units)")
+    assert abs(taken / raw_taken - 1.0) < 0.01

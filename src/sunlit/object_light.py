@@ -51,6 +51,8 @@ CONTACT_RAYS = 64           # per background point near the objects
 CONTACT_ALBEDO_GROUPS = 3   # objects with at most this many albedos fold their back light per albedo
 SMOOTH_RADIUS = 0.02        # samples within this share of the objects' radius are averaged ...
 SMOOTH_COS = 0.9            # ... when their normals are within ~25 degrees of each other
+CONTACT_SMOOTH_PX = 2.5     # contact occlusion averaged over this many of a pixel's footprints ...
+CONTACT_SMOOTH_SHARE = 0.3  # ... at most this share of the distance to the nearest object its rays hit
 SHADOW_CELL = 0.02          # the objects' shadow on the site points the rays end on: tested per cell of this
                             # share of the objects' radius
 
@@ -251,20 +253,50 @@ def fold_back(c: HemisphereRays, probes: Probes) -> list[tuple[NDArray, NDArray,
              .tocsr().astype(np.float32)) for k in range(3)]
 
 
-def smoothing_matrix(points: NDArray, normals: NDArray, radius: float) -> sp.csr_matrix:
-    """(N, N) row-normalised: each point's average over the points within ``radius`` whose normals are
-    within ``arccos(SMOOTH_COS)`` of its own (itself included), weighted by ``1 - (d / radius)^2``."""
+def smoothing_matrix(points: NDArray, normals: NDArray, radius: float | NDArray) -> sp.csr_matrix:
+    """(N, N) row-normalised: each point's average over the points within ``radius`` (one for all, or
+    (N,) each its own) whose normals are within ``arccos(SMOOTH_COS)`` of its own (itself included),
+    weighted by ``1 - (d / radius)^2``."""
     n = len(points)
-    if n == 0 or radius <= 0:
+    radii = np.broadcast_to(np.asarray(radius, np.float64), (n,))
+    if n == 0 or radii.max(initial=0.0) <= 0:
         return sp.identity(n, format="csr")
-    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
-    i = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
-    j = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
+    tree = cKDTree(points)
+    if np.ndim(radius) == 0:
+        pairs = tree.query_pairs(float(radius), output_type="ndarray")
+        i = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
+        j = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
+    else:
+        near = tree.query_ball_point(points, radii)
+        i = np.repeat(np.arange(n), [len(k) for k in near])
+        j = np.concatenate([np.asarray(k, np.int64) for k in near]) if n else np.zeros(0, np.int64)
     d2 = np.einsum("ij,ij->i", points[i] - points[j], points[i] - points[j])
-    w = (1.0 - d2 / radius ** 2) * (np.einsum("ij,ij->i", normals[i], normals[j]) >= SMOOTH_COS)
+    r2 = np.maximum(radii[i] ** 2, tol.tiny)
+    w = np.maximum(1.0 - d2 / r2, 0.0) * (np.einsum("ij,ij->i", normals[i], normals[j]) >= SMOOTH_COS)
+    w[i == j] = 1.0
     m = sp.csr_matrix((w, (i, j)), shape=(n, n))
     m.eliminate_zeros()
     return sp.diags(1.0 / np.maximum(np.asarray(m.sum(axis=1)).ravel(), tol.tiny)) @ m
+
+
+def contact_smoothing(rays: HemisphereRays, points: NDArray, normals: NDArray, footprint: NDArray
+                      ) -> sp.csr_matrix:
+    """The average that takes the noise out of the contact occlusion (:func:`contact_rays`), (N, N).
+
+    Each point's ``CONTACT_RAYS`` rays are drawn independently of its neighbours', so a point half
+    occluded carries a binomial error of ~6 % of its light: dark speckles in a shadow, where nothing
+    else changes (the path tracer converges to a smooth falloff). Each point is averaged over its
+    neighbours on its surface within :data:`CONTACT_SMOOTH_PX` of its pixel's footprint, but no
+    further than :data:`CONTACT_SMOOTH_SHARE` of its distance to the nearest object surface its rays
+    hit: the occlusion changes on the scale of that distance, so the foot's contact line stays sharp."""
+    n = len(points)
+    nearest = np.full(n, np.inf)
+    if len(rays.hit_position):
+        owner = rays.hit_matrix.tocoo()
+        d = np.linalg.norm(rays.hit_position[owner.col] - points[owner.row], axis=1)
+        np.minimum.at(nearest, owner.row, d)
+    radius = np.minimum(CONTACT_SMOOTH_PX * footprint, CONTACT_SMOOTH_SHARE * nearest)
+    return smoothing_matrix(points, normals, radius)
 
 
 class ObjectLight:

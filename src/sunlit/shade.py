@@ -47,6 +47,7 @@ from .object_light import (
     ObjectSurfaces,
     back_light,
     contact_rays,
+    contact_smoothing,
     fold_back,
     gather_rays,
     light_sets,
@@ -67,6 +68,7 @@ from .tolerances import tol
 from .transfer import Nodes
 
 CONTACT_REACH = 1.5         # contact occlusion is cast for points within this many object radii
+CONTACT_GRAZING_COS = 0.25  # a pixel's footprint on a surface seen at a grazing angle: at most 4x its depth/fx
 PRUNE_EFFECT = 1e-3         # background pixels the objects change by less than this keep their input values
 MIN_PA_FAST = 1e-6          # a frame whose Pa is above this in every channel divides by ~0 only on dark pixels
 
@@ -353,6 +355,9 @@ class Compositor:
             self.combined, scene_caster, self.n_scene_faces, nodes, self.surfaces, pos[near], nrm[near], seed=seed + 1))
         self._nrm = nrm
         self._contact_back = _kept(self.traced, "contact_back", lambda: fold_back(self._contact, probes))
+        footprint = view.depth.ravel()[near] / camera.fx / np.maximum(
+            np.abs(np.einsum("ij,ij->i", nrm[near], _view_dirs(camera, pos[near]))), CONTACT_GRAZING_COS)
+        self._contact_smooth = contact_smoothing(self._contact, pos[near], nrm[near], footprint)
         self.shadow = ObjectShadow(camera, self.objects_caster, scene_caster, placed, self.surface, pos, nrm)
         self.sun_dir: NDArray | None = None
 
@@ -479,7 +484,8 @@ class Compositor:
         lost_a = np.pi * (c.sky @ sun.sky + nodes_ad[:, :3] + c.ground[:, None] * ground.ambient[None, :])
         lost_d = np.pi * (nodes_ad[:, 3:] + c.ground[:, None] * ground.direct[None, :])
         back_a, back_d = back_light(c, self._contact_back, self._probe_sets, sun, self._vertex_sun)
-        return (back_a, back_d), (lost_a, lost_d)
+        smooth = self._contact_smooth
+        return (smooth @ back_a, smooth @ back_d), (smooth @ lost_a, smooth @ lost_d)
 
     # ---------------------------------------------------------- per frame
 
@@ -620,6 +626,12 @@ def _kept(store: dict, name: str, make):
     if name not in store:
         store[name] = make()
     return store[name]
+
+
+def _view_dirs(camera: Camera, points: NDArray) -> NDArray[np.float64]:
+    """Unit directions from the camera to ``points``."""
+    d = np.asarray(points, np.float64) - camera.position
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), tol.tiny)
 
 
 def _near_box(points: NDArray, box: NDArray, reach: float) -> NDArray[np.bool_]:
