@@ -5,7 +5,9 @@
 - ``delta``: every channel's code value inside the ``saturation`` range;
 - ``Delta``: the chromaticity of ``P/rho`` matches the last estimate's
   prediction (rejects people and cars; skipped on the first frame);
-- ``psi``: the diffuse mask.
+- ``psi``: the diffuse mask: a hand-made PNG, and the model's non-diffuse
+  parts (``[geometry] non_diffuse``, ``non_diffuse_boxes``) rendered into
+  the view by ``prepare`` (:func:`on_non_diffuse`).
 
 The per-frame ones (``delta``, ``Delta``) are evaluated at the samples only;
 ``kappa`` is a full-resolution map made once per sun move.
@@ -91,3 +93,28 @@ def chromaticity_matches(q: NDArray, total: NDArray, predicted_irradiance: NDArr
         dev = np.abs(q - q_hat) / q_hat
         dev = np.maximum(np.maximum(dev[..., 0], dev[..., 1]), dev[..., 2])
     return (dev <= max_deviation) & (total > 0) & (total_hat > 0)      # NaN and inf fail the comparison
+
+
+def on_non_diffuse(points: NDArray, faces: NDArray | None, named_faces: NDArray[np.bool_] | None,
+                   boxes: NDArray) -> NDArray[np.bool_]:
+    """Ray hits on the model's non-diffuse parts (outside ``psi``): on a named face or inside a box, (N,) bool.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+        Hit positions, world ENU metres; NaN for a miss.
+    faces : (N,) int or None
+        The hit triangles, -1 for a miss; needed with ``named_faces`` only.
+    named_faces : (F,) bool or None
+        The mesh's non-diffuse faces (``[geometry] non_diffuse``); None: none named.
+    boxes : (B, 2, 3) float
+        ``[min, max]`` corners, world ENU metres (``[geometry] non_diffuse_boxes``).
+    """
+    p = np.asarray(points)
+    out = np.zeros(len(p), bool)
+    if named_faces is not None:
+        f = np.asarray(faces)
+        out |= (f >= 0) & named_faces[np.maximum(f, 0)]
+    for lo, hi in np.asarray(boxes):
+        out |= np.all((p >= lo) & (p <= hi), axis=-1)      # NaN (a miss) is in no box
+    return out

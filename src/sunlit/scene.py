@@ -33,7 +33,7 @@ SCENE_FILE = "scene.toml"
 
 SECTIONS = {
     "site": {"latitude", "longitude", "elevation_m", "timezone"},
-    "geometry": {"mesh"},
+    "geometry": {"mesh", "non_diffuse", "non_diffuse_boxes"},
     "envmap": {"image", "position", "captured_at", "heading_deg", "diffuse_mask",
                "sun_irradiance"},
     "camera": {"width", "height", "fov_deg", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2",
@@ -56,6 +56,29 @@ class Site:
     longitude: float
     elevation_m: float
     timezone: str | None
+
+
+MAX_NAMES_LISTED = 30   # part names an unmatched [geometry] non_diffuse pattern's message lists
+
+
+@dataclass(frozen=True)
+class NonDiffuse:
+    """``[geometry] non_diffuse`` and ``non_diffuse_boxes``: the parts of the site that are not Lambertian
+    (glass, water, metal), which ``prepare`` renders into both views' diffuse masks.
+
+    Attributes
+    ----------
+    patterns : tuple of str
+        Glob patterns of the mesh's part names (:meth:`~sunlit.io.meshes.Mesh.named_faces`).
+    faces : (F,) bool or None
+        The mesh's faces that a pattern names; None without patterns.
+    boxes : (B, 2, 3) float64
+        Axis-aligned boxes, each ``[min, max]`` corner, world ENU metres.
+    """
+
+    patterns: tuple[str, ...]
+    faces: NDArray[np.bool_] | None
+    boxes: NDArray[np.float64]
 
 
 @dataclass
@@ -180,6 +203,7 @@ class Scene:
     camera: CameraSetup
     frames: Frames
     objects: list[SceneObject] = field(default_factory=list)
+    non_diffuse: NonDiffuse | None = None
     prepare: PrepareOptions = field(default_factory=PrepareOptions)
     probes: dict[str, Any] = field(default_factory=dict)
     estimation: EstimationOptions = field(default_factory=EstimationOptions)
@@ -231,6 +255,45 @@ def _mesh(root: Path, value: Any, f: Path, key: str) -> tuple[Path, Mesh]:
     except ValueError as exc:
         raise InputError(path, key, str(exc).replace(f"mesh {path} ", "mesh ")) from None
     return path, mesh
+
+
+def _non_diffuse(t: dict, f: Path, mesh_path: Path, mesh: Mesh) -> NonDiffuse | None:
+    """``[geometry] non_diffuse`` (glob patterns of the mesh's part names, each matching one at least) and
+    ``non_diffuse_boxes`` (``[xmin, ymin, zmin, xmax, ymax, zmax]`` each, ENU metres)."""
+    if "non_diffuse" not in t and "non_diffuse_boxes" not in t:
+        return None
+    patterns = t.get("non_diffuse", [])
+    if not isinstance(patterns, list):
+        raise InputError(f, "geometry.non_diffuse", f"expected a list of part names or glob patterns, got {patterns!r}")
+    faces = None
+    for i, pattern in enumerate(patterns):
+        key = f"geometry.non_diffuse[{i}]"
+        if not expect_string(pattern, f, key):
+            raise InputError(f, key, "expected a part name or glob pattern, got an empty string")
+        named = mesh.named_faces(pattern)
+        if not named.any():
+            names = mesh.names()
+            if not names:
+                raise InputError(f, key, f"{pattern!r}: {mesh_path.name} names none of its parts (PLY, STL and OFF "
+                                 "hold no names; OBJ's o, g, usemtl and glTF's node, mesh and material names are "
+                                 "read): give non_diffuse_boxes instead")
+            listed = ", ".join(names[:MAX_NAMES_LISTED]) + (f" and {len(names) - MAX_NAMES_LISTED} more"
+                                                             if len(names) > MAX_NAMES_LISTED else "")
+            raise InputError(f, key, f"{pattern!r} matches no part of {mesh_path.name} (its parts are named: {listed})")
+        faces = named if faces is None else faces | named
+    boxes = t.get("non_diffuse_boxes", [])
+    if not isinstance(boxes, list):
+        raise InputError(f, "geometry.non_diffuse_boxes", "expected a list of boxes "
+                         f"[xmin, ymin, zmin, xmax, ymax, zmax], got {boxes!r}")
+    corners = []
+    for i, box in enumerate(boxes):
+        key = f"geometry.non_diffuse_boxes[{i}]"
+        b = expect_vector(box, f, key, length=6)
+        if np.any(b[3:] <= b[:3]):
+            raise InputError(f, key, f"expected [xmin, ymin, zmin, xmax, ymax, zmax] with max > min on every axis, "
+                             f"got {box!r}")
+        corners.append(b.reshape(2, 3))
+    return NonDiffuse(tuple(patterns), faces, np.array(corners, np.float64).reshape(-1, 2, 3))
 
 
 def _mask(root: Path, value: Any, f: Path, key: str, shape: tuple[int, int]) -> NDArray[np.bool_]:
@@ -547,6 +610,7 @@ def load_scene(path: str | Path) -> Scene:
         reject_unknown(table, SECTIONS[sec], f, sec)
     site = _site(raw["site"], f)
     mesh_path, mesh = _mesh(root, _need(raw["geometry"], "mesh", f, "geometry"), f, "geometry.mesh")
+    non_diffuse = _non_diffuse(raw["geometry"], f, mesh_path, mesh)
     envmap = _envmap(raw["envmap"], f, root, site)
     camera = _camera(raw["camera"], f, root)
     frames = _frames(raw["frames"], f, root, site, camera.camera)
@@ -559,7 +623,7 @@ def load_scene(path: str | Path) -> Scene:
     if "truth" in raw:
         truth = expect_file(root, _need(raw["truth"], "file", f, "truth"), f, "truth.file")
     return Scene(root=root, file=f.resolve(), raw=raw, site=site, mesh_path=mesh_path, mesh=mesh,
-                 envmap=envmap, camera=camera, frames=frames, objects=objects,
+                 envmap=envmap, camera=camera, frames=frames, objects=objects, non_diffuse=non_diffuse,
                  prepare=parse_section(PrepareOptions, raw.get("prepare", {}), f, "prepare"),
                  probes=_probes(raw.get("probes", {}), f),
                  estimation=parse_section(EstimationOptions, raw.get("estimation", {}), f, "estimation"),

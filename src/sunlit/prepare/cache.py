@@ -113,6 +113,9 @@ def _cache_arrays(prep: Prepared) -> dict[str, NDArray]:
                    "sun_dir_capture": prep.sun_dir_capture,
                    "sun_irradiance": prep.sun_irradiance,
                    "camera_rotation": prep.camera_rotation if prep.camera_rotation is not None else np.eye(3)})
+    for view_name, mask in (("envmap", prep.envmap_diffuse), ("camera", prep.camera_diffuse)):
+        if mask is not None:
+            arrays[f"{view_name}.diffuse"] = mask
     return arrays
 
 
@@ -177,7 +180,9 @@ def load_prepared(cache_dir: Path) -> Prepared:
         return Prepared(views["envmap"], views["camera"], nodes, z["nodes.albedo"], z["nodes.measured"],
                         z["nodes.sun_visibility"], transfers, z["sky_bins"], z["sky_bins_seen"], z["sun_dir_capture"],
                         z["sun_irradiance"], record["sun_irradiance_source"], record.get("info", {}),
-                        camera_rotation=z["camera_rotation"] if "camera_rotation" in z else None)
+                        camera_rotation=z["camera_rotation"] if "camera_rotation" in z else None,
+                        envmap_diffuse=z["envmap.diffuse"] if "envmap.diffuse" in z else None,
+                        camera_diffuse=z["camera.diffuse"] if "camera.diffuse" in z else None)
 
 
 def cache_is_current(cache_dir: Path, key: str) -> bool:

@@ -73,7 +73,7 @@ class CaptureSky:
     sky_bins_seen : (bins,) bool
         Bins measured, not filled in.
     usable : (H, W) bool
-        Surface pixels that are diffuse (``[envmap] diffuse_mask``) and unclipped.
+        Surface pixels that are diffuse (the panorama's diffuse mask) and unclipped.
     off_edge : (H, W) bool
         Pixels clear of the capture's shadow edge (one whose sun visibility is that of its centre
         mixes sun and shade: its albedo is wrong, so it is no source for the camera's or the nodes').
@@ -96,8 +96,9 @@ class CaptureSky:
 
 
 def capture_sky(scene: Scene, env: ViewHits, env_node: NDArray[np.int64], sun: SunAtCapture,
-                n_nodes: int) -> CaptureSky:
-    """The panorama cleaned of the sun, binned by direction, and its radiance per node.
+                n_nodes: int, diffuse: NDArray[np.bool_] | None) -> CaptureSky:
+    """The panorama cleaned of the sun, binned by direction, and its radiance per node. ``diffuse``: the
+    panorama's diffuse mask (H, W) (its PNG and the model's non-diffuse parts), None where all is diffuse.
 
     Raises
     ------
@@ -109,8 +110,9 @@ def capture_sky(scene: Scene, env: ViewHits, env_node: NDArray[np.int64], sun: S
     require_sky(scene, sky)
     radiance, replaced, clipped = replace_sun(envmap.radiance, sky, sun.direction, heading_deg=envmap.heading_deg)
     bins, bins_seen = sky_bin_radiance(radiance, sky, heading_deg=envmap.heading_deg)
-    diffuse = envmap.diffuse_mask if envmap.diffuse_mask is not None else np.ones(env.surface.shape, bool)
-    usable = env.surface & diffuse & ~clipped
+    usable = env.surface & ~clipped
+    if diffuse is not None:
+        usable &= diffuse
     off_edge = penumbra_ok(np.nan_to_num(sun.envmap, nan=1.0) < tol.sunlit, 1, env.surface)
     node_radiance, count = node_means(env_node, radiance, usable & (env_node >= 0), n_nodes)
     measured = count > 0

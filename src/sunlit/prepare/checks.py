@@ -31,7 +31,8 @@ def require_measured(scene: Scene, measured: NDArray[np.bool_]) -> None:
     """Raise when no node's albedo is measured (``measured`` (K,): nodes the panorama sees usable pixels of)."""
     if not measured.any():
         raise InputError(scene.file, "envmap.diffuse_mask", "the panorama sees no usable diffuse, unclipped "
-                         "surface: nothing measures the albedo (check [envmap] diffuse_mask and position)")
+                         "surface: nothing measures the albedo (check [envmap] diffuse_mask and position, and "
+                         "[geometry] non_diffuse and non_diffuse_boxes)")
 
 
 def seen_sky_irradiance(radiance: NDArray, sky: NDArray[np.bool_]) -> float:
@@ -107,3 +108,17 @@ def prepare_warnings(scene: Scene, sky: NDArray[np.bool_], sun_dir: NDArray, sun
     if pose and "warning" in pose:
         warnings.append(pose["warning"])
     return warnings
+
+def non_diffuse_warnings(scene: Scene, env_points: NDArray, cam_points: NDArray) -> list[str]:
+    """A warning naming the ``[geometry] non_diffuse_boxes`` that hold the hit of no pixel centre of either view
+    (``env_points``, ``cam_points`` (N, 3): the views' surface hits, ENU metres); none when every box holds one."""
+    if scene.non_diffuse is None:
+        return []
+    points = np.concatenate([env_points, cam_points])
+    empty = [f"[{i}]" for i, (lo, hi) in enumerate(scene.non_diffuse.boxes)
+             if not np.all((points >= lo) & (points <= hi), axis=-1).any()]
+    if not empty:
+        return []
+    return [f"[geometry] non_diffuse_boxes {', '.join(empty)}: no pixel centre of the panorama or the camera lies "
+            "inside (right for a part that both views miss; else check the corners [xmin, ymin, zmin, xmax, ymax, "
+            "zmax], ENU metres)"]

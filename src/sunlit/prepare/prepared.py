@@ -67,3 +67,7 @@ class Prepared:
     camera_rotation: NDArray[np.float64] | None = None
     # panorama pixels the sun's measurement used, lit and shadowed (for the report; not cached)
     sun_pixels: tuple[NDArray[np.bool_], NDArray[np.bool_]] | None = None
+    # the diffuse masks prepare used, (H, W) bool each: the view's PNG AND off the model's non-diffuse parts
+    # ([geometry] non_diffuse, non_diffuse_boxes); None where neither is given
+    envmap_diffuse: NDArray[np.bool_] | None = None
+    camera_diffuse: NDArray[np.bool_] | None = None
