@@ -20,16 +20,21 @@ from . import __version__
 from .bench import bench_estimate, bench_export, bench_prepare, bench_run
 from .bench_batch import bench_batch
 from .bench_live import bench_live
-from .calibrate import calibrate, read_pairs, scene_camera, write_pose
+from .calibrate import (SNAP_RADIUS_PX, SUGGEST_GRID_PX, Assessment, Calibration, assess, calibrate, pair_records,
+                        read_pairs, scene_camera, snap_pixels, suggest_corners, suggestion_csv, suggestion_image,
+                        write_pose)
 from .export import check_formats, export_sequence
 from .hdr import make_hdr, parse_exposures
 from .evaluate import run_eval, summary_lines
+from .geometry import RayCaster
 from .init import init_bundle
+from .io.atomic import write_text
+from .io.images import write_png
 from .io.stream import Backoff
 from .live import LiveOptions, live_options, run_live
 from .linalg import cores, single_threaded_blas
 from .options import CompositeOptions, EstimationOptions, add_cli_flags, apply_cli_flags
-from .pipeline import output_folder, run_estimate, run_run, scene_rows
+from .pipeline import frame_source, output_folder, run_estimate, run_run, scene_rows
 from .prepare import Prepared, default_cache_dir, prepare
 from .report import found_lines
 from .scene import Scene, bundled_scene, load_scene
@@ -241,18 +246,52 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return bench(repeats=args.repeats, out=Path(args.out) if args.out else None, small=args.small)
 
 
+def _calibration_scene(path: Path) -> tuple[Scene | None, str]:
+    """The scene, for what calibration does beyond the fit (the first frame, the model, the objects),
+    or None and why not: a bundle still being made (``sunlit init`` leaves the pose out) need not load."""
+    try:
+        return load_scene(path), ""
+    except InputError as exc:
+        return None, str(exc)
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
+    if args.suggest:
+        return _calibrate_suggest(args)
     camera, scene_file = scene_camera(Path(args.scene), fit_fov=args.fit_fov)   # the pose may still be missing
     pairs = read_pairs(Path(args.points), camera)
+    scene, why = _calibration_scene(Path(args.scene))
+    warnings = [f"{why}: without a scene that loads the pixels are not snapped to the first frame, and the "
+                "uncertainty is shown at the image's corners only, at the pairs' mean depth"] if why else []
+    snapped = None
+    if scene is not None and args.snap:
+        codes, error = frame_source(scene).first()
+        if codes is None:
+            warnings.append(f"the first frame cannot be read ({error}): the pixels are not snapped")
+        else:
+            uv, snapped = snap_pixels(codes, pairs.uv)
+            pairs = dataclasses.replace(pairs, uv=uv)
     calib = calibrate(camera, pairs, fit_fov=args.fit_fov, fit_distortion=args.fit_distortion,
                       path=Path(args.points))
+    caster = RayCaster(scene.mesh.vertices, scene.mesh.faces) if scene is not None else None
+    found = assess(calib, pairs, scene.objects if scene is not None else [], caster)
+    for w in warnings + found.warnings:
+        print(f"warning: {w}", file=sys.stderr)
     if args.write:
         write_pose(scene_file, calib)
+    records = pair_records(calib, pairs, snapped)
     if args.json:
-        print(json.dumps(calib.record()))
-        return 0
+        print(json.dumps({**calib.record(), "pairs": records, **found.record()}))
+    else:
+        _print_calibration(calib, records, found, scene_file, args)
+    return 0
+
+
+def _print_calibration(calib: Calibration, records: list[dict], found: Assessment, scene_file: Path,
+                       args: argparse.Namespace) -> None:
+    """``sunlit calibrate``'s summary: the pose, then every pair, then the uncertainty where it matters."""
     fmt = ", ".join
-    print(f"camera from {len(pairs.uv)} pairs: {len(calib.inliers)} inliers, RMS {calib.rms_px:.2f} px")
+    print(f"camera from {len(records)} pairs: {len(calib.inliers)} inliers, RMS {calib.rms_px:.2f} px")
     print(f"  position = [{fmt(f'{x:.4f}' for x in calib.camera.position)}]  (+- {calib.position_sd_m:.3f} m)")
     print(f"  look_at  = [{fmt(f'{x:.4f}' for x in calib.look_at)}]")
     print(f"  up       = [{fmt(f'{x:.5f}' for x in calib.up)}]")
@@ -263,6 +302,45 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if calib.outliers:
         print(f"  outliers (CSV data rows, 0-based): {fmt(str(k) for k in calib.outliers)}")
     print(f"  written to {scene_file}" if args.write else "  (--write puts it into scene.toml)")
+    snap = "how far it snapped onto a corner of the first frame" if args.snap else "as picked"
+    print(f"pairs: CSV data row, the pixel fitted ({snap}), its reprojection residual")
+    print(f"  {'row':>5} {'u':>8} {'v':>8} {'snapped':>9} {'residual':>9}")
+    for r in records:
+        moved = "-" if r["snapped_px"] is None else f"{r['snapped_px']:.2f} px"
+        residual = "behind" if r["residual_px"] is None else f"{r['residual_px']:.2f} px"
+        print(f"  {r['row']:>5} {r['u']:>8.2f} {r['v']:>8.2f} {moved:>9} {residual:>9}  "
+              f"{'inlier' if r['inlier'] else 'outlier'}")
+    print("reprojection uncertainty (1 sd):")
+    for line in found.lines():
+        print(f"  {line}")
+
+
+def _calibrate_suggest(args: argparse.Namespace) -> int:
+    """``sunlit calibrate SCENE --suggest``: model corners to click, drawn on the first frame, and the CSV
+    to fill in, from the scene's pose as it stands."""
+    try:
+        scene = load_scene(Path(args.scene))
+    except InputError as exc:
+        if exc.key in ("camera.position", "camera.look_at"):
+            raise InputError(exc.file, exc.key, f"{exc.message}: --suggest projects the model with the scene's "
+                             "pose; a rough one will do (sunlit init --camera-position X,Y,Z --look-at X,Y,Z)"
+                             ) from None
+        raise
+    out = output_folder(args.out or scene.root / ".sunlit" / "calibrate")
+    codes, error = frame_source(scene).first()
+    if codes is None:
+        raise InputError(scene.file, "frames", f"the first frame cannot be read: {error}")
+    xyz, uv = suggest_corners(scene.camera.camera, scene.mesh, RayCaster(scene.mesh.vertices, scene.mesh.faces))
+    if not len(xyz):
+        raise InputError(scene.file, "camera", "no corner of the model is in view under this pose: check "
+                         "position, look_at and fov_deg")
+    write_png(out / "suggest.png", suggestion_image(codes, uv))
+    write_text(out / "suggest.csv", suggestion_csv(xyz, uv))
+    print(f"{len(xyz)} model corners, projected with the scene's pose onto the first frame: {out / 'suggest.png'}")
+    print(f"  write the pixel each numbered corner is at in the frame (u, v; the grid is every {SUGGEST_GRID_PX} px) "
+          f"into {out / 'suggest.csv'}: the most spread come first, a dozen or more of them make a good set")
+    print(f"  then: sunlit calibrate {args.scene} --points {out / 'suggest.csv'} --write  (and --fit-fov where "
+          "the field of view is a guess)")
     return 0
 
 
@@ -377,14 +455,23 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
     sc = sub.add_parser("calibrate", help="the camera's pose (and with --fit-fov its field of view) from 2D-3D point "
                         "pairs clicked in a frame and on the model; robust to gross outliers")
     sc.add_argument("scene", help="scene bundle folder (holding scene.toml) or the .toml file")
-    sc.add_argument("--points", required=True, metavar="PAIRS.csv",
-                    help="columns u,v,x,y,z: pixels (pixel centres at +0.5, SPEC §3) and world ENU metres")
+    given = sc.add_mutually_exclusive_group(required=True)
+    given.add_argument("--points", metavar="PAIRS.csv",
+                       help="columns u,v,x,y,z: pixels (pixel centres at +0.5, SPEC §3) and world ENU metres; rows "
+                       "with u, v empty are skipped, other columns ignored")
+    given.add_argument("--suggest", action="store_true", help="no fit: draw model corners to click on the first "
+                       "frame (the scene's pose, however rough), DIR/suggest.png, and write DIR/suggest.csv to fill "
+                       "in and pass to --points")
+    sc.add_argument("--out", metavar="DIR", help="--suggest's folder (default SCENE/.sunlit/calibrate)")
+    sc.add_argument("--snap", action="store_true", help="move each picked pixel onto a clear corner of the first "
+                    f"frame within {SNAP_RADIUS_PX:g} px before the fit (default: as picked; it helps picks a pixel "
+                    "or more off real corners, and on small frames costs careful picks)")
     sc.add_argument("--fit-fov", action="store_true", help="fit the field of view too")
     sc.add_argument("--fit-distortion", action="store_true", help="fit the radial distortion k1, k2 too "
                     "(20 or more pairs reaching the image's corners)")
     sc.add_argument("--write", action="store_true", help="put the pose into scene.toml, keeping its comments")
     sc.add_argument("--json", action="store_true", help="print one JSON object (position, look_at, up, fov_deg, "
-                    "rms_px, inliers, outliers)")
+                    "rms_px, inliers, outliers, pairs, objects_sd_px, corners_sd_px)")
     sc.set_defaults(func=cmd_calibrate)
 
 
