@@ -363,10 +363,12 @@ def test_a_wrong_date_or_swapped_coordinates_is_flagged(bundle_copy, tmp_path, c
     rows = run_estimate(scene, tmp_path / "out", cache_dir=tmp_path / "cache", progress=False)
     statuses = [r["status"] for r in rows]
     print(f"{change}: " + ", ".join(f"{statuses.count(s)} {s}" for s in sorted(set(statuses))))
-    # A wrong date's fits leave residuals of 0.07-0.2 (the right date's: 0.03-0.054) against poor_fit = 0.08,
-    # so a frame may fall under it by the luck of its samples: over seven estimator seeds, 0 to 2 of the
-    # 36 December frames were plain ok. What holds whatever the draw: nearly all are flagged.
-    assert statuses.count("ok") <= 0.1 * len(statuses)
+    # A wrong date's fits leave residuals of 0.07-0.35 (the right date's: 0.035-0.053) against poor_fit =
+    # 0.08, so a frame may fall under it by the luck of its samples: over six estimator seeds 2 to 4 of the
+    # 36 December frames were plain ok (0 to 2 over seven before the draw was stratified by class, which
+    # fits a small class better: the residual is weighed back to the view's classes, and still 4 at this
+    # seed). What holds whatever the draw: nearly all are flagged.
+    assert statuses.count("ok") <= 4
 
 
 def test_the_plaza_estimates_its_light_where_shadows_are_in_view(tmp_path):

@@ -46,7 +46,7 @@ from scipy.ndimage import distance_transform_edt
 
 from .conventions import dilate_panorama, equirect_directions, equirect_solid_angle, vector_to_azimuth_elevation
 from .geometry import RayCaster, tangent_frames
-from .linalg import unique_rows
+from .linalg import unique_rows, weighted_median
 from .tolerances import tol
 
 SUN_RADIUS_DEG = 0.2666          # the sun's apparent angular radius
@@ -201,16 +201,6 @@ def pure_classes(fraction: NDArray, one_surface: NDArray[np.bool_], usable: NDAr
 # ---------------------------------------------------------------- the measurements
 
 
-def _weighted_median(values: NDArray, weights: NDArray) -> NDArray[np.float64]:
-    """Weighted median along axis 0 of (N, C) values with (N,) weights."""
-    out = np.empty(values.shape[1])
-    for k in range(values.shape[1]):
-        order = np.argsort(values[:, k])
-        cw = np.cumsum(weights[order])
-        out[k] = values[order[np.searchsorted(cw, 0.5 * cw[-1])], k]
-    return out
-
-
 def _tile(rows: NDArray, cols: NDArray, height: int) -> NDArray[np.int64]:
     """The region tile (``height / REGION_TILES`` pixels square) of panorama pixels, as one id."""
     size = max(4, height // REGION_TILES)
@@ -226,8 +216,8 @@ def _summary(per_part: NDArray, weights: NDArray, count_name: str, *, clusters: 
     ``1.25 sigma / sqrt(n)`` from the MAD said 2.4 % for four regions whose values spread
     +-12 % (the weighted median of four is the heaviest one's value); the bootstrap says 7 %.
     """
-    value = _weighted_median(per_part, weights)
-    mad = _weighted_median(np.abs(per_part - value), weights)
+    value = weighted_median(per_part, weights)
+    mad = weighted_median(np.abs(per_part - value), weights)
     spread = mad / np.maximum(np.abs(value), tol.min_irradiance)
     std_error = _bootstrap_error(per_part, weights, value, clusters)
     return {"value": value.tolist(), "spread": spread.tolist(), count_name: int(len(per_part)),

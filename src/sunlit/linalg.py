@@ -125,3 +125,14 @@ def unique_rows(a: NDArray) -> tuple[NDArray, NDArray[np.int64]]:
         size *= len(values)
     _, first, inverse = np.unique(code, return_index=True, return_inverse=True)
     return a[first], inverse.ravel().astype(np.int64)
+
+
+def weighted_median(values: NDArray, weights: NDArray) -> NDArray[np.float64]:
+    """Weighted median along axis 0 of (N, C) values with (N,) weights: per column, the value where the
+    weights' running sum, in the column's order, reaches half their total."""
+    out = np.empty(values.shape[1])
+    for k in range(values.shape[1]):
+        order = np.argsort(values[:, k])
+        cw = np.cumsum(weights[order])
+        out[k] = values[order[np.searchsorted(cw, 0.5 * cw[-1])], k]
+    return out

@@ -15,8 +15,10 @@ from numpy.typing import NDArray
 
 from ..io.images import ToneCurve
 from ..lighting import SunState
+from ..linalg import weighted_median
 from ..masks import difference_ok
 from ..prepare import ViewMaps
+from ..tolerances import tol
 from .filter import TemporalFilter
 from .record import STATUS_ADVICE, FrameEstimate
 from .regions import RegionHistory
@@ -260,13 +262,40 @@ class Estimator:
         drawn.marks.rejected(derive)
         drawn.marks.used(derive[sel], lit_final)
         rec.samples_lit, rec.samples_shadow = int(lit_final.sum()), int((~lit_final).sum())
-        rec.residual = float(np.mean(est.residual))
+        rec.residual = self._view_residual(table, sel, est)
         # a fit that leaves a large residual, or that explains only a small part of the samples it drew,
         # is a poor one (a wrong time or place: the shadows the model casts are not the frame's)
         kept = len(sel) / max(1, len(derive))
         self.state.residual = rec.residual if kept >= POOR_FIT_KEPT else np.inf
         rec.rejected_outliers = int(np.max(est.outliers))
         rec.updated = self._update(est, mode)
+
+    def _class_weights(self, lit: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """Per sample, its class's share of the view over its share of the samples (the draw gives a small
+        class half of them, :meth:`SamplePool.draw`). Not in the fit: weighed back there, the plaza's few
+        shadowed samples, lit mostly by bounce light, lost to the lit ones again (Pd/Pa 8 % -> 19 %)."""
+        view_lit = self.samples.lit_share
+        drawn_lit = float(lit.mean()) if len(lit) else 0.0
+        return np.where(lit, view_lit / max(drawn_lit, tol.tiny), (1.0 - view_lit) / max(1.0 - drawn_lit, tol.tiny))
+
+    def _view_residual(self, table: SampleTable, sel: NDArray, est: LightEstimate) -> float:
+        """The fit's robust relative residual (1.4826 MAD, mean over channels) over the view: each class
+        weighed by its share of the view over its share of the samples (the draw gives a small class
+        half of them, :meth:`SamplePool.draw`), so that ``poor_fit`` judges what it was set on."""
+        y, valid, coef, _, _ = table.solver_inputs(sel)
+        pred = coef[0] * est.ambient[:, None] + coef[1] * est.direct[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(valid, (y - pred) / np.maximum(np.abs(pred), tol.tiny), np.nan).T     # (M, C)
+        w = self._class_weights(table.lit[sel])
+        scales = []
+        for c in range(r.shape[1]):
+            ok = np.isfinite(r[:, c])
+            if ok.sum() < 2:
+                continue
+            rc, wc = r[ok, c:c + 1], w[ok]
+            centre = weighted_median(rc, wc)
+            scales.append(1.4826 * float(weighted_median(np.abs(rc - centre), wc)[0]))
+        return float(np.mean(scales)) if scales else float(np.mean(est.residual))
 
     def _first_pass(self, table: SampleTable, mode: str, below: bool, rec: FrameEstimate
                     ) -> tuple[NDArray, str, LightEstimate]:

@@ -191,6 +191,7 @@ class SamplePool:
         self.lit: NDArray[np.bool_] | None = None
         self.candidates = np.zeros(0, np.int64)
         self._classes = (self.candidates, self.candidates)    # the candidates lit, and shadowed
+        self.lit_share = 0.0
 
     def __len__(self) -> int:
         return len(self.pool)
@@ -205,6 +206,7 @@ class SamplePool:
         self.lit = terms.sun_visibility[self.pool] > tol.sunlit
         self.candidates = np.flatnonzero(self.kappa)
         self._classes = (self.candidates[self.lit[self.candidates]], self.candidates[~self.lit[self.candidates]])
+        self.lit_share = len(self._classes[0]) / max(len(self.candidates), 1)    # of the view, off the penumbra
         self.terms = terms           # its table holds the coefficients
 
     def coefficients(self, idx: NDArray) -> NDArray[np.float32]:
