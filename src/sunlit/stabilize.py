@@ -117,19 +117,41 @@ def phase_shift(ref_spectrum: NDArray, image: NDArray[np.float32], window: NDArr
     import cv2
 
     cross = cv2.mulSpectrums(spectrum(image, window), ref_spectrum, 0, conjB=True)
-    mag = cv2.magnitude(cross[..., 0], cross[..., 1]) + np.float32(tol.tiny)
-    corr = cv2.idft(cross / mag[..., None], flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
+    mag = cv2.magnitude(*cv2.split(cross))
+    mag += np.float32(tol.tiny)
+    # OpenCV's own division of both channels: numpy's broadcast over the last axis takes 5x longer
+    corr = cv2.idft(cv2.divide(cross, cv2.merge([mag, mag])), flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
     m = max_shift
-    h, w = corr.shape
-    near = corr[np.ix_(np.arange(-m, m + 1) % h, np.arange(-m, m + 1) % w)]     # it wraps around
-    r, c = np.unravel_index(int(np.argmax(near)), near.shape)
-    rr = np.clip(np.arange(r - 1, r + 2), 0, 2 * m)
-    cc = np.clip(np.arange(c - 1, c + 2), 0, 2 * m)
-    patch = np.maximum(near[np.ix_(rr, cc)], 0.0)                 # its negative lobes clipped
-    total = float(patch.sum()) + tol.tiny
-    dy = r - m + float(patch.sum(axis=1) @ (rr - r)) / total
-    dx = c - m + float(patch.sum(axis=0) @ (cc - c)) / total
+    near = corr.ravel()[_near_index(corr.shape, m)]              # it wraps around
+    k = int(np.argmax(near))
+    r, c = divmod(k, 2 * m + 1)
+    if 0 < r < 2 * m and 0 < c < 2 * m:                         # the 3x3 neighbourhood inside: slices
+        patch = np.maximum(near[r - 1:r + 2, c - 1:c + 2], 0.0)  # its negative lobes clipped
+        total = float(patch.sum()) + tol.tiny
+        dy = r - m + float(patch[2].sum() - patch[0].sum()) / total
+        dx = c - m + float(patch[:, 2].sum() - patch[:, 0].sum()) / total
+    else:
+        rr = np.clip(np.arange(r - 1, r + 2), 0, 2 * m)
+        cc = np.clip(np.arange(c - 1, c + 2), 0, 2 * m)
+        patch = np.maximum(near[np.ix_(rr, cc)], 0.0)
+        total = float(patch.sum()) + tol.tiny
+        dy = r - m + float(patch.sum(axis=1) @ (rr - r)) / total
+        dx = c - m + float(patch.sum(axis=0) @ (cc - c)) / total
     return np.array([dx, dy], dtype=np.float64), float(near[r, c])
+
+
+_NEAR: dict[tuple[int, int, int], NDArray[np.int64]] = {}
+
+
+def _near_index(shape: tuple[int, int], m: int) -> NDArray[np.int64]:
+    """Flat indices of the correlation's shifts -m..m in both axes, (2m+1, 2m+1), wrapping round (kept
+    per shape)."""
+    key = (shape[0], shape[1], m)
+    if key not in _NEAR:
+        rows = np.arange(-m, m + 1) % shape[0]
+        cols = np.arange(-m, m + 1) % shape[1]
+        _NEAR[key] = rows[:, None] * shape[1] + cols[None, :]
+    return _NEAR[key]
 
 
 class Stabilizer:
