@@ -391,14 +391,13 @@ def make_stabilizer(scene: Scene, prep: Prepared, light: LightModel | None = Non
     stab = Stabilizer(codes, surface=prep.camera.surface)
     if light is None:
         return stab
-    n = len(scene.frames.frames)
-    chosen = np.unique(np.linspace(0, n - 1, min(ANCHOR_FRAMES, n)).round().astype(int))
-    suns = frame_suns(scene)
+    frames = scene.frames.frames
+    chosen = np.unique(np.linspace(0, len(frames) - 1, min(ANCHOR_FRAMES, len(frames))).round().astype(int))
     pairs = []
-    for i in chosen:
+    for i, sun in zip(chosen, sun_at(scene, [frames[i].time for i in chosen])):
         frame_codes = codes if i == 0 else reader.read(int(i))[0]
-        if frame_codes is not None and suns[i][2] > 0:          # a night frame shows the model nothing
-            pairs.append((frame_codes, model_picture(scene, prep, light, suns[i])))
+        if frame_codes is not None and sun[2] > 0:              # a night frame shows the model nothing
+            pairs.append((frame_codes, model_picture(scene, prep, light, sun)))
     if pairs:
         stab.anchor_to_model(pairs)
     return stab

@@ -5,17 +5,17 @@ A camera on a pole moves with the wind by a pixel or two; the prepared maps
 that view and the objects are drawn back where the scene moved. The motion
 is a rigid one of the image (a shift and a roll about its centre: a small pan
 or tilt of the camera is a shift, a turn about its axis a roll), found from
-the shifts of nine overlapping tiles, each by phase correlation (sub-pixel)
-of the frame's and the reference's high-passed log luminance over the
-surface pixels, fitted robustly (a tile that disagrees, where a car passes,
-is left out). A gain (exposure, white balance, a cloud) is a constant in log
-space and the high pass takes it out; the sky (clouds move) is left out.
+the shifts of five tiles (the quarters and the centre), each by phase
+correlation (sub-pixel) of the frame's and the first frame's high-passed log
+luminance over the surface pixels, fitted robustly (a tile that disagrees,
+where a car passes, is left out). A gain (exposure, white balance, a cloud)
+is a constant in log space and the high pass takes it out; the sky (clouds
+move) is left out.
 
-The reference is the first frame. With ``[camera] refine_pose`` the model is
-registered in that frame's view (``refine_pose`` brings its frames there by
-the same registration), so every frame is registered against the model
-through it: a mount that settles over days or a preset a little off is
-followed, frame by frame, as far as :data:`MAX_SHIFT_PX`.
+Frames are registered to the first frame, and the first frame to the model
+(:meth:`Stabilizer.anchor_to_model`): a mount that settles over days or a
+preset a little off is followed, frame by frame, as far as
+:data:`MAX_SHIFT_PX`.
 
 References
 ----------
@@ -210,10 +210,8 @@ class Stabilizer:
         back = cv2.warpAffine(image, first[:2], (w, h), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_REPLICATE)
         rest, response = self._tile_motion(back)
-        motion = first @ rest
-        centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-        roll = float(np.arctan2(motion[1, 0], motion[0, 0]))
-        return self._full(motion[:2, :2] @ centre + motion[:2, 2] - centre, roll, response)
+        shift, roll = _shift_roll(first @ rest, np.array([(w - 1) / 2.0, (h - 1) / 2.0]))
+        return self._full(shift, roll, response)
 
     def _tile_motion(self, image: NDArray[np.float32]) -> tuple[NDArray[np.float64], float]:
         """The rigid motion (3x3, working pixels) of a structure image against the reference, by its
@@ -237,9 +235,8 @@ class Stabilizer:
     def _registration(self, matrix: NDArray, response: float) -> Registration:
         """The :class:`Registration` of a 3x3 rigid motion at the frame's size."""
         h, w = self.shape
-        centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-        return Registration(matrix[:2, :2] @ centre + matrix[:2, 2] - centre, response,
-                            float(np.degrees(np.arctan2(matrix[1, 0], matrix[0, 0]))), matrix[:2].copy())
+        shift, roll = _shift_roll(matrix, np.array([(w - 1) / 2.0, (h - 1) / 2.0]))
+        return Registration(shift, response, float(np.degrees(roll)), matrix[:2].copy())
 
     def anchor_to_model(self, frames: list[tuple[NDArray, NDArray]]) -> Registration:
         """Make the reference view the model's: ``frames`` are (code values, the model's picture of them)
@@ -258,8 +255,9 @@ class Stabilizer:
         for codes, picture in frames:
             against_model = Stabilizer(picture, surface=self.surface).register(codes)
             to_first = np.vstack([self.register(codes).affine(), [0.0, 0.0, 1.0]])
-            first = np.linalg.inv(to_first) @ np.vstack([against_model.affine(), [0.0, 0.0, 1.0]])
-            found.append([*(first[:2, :2] @ centre + first[:2, 2] - centre), np.arctan2(first[1, 0], first[0, 0])])
+            shift, roll = _shift_roll(np.linalg.inv(to_first) @ np.vstack([against_model.affine(), [0.0, 0.0, 1.0]]),
+                                      centre)
+            found.append([*shift, roll])
             responses.append(against_model.response)
         shift_x, shift_y, roll = np.median(np.asarray(found), axis=0)
         self.anchor = _rigid(np.array([shift_x, shift_y]), float(roll), centre)
@@ -280,8 +278,8 @@ class Stabilizer:
         """The frame moved into the reference view, each pixel from the nearest one.
 
         Enough for the estimator, whose samples lie on flat surfaces 3 px or more from any edge, where
-        half a pixel changes nothing; :meth:`refine` moves the compositor's pixels by the exact motion.
-        A roll that moves no pixel by a quarter pixel more than the shift does is a shift (whole pixels).
+        half a pixel changes nothing; the compositor's layers move by the exact motion
+        (:meth:`from_reference`). A roll that moves no pixel by a quarter pixel more than the shift does is a shift (whole pixels).
         """
         import cv2
 
@@ -299,7 +297,7 @@ class Stabilizer:
     def from_reference(self, image: NDArray, reg: Registration, box: tuple[slice, slice]) -> NDArray:
         """``image``, the reference view's ``box`` (bh, bw, C), moved to where the scene is in the frame
         (bilinear, edges replicated): the compositor's layers, blended under the frame's own pixels."""
-        return _warp(image, _inverse(reg.affine()), box, box)
+        return _warp(image, _inverse(reg.affine()), box)
 
 
 def _rigid_fit(shifts: NDArray, responses: NDArray, centres: NDArray) -> tuple[NDArray[np.float64], float]:
@@ -350,23 +348,26 @@ def _rigid(shift: NDArray, roll: float, centre: NDArray) -> NDArray[np.float64]:
     return out
 
 
+def _shift_roll(matrix: NDArray, centre: NDArray) -> tuple[NDArray[np.float64], float]:
+    """A rigid motion's (2x3 or 3x3) shift at ``centre`` and roll (radians) about it: :func:`_rigid`'s inverse."""
+    return matrix[:2, :2] @ centre + matrix[:2, 2] - centre, float(np.arctan2(matrix[1, 0], matrix[0, 0]))
+
+
 def _inverse(matrix: NDArray) -> NDArray[np.float64]:
     """The inverse of a 2x3 affine map."""
     lin = np.linalg.inv(matrix[:, :2])
     return np.column_stack([lin, -lin @ matrix[:, 2]])
 
 
-def _warp(image: NDArray, matrix: NDArray, box: tuple[slice, slice], image_box: tuple[slice, slice]
-          ) -> NDArray:
+def _warp(image: NDArray, matrix: NDArray, box: tuple[slice, slice]) -> NDArray:
     """``box`` of the image whose pixel ``p`` is at ``matrix @ (p, 1)`` of the image that ``image`` is the
-    ``image_box`` part of (bilinear, edges replicated)."""
+    ``box`` part of (bilinear, edges replicated)."""
     import cv2
 
     size = (box[1].stop - box[1].start, box[0].stop - box[0].start)
     corner = np.array([box[1].start, box[0].start], np.float64)
-    origin = np.array([image_box[1].start, image_box[0].start], np.float64)
     lin, t = matrix[:, :2], matrix[:, 2]
-    local = np.column_stack([lin, lin @ corner + t - origin])       # dst(i) = image(matrix (i + corner) - origin)
+    local = np.column_stack([lin, lin @ corner + t - corner])       # dst(i) = image(matrix (i + corner) - corner)
     out = cv2.warpAffine(np.ascontiguousarray(image), local, size,
                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
     return out.astype(image.dtype, copy=False)
